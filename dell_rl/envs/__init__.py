@@ -1,0 +1,1 @@
+"""dell_rl.envs"""
