@@ -1,0 +1,183 @@
+"""The TensorDict key contract: every producer and consumer uses these names and shapes.
+
+Change a name or a shape here and only here, and bump :data:`CONTRACT_VERSION` so that
+storages written under the old contract are refused with a clear error.
+
+Shapes are per frame; storages add ``[T]``, batches ``[B]``. The observation sizes depend on
+the :class:`ObservationSpec` (``bev_size``, ``max_objects``); the defaults below are the ones
+every config uses unless it says otherwise.
+
+Example:
+    >>> from dell_rl.data import keys
+    >>> keys.OBS_BEV
+    ('obs', 'bev')
+    >>> keys.ABILITIES[keys.task_id("Merge")]
+    'Merge'
+    >>> float(keys.TARGET_SPEED_CLASSES[keys.speed_to_class(7.9)])
+    9.0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+CONTRACT_VERSION = 1
+
+# --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
+ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
+
+
+def task_id(ability: str) -> int:
+    """Index of ``ability`` in :data:`ABILITIES` (the value stored under ``"task"``)."""
+    try:
+        return ABILITIES.index(ability)
+    except ValueError:
+        raise ValueError(
+            f"unknown ability {ability!r}; choose one of {', '.join(ABILITIES)}"
+        ) from None
+
+
+# --- observation keys ------------------------------------------------------------------------
+OBS_BEV = ("obs", "bev")
+OBS_OBJECTS = ("obs", "objects")
+OBS_EGO = ("obs", "ego")
+
+EXPERT_WAYPOINTS = ("expert", "waypoints")
+EXPERT_TARGET_SPEED = ("expert", "target_speed")
+EXPERT_ACTION = ("expert", "action")
+
+AUX_BEV_SEMANTIC = ("aux", "bev_semantic")
+AUX_BOXES = ("aux", "boxes")
+AUX_BOXES_MASK = ("aux", "boxes_mask")
+
+TASK = "task"
+EPISODE = "episode"
+STEP = "step"
+SOURCE = "source"  # 0 = expert drove, 1 = learner drove (DAgger)
+
+MODEL_FUSED = ("model", "fused")
+MODEL_WAYPOINTS = ("model", "waypoints")
+MODEL_TARGET_SPEED_LOGITS = ("model", "target_speed_logits")
+MODEL_ANCHOR_LOGITS = ("model", "anchor_logits")
+MODEL_ANCHOR_OFFSETS = ("model", "anchor_offsets")
+
+ACTION = "action"
+
+# --- BEV raster ------------------------------------------------------------------------------
+#: channel order of ``obs/bev`` (values in [0, 1])
+BEV_CHANNELS: tuple[str, ...] = (
+    "drivable",  # any lane surface
+    "lane_lines",  # lane borders (solid and dashed)
+    "route",  # lanes of the ego route
+    "vehicles",  # other agents' footprints
+    "vehicle_speed",  # their speed / 30 m/s, on their footprint
+    "stop",  # active stop zones: red/yellow light, unserved stop sign
+    "speed_limit",  # the lane's speed limit / 30 m/s, on the drivable area
+)
+
+#: classes of ``aux/bev_semantic`` (later classes overwrite earlier ones)
+BEV_SEMANTIC_CLASSES: tuple[str, ...] = (
+    "background",
+    "road",
+    "route",
+    "lane_line",
+    "stop",
+    "vehicle",
+)
+
+# --- object list -----------------------------------------------------------------------------
+#: feature order of ``obs/objects`` rows, ego frame (x forward, y left), SI units
+OBJECT_FEATURES: tuple[str, ...] = (
+    "present",
+    "x",
+    "y",
+    "cos_yaw",
+    "sin_yaw",
+    "vx",
+    "vy",
+    "length",
+    "width",
+    "static",
+)
+
+#: feature order of ``aux/boxes`` rows, ego frame
+BOX_FEATURES: tuple[str, ...] = ("x", "y", "length", "width", "yaw", "speed", "static")
+
+# --- ego features ----------------------------------------------------------------------------
+#: feature order of ``obs/ego``
+EGO_FEATURES: tuple[str, ...] = (
+    "speed",  # m/s
+    "target_x",  # route target point, ego frame, m
+    "target_y",
+    "speed_limit",  # m/s, current lane
+    "next_speed_limit",  # m/s, next change ahead on the route (= current if none)
+    "dist_next_speed_limit",  # m to that change, clipped to 100
+    "stop_dist",  # m to the next active-or-pending stop line on the route, clipped to 100
+    "stop_sign",  # 1 if that stop line is a stop sign not yet served
+    "light_red",  # state of the light at that stop line (all 0 if no light)
+    "light_yellow",
+    "light_green",
+    "must_yield",  # 1 if the route crosses priority traffic ahead (give-way junction)
+)
+
+# --- expert plan -----------------------------------------------------------------------------
+NUM_WAYPOINTS = 10
+WAYPOINT_DT = 0.25  # seconds between consecutive waypoints (horizon 2.5 s)
+
+#: target-speed classes in m/s: the one table every producer and consumer uses
+TARGET_SPEED_CLASSES = np.array(
+    [0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 30.0], dtype=np.float32
+)
+NUM_SPEED_CLASSES = len(TARGET_SPEED_CLASSES)
+
+
+def speed_to_class(speed: float) -> int:
+    """Nearest target-speed class of ``speed`` (m/s)."""
+    return int(np.abs(TARGET_SPEED_CLASSES - float(speed)).argmin())
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """Sizes of the observation (the same for every ability of one config).
+
+    The BEV covers ``[-behind, bev_size*resolution - behind)`` metres ahead of the ego and
+    ``±bev_size*resolution/2`` to the sides; ``aux/bev_semantic`` is the same area at
+    ``1/semantic_stride`` the resolution.
+    """
+
+    bev_size: int = 64
+    bev_resolution: float = 1.0  # metres per pixel
+    bev_behind: float = 16.0  # metres of the raster behind the ego
+    semantic_stride: int = 2
+    max_objects: int = 16
+
+    def shapes(self) -> dict[tuple[str, ...] | str, tuple[int, ...]]:
+        """Per-frame shape of every observation, label and aux key."""
+        s = self.bev_size
+        h = s // self.semantic_stride
+        return {
+            OBS_BEV: (len(BEV_CHANNELS), s, s),
+            OBS_OBJECTS: (self.max_objects, len(OBJECT_FEATURES)),
+            OBS_EGO: (len(EGO_FEATURES),),
+            EXPERT_WAYPOINTS: (NUM_WAYPOINTS, 2),
+            EXPERT_TARGET_SPEED: (),
+            EXPERT_ACTION: (2,),
+            AUX_BEV_SEMANTIC: (h, h),
+            AUX_BOXES: (self.max_objects, len(BOX_FEATURES)),
+            AUX_BOXES_MASK: (self.max_objects,),
+        }
+
+    def dtypes(self) -> dict[tuple[str, ...] | str, np.dtype]:
+        """numpy dtype of every key in :meth:`shapes`."""
+        out = {k: np.dtype(np.float32) for k in self.shapes()}
+        out[EXPERT_TARGET_SPEED] = np.dtype(np.int64)
+        out[AUX_BEV_SEMANTIC] = np.dtype(np.int64)
+        out[AUX_BOXES_MASK] = np.dtype(bool)
+        return out
+
+
+def flat(key: tuple[str, ...] | str) -> str:
+    """The gymnasium Dict-space name of a nested key: ``("obs", "bev") -> "obs_bev"``."""
+    return key if isinstance(key, str) else "_".join(key)

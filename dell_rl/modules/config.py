@@ -1,0 +1,270 @@
+"""Typed model configuration: :class:`ModelConfig`, its sizes, and the ``model:`` YAML section.
+
+Three sizes ship with the library and as ``configs/<size>.yaml``:
+
+* ``tiny``: the test size (``dim=32``, one layer everywhere), trains in seconds on one CPU core.
+* ``default``: a CPU laptop (``dim=128``).
+* ``paper``: the paper's widths (§3): ``dim=256``, fused features ``11 × 256`` (2816-d feature
+  anchors), 20-d trajectory anchors, a 6-layer query decoder as in TransFuser++.
+
+Example:
+    >>> from dell_rl.modules import ModelConfig, load_model_config
+    >>> cfg = ModelConfig.from_size("tiny")
+    >>> cfg.dim, cfg.fused_dim
+    (32, 352)
+    >>> load_model_config({"model": {"size": "tiny", "dim": 48}}).dim
+    48
+    >>> load_model_config({"model": {"dimm": 48}})
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown key(s) in the model config: dimm; valid keys: ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from dell_rl.data import keys
+
+__all__ = ["MODEL_SIZES", "ModelConfig", "load_model_config"]
+
+#: number of learnable queries of the scene decoder: one per waypoint plus one for the speed
+NUM_QUERIES = keys.NUM_WAYPOINTS + 1
+#: dimension of one trajectory (anchor): the flattened ``[10, 2]`` waypoints
+TRAJECTORY_DIM = keys.NUM_WAYPOINTS * 2
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size and switch of the DeLL model and of the TF++-style baseline.
+
+    Args:
+        architecture: ``"dell"`` (knowledge spaces, FFEM, TFEM, evolutionary decoder) or
+            ``"baseline"`` (TF++-like: backbone, query decoder, waypoint and speed heads).
+        dim: token width ``D``; the BEV map is ``[D, 8, 8]`` and ``model/fused`` ``[11, D]``.
+        bev_channels: widths of the three BEV CNN stages (strides 2 each after a stride-2 stem,
+            so a 64×64 raster gives 32×32, 16×16 and 8×8 maps).
+        bev_blocks: residual blocks per stage.
+        object_layers: self-attention layers of the object-set encoder.
+        fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
+        decoder_layers / decoder_heads: the 11-query transformer decoder.
+        ffn_ratio: hidden width of every transformer feed-forward, as a multiple of ``dim``.
+        aux_channels: width of the upsampling path of the auxiliary (semantic, CenterNet) heads.
+        ffem / tfem / evolutionary_decoder: the ablation switches of the paper; with
+            ``evolutionary_decoder=False`` the baseline waypoint head plans.
+        feature_anchors_max / trajectory_anchors_max: sizes ``K_max`` of the preallocated
+            anchor tables of the feature and trajectory knowledge spaces.
+        enhancement_heads: heads of the FFEM / TFEM attentions.
+        planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
+        temperature: ``τ`` of the anchor softmax (eq. 5 and eq. 8).
+        top_k: number of most probable candidates blended into the executed plan (top-k routing).
+        dropout: dropout of every transformer layer.
+        dpmm_gamma0: DP concentration ``γ0`` of both knowledge spaces' DPMMs.
+        dpmm_n_laps: memoVB laps per :meth:`refit`.
+        size: the preset the values started from (informative; ``from_dict`` applies it first).
+    """
+
+    architecture: str = "dell"
+    dim: int = 128
+    bev_channels: tuple[int, int, int] = (32, 64, 128)
+    bev_blocks: tuple[int, int, int] = (1, 1, 2)
+    object_layers: int = 1
+    fusion_heads: int = 4
+    decoder_layers: int = 3
+    decoder_heads: int = 4
+    ffn_ratio: int = 2
+    aux_channels: int = 32
+    ffem: bool = True
+    tfem: bool = True
+    evolutionary_decoder: bool = True
+    feature_anchors_max: int = 64
+    trajectory_anchors_max: int = 64
+    enhancement_heads: int = 4
+    planner_layers: int = 2
+    planner_heads: int = 4
+    temperature: float = 1.0
+    top_k: int = 1
+    dropout: float = 0.0
+    dpmm_gamma0: float = 5.0
+    dpmm_n_laps: int = 10
+    size: str = "default"
+
+    def __post_init__(self) -> None:
+        if self.architecture not in ("dell", "baseline"):
+            raise ValueError(
+                f"model.architecture must be 'dell' or 'baseline', got {self.architecture!r}"
+            )
+        for name in ("dim", "decoder_layers", "planner_layers", "feature_anchors_max",
+                     "trajectory_anchors_max", "top_k", "aux_channels"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"model.{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("decoder_heads", "fusion_heads", "enhancement_heads", "planner_heads"):
+            heads = int(getattr(self, name))
+            if heads < 1 or self.dim % heads:
+                raise ValueError(
+                    f"model.{name}={heads} must divide model.dim={self.dim}; pick a divisor"
+                )
+        if len(self.bev_channels) != 3 or len(self.bev_blocks) != 3:
+            raise ValueError(
+                "model.bev_channels and model.bev_blocks need three entries (one per stage), "
+                f"got {list(self.bev_channels)} and {list(self.bev_blocks)}"
+            )
+        if self.top_k > self.trajectory_anchors_max:
+            raise ValueError(
+                f"model.top_k={self.top_k} exceeds model.trajectory_anchors_max="
+                f"{self.trajectory_anchors_max}"
+            )
+        if not self.temperature > 0:
+            raise ValueError(f"model.temperature must be > 0, got {self.temperature!r}")
+
+    @property
+    def fused_dim(self) -> int:
+        """Dimension of a flattened ``model/fused`` (``11 · D``), the feature-anchor size."""
+        return NUM_QUERIES * self.dim
+
+    @property
+    def uses_trajectory_anchors(self) -> bool:
+        """Whether any module reads the trajectory knowledge space."""
+        return self.architecture == "dell" and (self.tfem or self.evolutionary_decoder)
+
+    @property
+    def uses_feature_anchors(self) -> bool:
+        """Whether any module reads the feature knowledge space."""
+        return self.architecture == "dell" and self.ffem
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        """The keys a ``model:`` section may hold."""
+        return [f.name for f in dataclasses.fields(cls)]
+
+    @classmethod
+    def from_size(cls, size: str, **overrides: Any) -> ModelConfig:
+        """The preset ``size`` (``tiny`` | ``default`` | ``paper``), with ``overrides``."""
+        if size not in MODEL_SIZES:
+            raise ValueError(f"unknown model size {size!r}; choose one of {', '.join(MODEL_SIZES)}")
+        return cls.from_dict({**MODEL_SIZES[size], **overrides, "size": size})
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> ModelConfig:
+        """Build from a mapping; ``size`` (if given) selects the preset the rest overrides.
+
+        Unknown keys raise a :class:`ValueError` listing the valid ones.
+        """
+        if not isinstance(values, Mapping):
+            raise TypeError(f"the model config must be a mapping, got {type(values).__name__}")
+        valid = cls.field_names()
+        unknown = sorted(str(k) for k in values if k not in valid)
+        if unknown:
+            raise ValueError(
+                f"unknown key(s) in the model config: {', '.join(unknown)}; "
+                f"valid keys: {', '.join(valid)}"
+            )
+        size = values.get("size", "default")
+        if size not in MODEL_SIZES:
+            raise ValueError(
+                f"unknown model size {size!r}; choose one of {', '.join(MODEL_SIZES)}"
+            )
+        merged = {**MODEL_SIZES[size], **values, "size": size}
+        for name in ("bev_channels", "bev_blocks"):
+            merged[name] = tuple(int(v) for v in merged[name])
+        return cls(**merged)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``model:`` section that rebuilds this config (YAML-friendly)."""
+        out = {name: getattr(self, name) for name in self.field_names()}
+        out["bev_channels"] = list(self.bev_channels)
+        out["bev_blocks"] = list(self.bev_blocks)
+        return out
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        """A copy with ``changes`` (validated like any other config)."""
+        return self.from_dict({**self.to_dict(), **changes})
+
+
+#: the shipped sizes; ``configs/<size>.yaml`` repeat them under ``model:``
+MODEL_SIZES: dict[str, dict[str, Any]] = {
+    "tiny": dict(
+        dim=32,
+        bev_channels=(16, 24, 32),
+        bev_blocks=(1, 1, 1),
+        object_layers=1,
+        fusion_heads=2,
+        decoder_layers=1,
+        decoder_heads=2,
+        ffn_ratio=2,
+        aux_channels=16,
+        feature_anchors_max=16,
+        trajectory_anchors_max=32,
+        enhancement_heads=2,
+        planner_layers=1,
+        planner_heads=2,
+    ),
+    "default": dict(
+        dim=128,
+        bev_channels=(32, 64, 128),
+        bev_blocks=(1, 1, 2),
+        object_layers=1,
+        fusion_heads=4,
+        decoder_layers=3,
+        decoder_heads=4,
+        ffn_ratio=2,
+        aux_channels=32,
+        feature_anchors_max=64,
+        trajectory_anchors_max=64,
+        enhancement_heads=4,
+        planner_layers=2,
+        planner_heads=4,
+    ),
+    "paper": dict(
+        dim=256,
+        bev_channels=(64, 128, 256),
+        bev_blocks=(2, 2, 2),
+        object_layers=2,
+        fusion_heads=8,
+        decoder_layers=6,
+        decoder_heads=8,
+        ffn_ratio=4,
+        aux_channels=64,
+        feature_anchors_max=64,
+        trajectory_anchors_max=64,
+        enhancement_heads=8,
+        planner_layers=2,
+        planner_heads=8,
+    ),
+}
+
+
+def load_model_config(source: str | Path | Mapping[str, Any], **overrides: Any) -> ModelConfig:
+    """The :class:`ModelConfig` of the ``model:`` section of a YAML file or mapping.
+
+    Args:
+        source: a path to a YAML file (``configs/tiny.yaml``), a size name (``"tiny"``), or a
+            mapping that holds a ``model:`` section (the other sections are ignored here: they
+            belong to the env, data and train configs).
+        **overrides: values that replace the file's.
+    """
+    if isinstance(source, str) and source in MODEL_SIZES:
+        return ModelConfig.from_size(source, **overrides)
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"model config {str(path)!r} not found; pass a YAML file such as "
+                f"configs/default.yaml or a size ({', '.join(MODEL_SIZES)})"
+            )
+        with path.open() as f:
+            source = yaml.safe_load(f) or {}
+    if not isinstance(source, Mapping) or "model" not in source:
+        raise ValueError(
+            "the config has no top-level 'model:' section; add one (see configs/default.yaml)"
+        )
+    section = source["model"] or {}
+    if not isinstance(section, Mapping):
+        raise ValueError(f"'model:' must be a mapping, got {type(section).__name__}")
+    return ModelConfig.from_dict({**section, **overrides})
