@@ -1,0 +1,202 @@
+"""The ``dell`` command line.
+
+Every subcommand is one function decorated with :func:`command`: it receives its own
+``argparse`` parser, adds its arguments, and returns the function that runs it
+(``run(args) -> exit code``). Adding a subcommand is adding one such function.
+
+Commands:
+    dell eval   closed-loop evaluation of a policy on the seeded evaluation routes
+
+Example:
+    >>> from dell_rl.cli import build_parser
+    >>> args = build_parser().parse_args(["eval", "--policy", "expert", "--routes-per-ability", "2"])
+    >>> args.command, args.policy, args.routes_per_ability, args.workers
+    ('eval', 'expert', 2, 1)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from importlib import metadata
+from pathlib import Path
+
+from dell_rl.data.keys import ABILITIES
+
+__all__ = ["main", "build_parser", "command", "versions"]
+
+Runner = Callable[[argparse.Namespace], int]
+_COMMANDS: list[tuple[str, str, Callable[[argparse.ArgumentParser], Runner]]] = []
+
+
+def command(name: str, help: str):
+    """Register ``fn(parser) -> run`` as the subcommand ``dell <name>``."""
+
+    def register(fn: Callable[[argparse.ArgumentParser], Runner]):
+        if any(n == name for n, _, _ in _COMMANDS):
+            raise ValueError(f"dell subcommand {name!r} is registered twice")
+        _COMMANDS.append((name, help, fn))
+        return fn
+
+    return register
+
+
+class _CommandError(Exception):
+    """A user error inside a subcommand: printed as ``dell <cmd>: error: ...``, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``dell`` parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="dell", description="dell-rl: lifelong imitation learning of driving (DeLL)."
+    )
+    parser.add_argument("--version", action="version", version=f"dell-rl {_version('dell-rl')}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, help_text, fn in _COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(run=fn(p))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``dell`` console script; returns the exit code."""
+    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(argv)
+    args.argv = argv
+    try:
+        return int(args.run(args) or 0)
+    except (_CommandError, ValueError) as err:
+        print(f"dell {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+# --- helpers ---------------------------------------------------------------------------------
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def versions() -> dict:
+    """Versions of Python, the platform, dell-rl (and its git commit) and its dependencies."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("dell-rl", "torch", "torchrl", "tensordict", "gymnasium", "highway-env", "numpy"):
+        out[dist] = _version(dist)
+    out["git_commit"] = _git_commit()
+    return out
+
+
+def _env_config(text: str | None) -> dict:
+    """``--env-config``: a JSON object, or the path of a .json / .yaml file holding one."""
+    if text is None:
+        return {}
+    path = Path(text)
+    if path.suffix in (".json", ".yaml", ".yml"):
+        if not path.is_file():
+            raise _CommandError(f"--env-config file {path} does not exist")
+        if path.suffix == ".json":
+            try:
+                value = json.loads(path.read_text())
+            except json.JSONDecodeError as err:
+                raise _CommandError(f"--env-config file {path} is not valid JSON: {err}") from None
+        else:
+            import yaml
+
+            try:
+                value = yaml.safe_load(path.read_text())
+            except yaml.YAMLError as err:
+                raise _CommandError(f"--env-config file {path} is not valid YAML: {err}") from None
+    else:
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise _CommandError(
+                f"--env-config must be a JSON object or a .json/.yaml file, got {text!r} ({err})"
+            ) from None
+    if not isinstance(value, dict):
+        raise _CommandError(f"--env-config must hold a mapping, got {type(value).__name__}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+# --- dell eval -------------------------------------------------------------------------------
+@command("eval", "Closed-loop evaluation of a policy on the seeded evaluation routes.")
+def _eval_command(p: argparse.ArgumentParser) -> Runner:
+    from dell_rl.evaluation.policies import available_policies
+
+    p.add_argument(
+        "--policy",
+        default="expert",
+        help=f"registered policy name (one of: {', '.join(available_policies())}; default expert)",
+    )
+    p.add_argument("--routes-per-ability", type=_positive_int, default=10, metavar="N",
+                   help="evaluation routes per ability (default 10)")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="evaluation seed in [0, 64): selects the fixed route set (default 0)")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
+                   help="worker processes; 1 runs in this process (default 1)")
+    p.add_argument("--abilities", default=None, metavar="A,B",
+                   help=f"comma-separated abilities (default all: {','.join(ABILITIES)})")
+    p.add_argument("--env-config", default=None, metavar="JSON|FILE",
+                   help="env config: a JSON object or a .json/.yaml file")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
+                   help="write summary, per-route records, config and versions here (atomically)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.evaluation import evaluate, make_policy, write_json_atomic
+
+        if args.out is not None and args.out.is_dir():
+            raise _CommandError(f"--out {args.out} is a directory; give a file path")
+        policy = make_policy(args.policy)
+        result = evaluate(
+            policy,
+            abilities=args.abilities,
+            routes_per_ability=args.routes_per_ability,
+            seed=args.seed,
+            workers=args.workers,
+            env_config=_env_config(args.env_config),
+            progress=not args.no_progress,
+        )
+        result.config["policy"] = args.policy
+        result.config["argv"] = args.argv
+        print(result.table())
+        if args.out is not None:
+            write_json_atomic(args.out, {**result.to_dict(), "versions": versions()})
+            print(f"wrote {args.out}")
+        return 0
+
+    return run
+
+
+if __name__ == "__main__":
+    sys.exit(main())
