@@ -1,0 +1,262 @@
+"""The two driving models as TensorDictModules: the TF++-style baseline and DeLL.
+
+:class:`BaselineModel` (TF++-like)::
+
+    obs ─► PerceptionBackbone ─► BEV map [D, 8, 8] ─► AuxiliaryHeads (semantic, CenterNet)
+                              └► SceneDecoder (11 queries + ego token) ─► model/fused [11, D]
+    fused[:10] ─► WaypointHead ─► model/waypoints      fused[10] ─► SpeedHead ─► speed logits
+
+:class:`DeLLModel` (paper §3) adds the two knowledge spaces and::
+
+    fused ─► FFEM(A_feat) ─► fused' ─┬ [:10] ─► TFEM(A_traj) ─► traj' ─► EvolutionaryTrajectoryDecoder
+                                     └ [10]  ─► SpeedHead
+
+with the ablation switches ``ffem``, ``tfem`` and ``evolutionary_decoder`` of
+:class:`~dell_rl.modules.ModelConfig` (a switched-off module is skipped; without the
+evolutionary decoder the baseline :class:`~dell_rl.modules.WaypointHead` plans).
+
+Both read ``obs/bev``, ``obs/objects``, ``obs/ego`` with any leading batch shape and write
+``model/fused``, ``model/waypoints``, ``model/target_speed_logits``, ``model/target_speed``
+and (while :attr:`~BaselineModel.compute_aux` is true, the default) the auxiliary outputs of
+:mod:`dell_rl.modules.outputs`. DeLL also writes the anchor outputs (``model/anchor_logits``,
+``model/anchor_offsets``, ``model/anchor_probs``, ``model/anchor_mask``,
+``model/trajectory_candidates``) and the inspection outputs (``model/ffem_gate``,
+``model/ffem_attention``, ``model/tfem_gate``, ``model/tfem_attention``,
+``model/planner_attention``) of the modules that are switched on.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from dell_rl.data import keys
+    >>> from dell_rl.modules import DeLLModel, ModelConfig
+    >>> model = DeLLModel(ModelConfig.from_size("tiny"))
+    >>> model.trajectory_space.set_anchors(torch.randn(5, 10, 2))
+    >>> td = TensorDict({keys.OBS_BEV: torch.rand(3, 7, 64, 64),
+    ...                  keys.OBS_OBJECTS: torch.zeros(3, 16, 10),
+    ...                  keys.OBS_EGO: torch.zeros(3, 12)}, batch_size=[3])
+    >>> out = model(td)
+    >>> out[keys.MODEL_WAYPOINTS].shape, out[keys.MODEL_ANCHOR_LOGITS].shape
+    (torch.Size([3, 10, 2]), torch.Size([3, 32]))
+    >>> out[keys.MODEL_FUSED].shape
+    torch.Size([3, 11, 32])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from dell_rl.data import keys
+from dell_rl.modules import outputs
+from dell_rl.modules.aux_heads import AuxiliaryHeads
+from dell_rl.modules.backbone import PerceptionBackbone
+from dell_rl.modules.config import ModelConfig
+from dell_rl.modules.enhancement import FFEM, TFEM
+from dell_rl.modules.heads import SpeedHead, WaypointHead, expected_speed
+from dell_rl.modules.knowledge_space import FeatureKnowledgeSpace, TrajectoryKnowledgeSpace
+from dell_rl.modules.scene_decoder import SceneDecoder
+from dell_rl.modules.trajectory_decoder import EvolutionaryTrajectoryDecoder
+
+__all__ = ["AUX_OUT_KEYS", "BaselineModel", "DeLLModel", "make_model"]
+
+#: auxiliary outputs, keyed by the names :class:`AuxiliaryHeads` returns
+AUX_OUT_KEYS = {
+    "bev_semantic_logits": outputs.MODEL_BEV_SEMANTIC_LOGITS,
+    "det_heatmap": outputs.MODEL_DET_HEATMAP,
+    "det_offset": outputs.MODEL_DET_OFFSET,
+    "det_size": outputs.MODEL_DET_SIZE,
+    "det_yaw": outputs.MODEL_DET_YAW,
+}
+_IN_KEYS = [keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO]
+
+
+class BaselineModel(TensorDictModuleBase):
+    """TF++-style model: backbone, 11-query decoder, waypoint and speed heads, aux heads.
+
+    Args:
+        cfg: model config (its ``architecture`` is ignored here; see :func:`make_model`).
+        spec: observation sizes (default :class:`dell_rl.data.keys.ObservationSpec`).
+    """
+
+    in_keys = list(_IN_KEYS)
+
+    def __init__(self, cfg: ModelConfig, spec: keys.ObservationSpec | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.spec = spec or keys.ObservationSpec()
+        self.backbone = PerceptionBackbone(cfg, self.spec)
+        self.aux_heads = AuxiliaryHeads(cfg, self.spec)
+        self.scene_decoder = SceneDecoder(cfg)
+        self.waypoint_head = WaypointHead(cfg.dim)
+        self.speed_head = SpeedHead(cfg.dim)
+        #: compute the auxiliary heads (turn off for driving: the plan does not need them)
+        self.compute_aux = True
+        self.out_keys = self._out_keys()
+
+    def _out_keys(self) -> list:
+        return [
+            keys.MODEL_FUSED, keys.MODEL_WAYPOINTS, keys.MODEL_TARGET_SPEED_LOGITS,
+            outputs.MODEL_TARGET_SPEED, *AUX_OUT_KEYS.values(),
+        ]
+
+    # --- parameter groups (the lifelong protocol freezes the backbone after task 1) ------------
+    def backbone_modules(self) -> list[nn.Module]:
+        """The perception part: backbone, auxiliary heads and the 11-query scene decoder."""
+        return [self.backbone, self.aux_heads, self.scene_decoder]
+
+    def backbone_parameters(self) -> Iterator[nn.Parameter]:
+        for m in self.backbone_modules():
+            yield from m.parameters()
+
+    def head_parameters(self) -> Iterator[nn.Parameter]:
+        """Every parameter outside :meth:`backbone_modules` (the planning part)."""
+        ids = {id(p) for p in self.backbone_parameters()}
+        return (p for p in self.parameters() if id(p) not in ids)
+
+    # --- forward ------------------------------------------------------------------------------
+    def _inputs(self, td: TensorDictBase) -> tuple[torch.Size, torch.Tensor, ...]:
+        shapes = self.spec.shapes()
+        got = []
+        for key in _IN_KEYS:
+            if key not in td.keys(include_nested=True):
+                raise KeyError(f"{type(self).__name__} needs {key} in the input tensordict")
+            x = td.get(key)
+            want = shapes[key]
+            if tuple(x.shape[x.ndim - len(want):]) != want:
+                raise ValueError(
+                    f"{key} has per-frame shape {tuple(x.shape[x.ndim - len(want):])}, the "
+                    f"model was built for {want} (keys.ObservationSpec)"
+                )
+            got.append(x)
+        bev, objects, ego = got
+        lead = bev.shape[:-3]
+        return (
+            lead,
+            bev.reshape(-1, *bev.shape[-3:]).float(),
+            objects.reshape(-1, *objects.shape[-2:]).float(),
+            ego.reshape(-1, ego.shape[-1]).float(),
+        )
+
+    def perceive(self, td: TensorDictBase) -> tuple[torch.Size, torch.Tensor, dict]:
+        """Backbone, aux heads and scene decoder; returns ``(lead, fused [N, 11, D], writes)``."""
+        lead, bev, objects, ego = self._inputs(td)
+        feats = self.backbone(bev, objects)
+        writes = {}
+        if self.compute_aux:
+            for name, val in self.aux_heads(feats.bev_map, feats.stage_maps).items():
+                writes[AUX_OUT_KEYS[name]] = val
+        fused = self.scene_decoder(feats.bev_map, ego)
+        writes[keys.MODEL_FUSED] = fused
+        return lead, fused, writes
+
+    def plan(self, fused: torch.Tensor) -> dict:
+        """Plan from the fused tokens: waypoint head on ``[:10]``, speed head on ``[10]``."""
+        logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
+        return {
+            keys.MODEL_WAYPOINTS: self.waypoint_head(fused[:, : keys.NUM_WAYPOINTS]),
+            keys.MODEL_TARGET_SPEED_LOGITS: logits,
+            outputs.MODEL_TARGET_SPEED: expected_speed(logits),
+        }
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lead, fused, writes = self.perceive(tensordict)
+        writes.update(self.plan(fused))
+        for key, val in writes.items():
+            tensordict.set(key, val.reshape(*lead, *val.shape[1:]))
+        return tensordict
+
+
+class DeLLModel(BaselineModel):
+    """DeLL: the baseline's perception plus knowledge spaces, FFEM, TFEM and the evolutionary
+    trajectory decoder (each switchable by ``cfg.ffem``, ``cfg.tfem``,
+    ``cfg.evolutionary_decoder``).
+
+    Attributes:
+        feature_space: :class:`FeatureKnowledgeSpace` (``11·D``-d anchors for the FFEM).
+        trajectory_space: :class:`TrajectoryKnowledgeSpace` (20-d anchors for TFEM and decoder).
+
+    Both spaces exist whatever the switches (so checkpoints of ablations share one layout).
+    The evolutionary decoder needs at least one active trajectory anchor; the FFEM and TFEM
+    work with none (their enhancement is then the identity plus the gate's mix).
+    """
+
+    def __init__(self, cfg: ModelConfig, spec: keys.ObservationSpec | None = None) -> None:
+        self._switches = (cfg.ffem, cfg.tfem, cfg.evolutionary_decoder)
+        super().__init__(cfg, spec)
+        d = cfg.dim
+        self.feature_space = FeatureKnowledgeSpace(
+            cfg.fused_dim, cfg.feature_anchors_max, gamma0=cfg.dpmm_gamma0,
+            n_laps=cfg.dpmm_n_laps,
+        )
+        self.trajectory_space = TrajectoryKnowledgeSpace(
+            cfg.trajectory_anchors_max, gamma0=cfg.dpmm_gamma0, n_laps=cfg.dpmm_n_laps,
+        )
+        self.ffem = FFEM(d, cfg.enhancement_heads) if cfg.ffem else None
+        self.tfem = TFEM(d, cfg.enhancement_heads) if cfg.tfem else None
+        if cfg.evolutionary_decoder:
+            self.trajectory_decoder = EvolutionaryTrajectoryDecoder(
+                d, cfg.planner_heads, cfg.planner_layers, temperature=cfg.temperature,
+                top_k=cfg.top_k, ffn_ratio=cfg.ffn_ratio, dropout=cfg.dropout,
+            )
+            del self.waypoint_head
+            self.waypoint_head = None
+        else:
+            self.trajectory_decoder = None
+
+    def _out_keys(self) -> list:
+        ffem, tfem, evo = self._switches
+        out = super()._out_keys()
+        if ffem:
+            out += [outputs.MODEL_FFEM_GATE, outputs.MODEL_FFEM_ATTENTION]
+        if tfem:
+            out += [outputs.MODEL_TFEM_GATE, outputs.MODEL_TFEM_ATTENTION]
+        if evo:
+            out += [
+                keys.MODEL_ANCHOR_LOGITS, keys.MODEL_ANCHOR_OFFSETS, outputs.MODEL_ANCHOR_PROBS,
+                outputs.MODEL_ANCHOR_MASK, outputs.MODEL_TRAJECTORY_CANDIDATES,
+                outputs.MODEL_PLANNER_ATTENTION,
+            ]
+        return out
+
+    def plan(self, fused: torch.Tensor) -> dict:
+        writes = {}
+        n = fused.shape[0]
+        if self.ffem is not None:
+            anchors, mask = self.feature_space.table()
+            fused, gate, attn = self.ffem(fused, anchors, mask)
+            writes[outputs.MODEL_FFEM_GATE] = gate
+            writes[outputs.MODEL_FFEM_ATTENTION] = attn
+        traj = fused[:, : keys.NUM_WAYPOINTS]
+        t_anchors, t_mask = self.trajectory_space.table()
+        if self.tfem is not None:
+            traj, gate, attn = self.tfem(traj, t_anchors, t_mask)
+            writes[outputs.MODEL_TFEM_GATE] = gate
+            writes[outputs.MODEL_TFEM_ATTENTION] = attn
+        logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
+        writes[keys.MODEL_TARGET_SPEED_LOGITS] = logits
+        writes[outputs.MODEL_TARGET_SPEED] = expected_speed(logits)
+        if self.trajectory_decoder is None:
+            writes[keys.MODEL_WAYPOINTS] = self.waypoint_head(traj)
+            return writes
+        dec = self.trajectory_decoder(traj, t_anchors, t_mask)
+        writes[keys.MODEL_WAYPOINTS] = dec["waypoints"]
+        writes[keys.MODEL_ANCHOR_LOGITS] = dec["logits"]
+        writes[keys.MODEL_ANCHOR_OFFSETS] = dec["offsets"]
+        writes[outputs.MODEL_ANCHOR_PROBS] = dec["probs"]
+        writes[outputs.MODEL_TRAJECTORY_CANDIDATES] = dec["candidates"]
+        writes[outputs.MODEL_PLANNER_ATTENTION] = dec["attention"]
+        writes[outputs.MODEL_ANCHOR_MASK] = t_mask.unsqueeze(0).expand(n, -1)
+        return writes
+
+
+def make_model(
+    cfg: ModelConfig, spec: keys.ObservationSpec | None = None
+) -> BaselineModel:
+    """:class:`DeLLModel` or :class:`BaselineModel`, by ``cfg.architecture``."""
+    if cfg.architecture == "baseline":
+        return BaselineModel(cfg, spec)
+    return DeLLModel(cfg, spec)

@@ -1,0 +1,51 @@
+"""The 11-query scene decoder: BEV tokens + an ego token → ``model/fused`` ``[11, D]``.
+
+As in TransFuser++ (``team_code``): the 8×8 BEV map is flattened to 64 tokens with a learned
+positional embedding, one more token encodes the ego state (speed, target point and the rest of
+``obs/ego``, normalised by :data:`~dell_rl.modules.backbone.EGO_SCALES`), and a pre-norm
+``nn.TransformerDecoder`` with 11 learnable queries (10 waypoints + 1 target speed) pools
+them into the fused scene representation.
+
+Example:
+    >>> import torch
+    >>> from dell_rl.modules import ModelConfig, SceneDecoder
+    >>> cfg = ModelConfig.from_size("tiny")
+    >>> SceneDecoder(cfg)(torch.rand(2, 32, 8, 8), torch.zeros(2, 12)).shape
+    torch.Size([2, 11, 32])
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dell_rl.data import keys
+from dell_rl.modules.backbone import normalize_ego
+from dell_rl.modules.config import NUM_QUERIES, ModelConfig
+
+__all__ = ["SceneDecoder"]
+
+
+class SceneDecoder(nn.Module):
+    """``forward(bev_map [B, D, 8, 8], ego [B, E]) -> fused [B, 11, D]``."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.dim
+        self.queries = nn.Parameter(torch.randn(1, NUM_QUERIES, d) * 0.02)
+        self.bev_pos = nn.Parameter(torch.randn(1, 64, d) * 0.02)
+        self.ego_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.ego = nn.Sequential(
+            nn.Linear(len(keys.EGO_FEATURES), d), nn.GELU(), nn.Linear(d, d)
+        )
+        layer = nn.TransformerDecoderLayer(
+            d, cfg.decoder_heads, cfg.ffn_ratio * d, dropout=cfg.dropout, activation="gelu",
+            batch_first=True, norm_first=True,
+        )
+        self.decoder = nn.TransformerDecoder(layer, cfg.decoder_layers, norm=nn.LayerNorm(d))
+
+    def forward(self, bev_map: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        tokens = bev_map.flatten(2).transpose(1, 2) + self.bev_pos
+        ego_tok = self.ego(normalize_ego(ego)).unsqueeze(1) + self.ego_pos
+        memory = torch.cat([tokens, ego_tok], dim=1)
+        return self.decoder(self.queries.expand(bev_map.shape[0], -1, -1), memory)
