@@ -1,0 +1,49 @@
+"""A tiny fake env that follows the dell env contract, for tests of the evaluation machinery.
+
+The evaluation results that matter are tested on the real registered envs (test_evaluate.py).
+"""
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+class TinyEnv(gym.Env):
+    """A 1-D road of 20 m; the route is complete when the ego has driven it."""
+
+    observation_space = spaces.Dict({
+        "obs": spaces.Dict({"ego": spaces.Box(-np.inf, np.inf, (12,), np.float32)}),
+        "expert": spaces.Dict({"action": spaces.Box(-8, 4, (2,), np.float32)}),
+        "aux": spaces.Dict({"boxes_mask": spaces.MultiBinary(4)}),
+    })
+    action_space = spaces.Box(np.array([-8, -0.7], np.float32), np.array([4, 0.7], np.float32))
+
+    def __init__(self, end_info=True):
+        self.end_info = end_info
+
+    def obs(self):
+        ego = np.zeros(12, np.float32)
+        ego[0] = self.v
+        return {"obs": {"ego": ego}, "expert": {"action": np.array([2.0, 0.0], np.float32)},
+                "aux": {"boxes_mask": np.zeros(4, bool)}}
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.v, self.t = 0.0, float(self.np_random.uniform(2, 6)), 0
+        return self.obs(), {}
+
+    def step(self, action):
+        self.v = max(0.0, self.v + 0.1 * float(action[0]))
+        self.x += 0.1 * self.v
+        self.t += 1
+        done = self.x >= 20.0
+        info = {"infractions": []}
+        if done and self.end_info:
+            info |= {"route_completion": 100.0, "driving_score": 100.0, "success": True,
+                     "infraction_counts": {}}
+        return self.obs(), 0.0, done, self.t >= 200, info
+
+
+def make_tiny_env(ability, env_config=None):
+    """An env factory for ``evaluate(make_env=...)``."""
+    return TinyEnv()
