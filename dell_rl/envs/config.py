@@ -1,0 +1,114 @@
+"""Typed env configuration: the knobs shared by every ability and each scenario's own.
+
+``gymnasium.make("dell/Merge-v0", config={...})`` takes a nested dict; unknown keys are rejected
+with the list of valid ones, so a typo never silently does nothing.
+
+Example:
+    >>> from dell_rl.envs.config import EnvConfig
+    >>> cfg = EnvConfig.from_dict("Merge", {"scenario": {"traffic_headway": [1.5, 3.0]}})
+    >>> cfg.scenario.traffic_headway
+    (1.5, 3.0)
+    >>> EnvConfig.from_dict("Merge", {"polcy_frequency": 5})
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown env config key 'polcy_frequency'; valid keys: policy_frequency, simulation_frequency, observation, confounders, reference_observation, scenario
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from dell_rl.data.keys import ObservationSpec
+
+
+@dataclass(frozen=True)
+class Confounders:
+    """Sensor confounders, seeded per episode (the paper's sensor noise / environment changes).
+
+    All off by default. Labels (expert plan, aux targets) are never perturbed.
+
+    Attributes:
+        bev_noise: std of Gaussian noise added to the BEV raster (then clipped to [0, 1]).
+        object_noise: std (m, m/s) of Gaussian noise on object positions and velocities.
+        object_dropout: probability that an object is missing from the list in a frame.
+        position_jitter: std (m) of a per-episode offset of the whole BEV / object frame.
+    """
+
+    bev_noise: float = 0.0
+    object_noise: float = 0.0
+    object_dropout: float = 0.0
+    position_jitter: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not 0.0 <= v or (f.name == "object_dropout" and v > 1.0):
+                raise ValueError(f"confounders.{f.name} must be >= 0 (dropout <= 1); got {v}")
+
+    @property
+    def active(self) -> bool:
+        return any(getattr(self, f.name) > 0 for f in dataclasses.fields(self))
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Config of one ability's env.
+
+    Attributes:
+        policy_frequency: decisions per second (the paper's 10 Hz).
+        simulation_frequency: physics frames per second (a multiple of the policy rate).
+        observation: sizes of the observation (:class:`~dell_rl.data.keys.ObservationSpec`).
+        confounders: optional sensor noise (:class:`Confounders`).
+        reference_observation: observe with highway-env's default ``Kinematics`` observation
+            and skip our observation and expert (only for the speed benchmark).
+        scenario: the ability's own knobs (see its scenario module).
+    """
+
+    policy_frequency: int = 10
+    simulation_frequency: int = 10
+    observation: ObservationSpec = field(default_factory=ObservationSpec)
+    confounders: Confounders = field(default_factory=Confounders)
+    reference_observation: bool = False
+    scenario: Any = None
+
+    @classmethod
+    def from_dict(cls, ability: str, data: dict | None) -> EnvConfig:
+        from dell_rl.envs.scenarios import scenario_config_class
+
+        data = dict(data or {})
+        _check_keys("env config", data, cls)
+        kw: dict[str, Any] = {}
+        for key, value in data.items():
+            if key == "observation":
+                _check_keys("env config observation", value, ObservationSpec)
+                kw[key] = ObservationSpec(**value)
+            elif key == "confounders":
+                _check_keys("env config confounders", value, Confounders)
+                kw[key] = Confounders(**value)
+            elif key != "scenario":
+                kw[key] = value
+        scenario_cls = scenario_config_class(ability)
+        scenario = data.get("scenario", {}) or {}
+        _check_keys(f"{ability} scenario config", scenario, scenario_cls)
+        kw["scenario"] = scenario_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()})
+        cfg = cls(**kw)
+        if cfg.simulation_frequency % cfg.policy_frequency:
+            raise ValueError(
+                f"simulation_frequency ({cfg.simulation_frequency}) must be a multiple of "
+                f"policy_frequency ({cfg.policy_frequency})"
+            )
+        return cfg
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _check_keys(what: str, data: Any, cls) -> None:
+    if not isinstance(data, dict):
+        raise TypeError(f"{what} must be a dict, got {type(data).__name__}")
+    valid = [f.name for f in dataclasses.fields(cls)]
+    for key in data:
+        if key not in valid:
+            raise ValueError(f"unknown {what} key {key!r}; valid keys: {', '.join(valid)}")

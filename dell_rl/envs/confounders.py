@@ -1,0 +1,61 @@
+"""Apply sensor confounders (:class:`~dell_rl.envs.config.Confounders`) to an observation.
+
+Example:
+    >>> import numpy as np
+    >>> from dell_rl.envs.config import Confounders
+    >>> from dell_rl.envs.confounders import ConfounderSampler
+    >>> sampler = ConfounderSampler(Confounders(bev_noise=0.1))
+    >>> sampler.reset(np.random.default_rng(0))
+    >>> obs = {("obs", "bev"): np.zeros((7, 4, 4), np.float32)}
+    >>> bool(sampler.apply(obs)[("obs", "bev")].max() > 0)
+    True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dell_rl.data import keys
+from dell_rl.envs.config import Confounders
+
+
+class ConfounderSampler:
+    """Per-episode random state of the confounders; perturbs only the ``obs`` keys."""
+
+    def __init__(self, config: Confounders):
+        self.config = config
+        self.rng = np.random.default_rng(0)
+        self.offset = np.zeros(2)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.offset = rng.normal(0.0, self.config.position_jitter, size=2) if self.config.position_jitter else np.zeros(2)
+
+    def apply(self, obs: dict) -> dict:
+        c = self.config
+        if not c.active:
+            return obs
+        out = dict(obs)
+        if keys.OBS_BEV in obs:
+            bev = obs[keys.OBS_BEV]
+            if c.position_jitter:
+                bev = np.roll(bev, shift=tuple(int(round(x)) for x in self.offset), axis=(1, 2))
+            if c.bev_noise:
+                bev = np.clip(bev + self.rng.normal(0.0, c.bev_noise, bev.shape), 0.0, 1.0)
+            out[keys.OBS_BEV] = bev.astype(np.float32)
+        if keys.OBS_OBJECTS in obs:
+            objects = obs[keys.OBS_OBJECTS].copy()
+            present = objects[:, 0] > 0
+            xy = slice(1, 3)
+            v = slice(5, 7)
+            if c.position_jitter:
+                objects[present, xy] += self.offset
+            if c.object_noise:
+                n = int(present.sum())
+                objects[present, xy] += self.rng.normal(0.0, c.object_noise, (n, 2))
+                objects[present, v] += self.rng.normal(0.0, c.object_noise, (n, 2))
+            if c.object_dropout:
+                drop = present & (self.rng.random(len(objects)) < c.object_dropout)
+                objects[drop] = 0.0
+            out[keys.OBS_OBJECTS] = objects.astype(np.float32)
+        return out

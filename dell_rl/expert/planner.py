@@ -1,0 +1,373 @@
+"""The privileged expert: a stateless planner over the simulator state.
+
+:meth:`ExpertPlanner.plan` reads a :class:`~dell_rl.world.world.World` at any moment —
+including states a learner drove into — and returns 10 future waypoints in the ego frame at
+:data:`~dell_rl.data.keys.WAYPOINT_DT` spacing, a target speed and its class, and the action the
+shared :class:`~dell_rl.control.WaypointController` takes to follow that plan.
+
+How it plans:
+
+* **Lane choice** (MOBIL-style): among the ego's lanes (:class:`~dell_rl.world.world.EgoPath`)
+  it keeps the lane it is in unless another lane is better by a threshold and safe — the new
+  follower need not brake harder than ``safe_decel``, there is room beside and ahead. Lanes
+  that end (on-ramps) must be left; the oncoming lane is used only to pass a slow or stopped
+  vehicle, only when the whole pass fits before the oncoming traffic arrives (time-to-arrival
+  against the pass time, with margin), and a pass that stops fitting is aborted while the ego
+  can still fall back behind the vehicle it is passing.
+* **Speed** (IDM along the chosen lane): leaders predicted at constant speed; virtual stopped
+  leaders at red or yellow lights (unless too close to stop), at unserved stop signs, at the end
+  of an on-ramp, and at give-way lines while a priority vehicle's predicted occupancy of a
+  conflict overlaps the ego's, with margins; speed limits anticipated with comfortable
+  braking.
+* **Waypoints**: the IDM rolled out for the horizon along the chosen lane, with the lateral
+  offset decaying exponentially to the lane centre (memoryless, so re-planning from any state is
+  consistent).
+
+Example:
+    >>> import gymnasium as gym
+    >>> import dell_rl
+    >>> env = gym.make("dell/Merge-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> plan = env.unwrapped.expert.plan(env.unwrapped.world)
+    >>> plan.waypoints.shape, plan.action.shape
+    ((10, 2), (2,))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dell_rl.control import ACCELERATION_RANGE, WaypointController
+from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_DT, speed_to_class
+from dell_rl.world.agents import IDM, idm_acceleration
+from dell_rl.world.regulations import STOP_SIGN, YELLOW
+from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
+
+TIMES = WAYPOINT_DT * np.arange(1, NUM_WAYPOINTS + 1)
+
+
+@dataclass
+class ExpertPlan:
+    """The expert's output for one state."""
+
+    waypoints: np.ndarray  # [10, 2] float32, ego frame
+    target_speed: float  # m/s
+    speed_class: int  # index into keys.TARGET_SPEED_CLASSES
+    action: np.ndarray  # [2] float32: acceleration, steering
+    lane: int  # index of the chosen ego path
+
+
+@dataclass
+class _Lane:
+    """One ego path seen from the ego: coordinates of everyone projected onto it."""
+
+    index: int
+    spec: EgoPath
+    s_ego: float
+    lat_ego: float
+    s: np.ndarray  # agents' arc length on this path
+    lat: np.ndarray
+    along: np.ndarray  # agents' speed along the path direction
+    length: np.ndarray
+
+    def ahead(self, margin: float = 0.0) -> np.ndarray:
+        return (np.abs(self.lat) < LANE_CAPTURE) & (self.s > self.s_ego - margin)
+
+    def leader(self):
+        """(gap, speed, agent index) of the nearest agent ahead in this lane, or None."""
+        mask = self.ahead()
+        if not mask.any():
+            return None
+        k = int(np.where(mask, self.s, np.inf).argmin())
+        gap = self.s[k] - self.s_ego - (self.length[k] + 5.0) / 2.0
+        return gap, self.along[k], k
+
+    def follower(self):
+        mask = (np.abs(self.lat) < LANE_CAPTURE) & (self.s <= self.s_ego)
+        if not mask.any():
+            return None
+        k = int(np.where(mask, self.s, -np.inf).argmax())
+        gap = self.s_ego - self.s[k] - (self.length[k] + 5.0) / 2.0
+        return gap, self.along[k], k
+
+
+@dataclass
+class ExpertPlanner:
+    """Stateless privileged planner. See the module docstring for the method.
+
+    Args:
+        idm: the expert's own car-following parameters.
+        controller: turns the plan into an action (the same controller drives learners).
+        lane_change_tau: time constant (s) of the lateral convergence to the chosen lane.
+        safe_decel: the braking (m/s²) a lane change may impose on the new follower.
+        change_threshold: acceleration advantage (m/s²) a lane must offer to be chosen.
+        keep_right_bias: advantage credited to the preferred lane.
+        pass_margin: seconds of margin between the end of a pass and the oncoming traffic.
+        cross_margin: seconds between the ego's and a priority vehicle's use of a conflict.
+    """
+
+    idm: IDM = IDM(a_max=2.0, b_comf=3.0, headway=1.2, min_gap=3.0)
+    controller: WaypointController = None
+    lane_change_tau: float = 0.9
+    safe_decel: float = 2.0
+    change_threshold: float = 0.3
+    keep_right_bias: float = 0.2
+    pass_margin: float = 3.0
+    cross_margin: float = 1.5
+    junction_speed: float = 8.0
+
+    def __post_init__(self) -> None:
+        if self.controller is None:
+            self.controller = WaypointController()
+
+    # --- entry point -------------------------------------------------------------------------
+    def plan(self, world: World) -> ExpertPlan:
+        ego = world.ego
+        lanes = self._lanes(world)
+        current = min(lanes, key=lambda ln: abs(ln.lat_ego))
+        target = self._choose_lane(world, lanes, current)
+        acc = self._acceleration(world, target, lanes)
+        if target is not current and abs(target.lat_ego) > 1.0:
+            acc = min(acc, self._acceleration(world, current, lanes, passing=True))
+        waypoints = self._waypoints(world, target, current, lanes)
+        target_speed = max(0.0, ego.speed + acc / self.controller.speed_gain)
+        action = self.controller(waypoints, target_speed, ego.speed)
+        return ExpertPlan(
+            waypoints=waypoints.astype(np.float32),
+            target_speed=float(target_speed),
+            speed_class=speed_to_class(target_speed),
+            action=action,
+            lane=target.index,
+        )
+
+    # --- geometry ----------------------------------------------------------------------------
+    def _lanes(self, world: World) -> list[_Lane]:
+        pos = world.positions()
+        head = world.headings()
+        speed = world.speeds()
+        length = world.lengths()
+        out = []
+        for i, spec in enumerate(world.ego_paths):
+            s, lat = spec.path.project(pos)
+            along = speed * np.cos(head - spec.path.heading(s))
+            out.append(_Lane(i, spec, float(s[0]), float(lat[0]), s[1:], lat[1:], along[1:], length[1:]))
+        return out
+
+    # --- speed -------------------------------------------------------------------------------
+    def _desired_speed(self, world: World) -> float:
+        route, s = world.route, world.route_s
+        front = s + world.ego.LENGTH / 2.0
+        limit = float(route.speed_limit(front))
+        v_next, d_next = route.next_speed_limit(front)
+        allowed = np.sqrt(v_next**2 + 2.0 * 2.0 * max(0.0, d_next - 2.0))
+        return float(min(world.cruise_speed, limit, allowed))
+
+    def _stops(self, world: World, lane: _Lane, lanes: list[_Lane]) -> list[float]:
+        """Arc lengths on ``lane`` of virtual stopped obstacles (the ego's front must stay behind)."""
+        ego = world.ego
+        front_route = world.route_s + ego.LENGTH / 2.0
+        to_lane = lane.s_ego - world.route_s  # route s → lane s (parallel lanes)
+        stops = []
+        for line in world.stop_lines:
+            if line.path is not world.route or line.s < front_route - 0.5:
+                continue
+            if not line.active(world.time, world.served(line)):
+                continue
+            gap = line.s - front_route
+            if line.kind != STOP_SIGN and line.state(world.time) == YELLOW and ego.speed**2 / (2 * 4.0) > gap - 0.5:
+                continue
+            stops.append(line.s + to_lane)
+        for gw in world.give_ways:
+            if front_route < gw.s_line + 0.5 and not self._clear_to_go(world, gw):
+                stops.append(gw.s_line + to_lane)
+        if lane.spec.end_s is not None:
+            stops.append(lane.spec.end_s)
+        return stops
+
+    def _acceleration(self, world: World, lane: _Lane, lanes: list[_Lane], passing: bool = False) -> float:
+        v = world.ego.speed
+        desired = self._desired_speed(world)
+        acc = idm_acceleration(self.idm, v, desired)
+        leader = lane.leader()
+        if leader is not None:
+            gap, v_lead, _ = leader
+            acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
+        for s_stop in self._stops(world, lane, lanes):
+            gap = s_stop - lane.s_ego - world.ego.LENGTH / 2.0
+            acc = min(acc, idm_acceleration(self.idm, v, desired, gap + self.idm.min_gap - 1.0, 0.0))
+        return float(np.clip(acc, *ACCELERATION_RANGE))
+
+    # --- lane choice -------------------------------------------------------------------------
+    def _choose_lane(self, world: World, lanes: list[_Lane], current: _Lane) -> _Lane:
+        best, best_gain = current, 0.0
+        acc_current = self._acceleration(world, current, lanes)
+        for lane in lanes:
+            if lane is current or not self._reachable(current, lane):
+                continue
+            if lane.spec.kind == "opposing":
+                if not self._overtake_wanted(world, current) or not self._pass_fits(world, lane, current, lanes):
+                    continue
+                gain = 10.0
+            else:
+                if not self._change_safe(world, lane):
+                    continue
+                gain = self._acceleration(world, lane, lanes) - acc_current
+                if lane.spec.preferred:
+                    gain += self.keep_right_bias
+                if current.spec.preferred:
+                    gain -= self.keep_right_bias
+                if current.spec.kind == "ramp":
+                    gain += 5.0
+                if current.spec.kind == "opposing":
+                    gain += 10.0
+            if gain > self.change_threshold and gain > best_gain:
+                best, best_gain = lane, gain
+        if current.spec.kind == "opposing" and best is current:
+            own = self._own_lane(lanes)
+            if own is not None and not self._pass_fits(world, current, own, lanes, started=True):
+                return own  # abort: fall back behind the vehicle being passed
+        return best
+
+    @staticmethod
+    def _reachable(current: _Lane, lane: _Lane) -> bool:
+        return abs(lane.lat_ego) < 1.5 * lane.spec.path.width + 0.5 and -5.0 < lane.s_ego < lane.spec.path.length
+
+    @staticmethod
+    def _own_lane(lanes: list[_Lane]) -> _Lane | None:
+        own = [ln for ln in lanes if ln.spec.kind == "lane"]
+        return min(own, key=lambda ln: abs(ln.lat_ego)) if own else None
+
+    def _change_safe(self, world: World, lane: _Lane) -> bool:
+        v = world.ego.speed
+        beside = (np.abs(lane.lat) < LANE_CAPTURE) & (np.abs(lane.s - lane.s_ego) < (lane.length + 5.0) / 2.0 + 1.0)
+        if beside.any():
+            return False
+        follower = lane.follower()
+        if follower is not None:
+            gap, v_f, k = follower
+            agent = world.agents[k]
+            a_f = idm_acceleration(agent.idm, max(v_f, 0.0), max(agent.desired_speed, 1.0), gap, v)
+            if gap < 2.0 or a_f < -self.safe_decel:
+                return False
+        leader = lane.leader()
+        if leader is not None:
+            gap, v_l, _ = leader
+            if gap < 2.0 or idm_acceleration(self.idm, v, self._desired_speed(world), gap, v_l) < -self.safe_decel - 1.0:
+                return False
+        return True
+
+    def _overtake_wanted(self, world: World, current: _Lane) -> bool:
+        leader = current.leader()
+        if leader is None:
+            return False
+        gap, v_lead, _ = leader
+        return gap < 40.0 and v_lead < 0.5 * self._desired_speed(world)
+
+    def _pass_fits(self, world: World, opposing: _Lane, own: _Lane, lanes, started: bool = False) -> bool:
+        """Whether passing the own-lane leader via the oncoming lane ends before oncoming traffic."""
+        v = world.ego.speed
+        leader = own.leader()
+        if leader is None:
+            return True
+        gap, v_slow, k = leader
+        if started and gap < -3.0:
+            return True  # alongside or past it: committed
+        v_pass = max(self._desired_speed(world), v_slow + 5.0)
+        rel_needed = gap + world.agents[k].LENGTH + 5.0 + 12.0  # get fully past, with room to return
+        t, travelled, rel, vel = 0.0, 0.0, 0.0, v
+        while rel < rel_needed and t < 30.0:
+            vel = min(v_pass, vel + self.idm.a_max * 0.1)
+            travelled += vel * 0.1
+            rel += (vel - v_slow) * 0.1
+            t += 0.1
+        # oncoming agents: moving against the ego's direction in the oncoming lane, ahead of it
+        on = (np.abs(opposing.lat) < LANE_CAPTURE) & (opposing.s > opposing.s_ego - 5.0) & (opposing.along < 0.5)
+        static = on & (np.abs(opposing.along) < 0.5)
+        for j in np.nonzero(on)[0]:
+            dist = opposing.s[j] - opposing.s_ego - (opposing.length[j] + 5.0) / 2.0
+            if static[j]:
+                if dist < travelled + 10.0:
+                    return False
+                continue
+            closing = -opposing.along[j]
+            if dist - closing * (t + self.pass_margin) < travelled + 5.0:
+                return False
+        return True
+
+    # --- give way ----------------------------------------------------------------------------
+    def _clear_to_go(self, world: World, gw) -> bool:
+        ego = world.ego
+        v0 = ego.speed
+        v_go = min(self.junction_speed, self._desired_speed(world) + 1e-3)
+        s_front = world.route_s + ego.LENGTH / 2.0
+        for c in gw.conflicts:
+            t_in = _travel_time(max(0.0, c.s_in - s_front), v0, self.idm.a_max, v_go)
+            t_out = _travel_time(max(0.0, c.s_out + ego.LENGTH - s_front), v0, self.idm.a_max, v_go)
+            for agent in world.agents:
+                if agent.path is not c.path or agent.static:
+                    continue
+                front, rear = agent.s + agent.LENGTH / 2.0, agent.s - agent.LENGTH / 2.0
+                if rear > c.p_out:
+                    continue  # already through
+                v = max(agent.speed, 1.0)
+                a_in = max(0.0, (c.p_in - front) / v)
+                a_out = (c.p_out - rear) / v
+                if c.kind == "cross":
+                    if a_in < t_out + self.cross_margin and a_out > t_in - self.cross_margin:
+                        return False
+                else:
+                    if a_out < t_in - 0.5:
+                        continue  # it passes before the ego joins: the ego follows it
+                    gap_then = c.p_out - ego.LENGTH - (front + agent.speed * t_out)
+                    need = agent.speed * 1.0 + max(0.0, agent.speed - v_go) ** 2 / (2 * 2.0) + 4.0
+                    if gap_then < need:
+                        return False
+        return True
+
+    # --- waypoints ---------------------------------------------------------------------------
+    def _waypoints(self, world: World, target: _Lane, current: _Lane, lanes: list[_Lane]) -> np.ndarray:
+        ego = world.ego
+        desired = self._desired_speed(world)
+        leaders = []
+        for lane in {id(target): target, id(current): current}.values():
+            if lane is not target and abs(target.lat_ego) <= 1.0:
+                continue
+            ld = lane.leader()
+            if ld is not None:
+                leaders.append((ld[0], ld[1]))
+        stops = [s - target.s_ego - ego.LENGTH / 2.0 for s in self._stops(world, target, lanes)]
+        s, v = 0.0, ego.speed
+        dt = WAYPOINT_DT
+        s_out = np.empty(NUM_WAYPOINTS)
+        for k in range(NUM_WAYPOINTS):
+            t = k * dt
+            acc = idm_acceleration(self.idm, v, desired)
+            for gap0, v_lead in leaders:
+                acc = min(acc, idm_acceleration(self.idm, v, desired, gap0 + v_lead * t - s, v_lead))
+            for g in stops:
+                acc = min(acc, idm_acceleration(self.idm, v, desired, g - s + self.idm.min_gap - 1.0, 0.0))
+            acc = float(np.clip(acc, *ACCELERATION_RANGE))
+            v_new = max(0.0, v + acc * dt)
+            s += (v + v_new) / 2.0 * dt
+            v = v_new
+            s_out[k] = s
+        lat = target.lat_ego * np.exp(-TIMES / self.lane_change_tau)
+        world_pts = target.spec.path.position(target.s_ego + s_out, lat)
+        d = world_pts - ego.position
+        c, sn = np.cos(ego.heading), np.sin(ego.heading)
+        return np.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], axis=1)
+
+
+def _travel_time(distance: float, v0: float, acc: float, v_max: float) -> float:
+    """Time to cover ``distance`` from speed ``v0`` accelerating at ``acc`` up to ``v_max``."""
+    if distance <= 0.0:
+        return 0.0
+    v_max = max(v_max, 0.1)
+    if v0 >= v_max:
+        return distance / v_max
+    d_acc = (v_max**2 - v0**2) / (2.0 * acc)
+    if distance <= d_acc:
+        return (-v0 + np.sqrt(v0**2 + 2.0 * acc * distance)) / acc
+    return (v_max - v0) / acc + (distance - d_acc) / v_max
