@@ -10,7 +10,8 @@ For every ability, in one run and one process pinned to one core:
    replaying the recorded actions of step 1 on the same route seeds, so both runs drive the same
    trajectories (the ``replay`` column counts the episodes whose length and ending matched).
 
-Only ``env.step`` is timed (resets and a few untimed warm-up steps per env are excluded).
+Only ``env.step`` is timed (resets and a few untimed warm-up steps per env are excluded); the
+two envs alternate episode by episode, so a change of machine load affects both alike.
 Targets (issue 2): full >= 150 steps/s on one core, and full >= 2x reference.
 
 Usage:
@@ -68,69 +69,65 @@ def _pin_one_core() -> int | None:
     return cpu
 
 
-def _warm_up(env: gym.Env, seed: int, steps: int, actions=None) -> None:
+def _expert_action(obs) -> np.ndarray:
+    return np.asarray(obs[EXPERT_ACTION[0]][EXPERT_ACTION[1]], np.float32).copy()
+
+
+def _full_episode(env: gym.Env, seed: int, max_steps: int):
+    """Drive the expert on route ``seed``; return (step seconds, actions, terminated)."""
     obs, _ = env.reset(seed=seed)
-    for t in range(steps):
-        a = actions[t] if actions is not None else np.asarray(obs["expert"]["action"], np.float32)
-        obs, _, term, trunc, _ = env.step(a)
-        if term or trunc or (actions is not None and t + 1 >= len(actions)):
+    actions: list[np.ndarray] = []
+    elapsed, terminated = 0.0, False
+    while len(actions) < max_steps:
+        action = _expert_action(obs)
+        t0 = time.perf_counter()
+        obs, _, terminated, truncated, _ = env.step(action)
+        elapsed += time.perf_counter() - t0
+        actions.append(action)
+        if terminated or truncated:
             break
+    return elapsed, actions, bool(terminated)
 
 
-def _run_full(ability: str, steps: int, warmup: int, env_config: dict):
-    """Drive the expert for ``steps`` timed steps; return (seconds, steps, episodes)."""
-    env = gym.make(env_id(ability), config=dict(env_config))
-    seeds = eval_seeds(ability, MAX_EPISODES, seed=BENCH_EVAL_SEED)
-    _warm_up(env, seeds[-1], warmup)
-    episodes: list[tuple[int, list[np.ndarray], bool]] = []  # (seed, actions, terminated)
-    elapsed, done_steps = 0.0, 0
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        actions: list[np.ndarray] = []
-        terminated = False
-        while done_steps < steps:
-            action = np.asarray(obs[EXPERT_ACTION[0]][EXPERT_ACTION[1]], np.float32).copy()
-            t0 = time.perf_counter()
-            obs, _, terminated, truncated, _ = env.step(action)
-            elapsed += time.perf_counter() - t0
-            actions.append(action)
-            done_steps += 1
-            if terminated or truncated:
-                break
-        episodes.append((seed, actions, bool(terminated)))
-        if done_steps >= steps:
+def _replay_episode(env: gym.Env, seed: int, actions):
+    """Replay ``actions`` on route ``seed``; return (step seconds, steps, terminated)."""
+    env.reset(seed=seed)
+    elapsed, n, terminated = 0.0, 0, False
+    for action in actions:
+        t0 = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(action)
+        elapsed += time.perf_counter() - t0
+        n += 1
+        if terminated or truncated:
             break
-    env.close()
-    return elapsed, done_steps, episodes
-
-
-def _run_reference(ability: str, episodes, warmup: int, env_config: dict):
-    """Replay ``episodes`` on the reference env; return (seconds, steps, matched episodes)."""
-    env = gym.make(env_id(ability), config={**env_config, "reference_observation": True})
-    _warm_up(env, episodes[0][0], warmup, actions=episodes[0][1])
-    elapsed, done_steps, matched = 0.0, 0, 0
-    for seed, actions, full_terminated in episodes:
-        env.reset(seed=seed)
-        n = 0
-        terminated = truncated = False
-        for action in actions:
-            t0 = time.perf_counter()
-            _, _, terminated, truncated, _ = env.step(action)
-            elapsed += time.perf_counter() - t0
-            n += 1
-            if terminated or truncated:
-                break
-        matched += int(n == len(actions) and bool(terminated) == full_terminated)
-        done_steps += n
-    env.close()
-    return elapsed, done_steps, matched
+    return elapsed, n, bool(terminated)
 
 
 def bench(ability: str, steps: int, warmup: int, env_config: dict) -> Result:
-    full_s, full_n, episodes = _run_full(ability, steps, warmup, env_config)
-    ref_s, ref_n, matched = _run_reference(ability, episodes, warmup, env_config)
-    full_rate = full_n / full_s
-    ref_rate = ref_n / ref_s
+    """Time ``steps`` full steps and their replay on the reference env, episode by episode.
+
+    The two envs alternate per episode, so a change of machine load hits both alike.
+    """
+    full = gym.make(env_id(ability), config=dict(env_config))
+    ref = gym.make(env_id(ability), config={**env_config, "reference_observation": True})
+    seeds = eval_seeds(ability, MAX_EPISODES, seed=BENCH_EVAL_SEED)
+    # untimed warm-up on a route outside the timed ones
+    _, warm_actions, _ = _full_episode(full, seeds[-1], warmup)
+    _replay_episode(ref, seeds[-1], warm_actions)
+    full_s = ref_s = 0.0
+    full_n = ref_n = episodes = matched = 0
+    for seed in seeds[:-1]:
+        if full_n >= steps:
+            break
+        dt, actions, terminated = _full_episode(full, seed, steps - full_n)
+        full_s, full_n = full_s + dt, full_n + len(actions)
+        dt, n, ref_terminated = _replay_episode(ref, seed, actions)
+        ref_s, ref_n = ref_s + dt, ref_n + n
+        episodes += 1
+        matched += int(n == len(actions) and ref_terminated == terminated)
+    full.close()
+    ref.close()
+    full_rate, ref_rate = full_n / full_s, ref_n / ref_s
     ratio = full_rate / ref_rate
     return Result(
         ability=ability,
@@ -139,7 +136,7 @@ def bench(ability: str, steps: int, warmup: int, env_config: dict) -> Result:
         reference_steps=ref_n,
         reference_steps_per_s=ref_rate,
         ratio=ratio,
-        episodes=len(episodes),
+        episodes=episodes,
         replay_matched=matched,
         passes_speed=full_rate >= MIN_STEPS_PER_S,
         passes_ratio=ratio >= MIN_RATIO,
