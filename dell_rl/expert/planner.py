@@ -117,6 +117,9 @@ class ExpertPlanner:
     pass_margin: float = 3.0
     cross_margin: float = 1.5
     junction_speed: float = 8.0
+    stop_margin: float = 1.0
+    stop_onset: float = 0.8
+    mandatory_decel: float = 3.0
 
     def __post_init__(self) -> None:
         if self.controller is None:
@@ -130,7 +133,9 @@ class ExpertPlanner:
         target = self._choose_lane(world, lanes, current)
         acc = self._acceleration(world, target, lanes)
         if target is not current and abs(target.lat_ego) > 1.0:
-            acc = min(acc, self._acceleration(world, current, lanes, passing=True))
+            acc = min(acc, self._acceleration(world, current, lanes))
+        if target is current and (current.spec.kind == "ramp" or self._blocked(world, current)):
+            acc = min(acc, self._gap_seeking(world, lanes, current))
         waypoints = self._waypoints(world, target, current, lanes)
         target_speed = max(0.0, ego.speed + acc / self.controller.speed_gain)
         action = self.controller(waypoints, target_speed, ego.speed)
@@ -192,12 +197,29 @@ class ExpertPlanner:
         acc = idm_acceleration(self.idm, v, desired)
         leader = lane.leader()
         if leader is not None:
-            gap, v_lead, _ = leader
-            acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
+            gap, v_lead, k = leader
+            if world.agents[k].static:
+                acc = min(acc, self._stop_at(v, gap - self.idm.min_gap + 1.0))
+            else:
+                acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
         for s_stop in self._stops(world, lane, lanes):
-            gap = s_stop - lane.s_ego - world.ego.LENGTH / 2.0
-            acc = min(acc, idm_acceleration(self.idm, v, desired, gap + self.idm.min_gap - 1.0, 0.0))
+            acc = min(acc, self._stop_at(v, s_stop - lane.s_ego - world.ego.LENGTH / 2.0))
         return float(np.clip(acc, *ACCELERATION_RANGE))
+
+    def _stop_at(self, v: float, gap: float) -> float:
+        """Stopping law for a standing target ``gap`` metres ahead (front bumper to stop point).
+
+        Constant deceleration ``v²/2g`` once it reaches ``stop_onset·b_comf``, free before:
+        the ego keeps its speed (to find a gap beside) until it has to brake, then stops with a
+        constant, comfortable deceleration; re-planning from any state stays on that profile.
+        """
+        g = gap - self.stop_margin
+        if g <= 0.0:
+            return -max(4.0, 2.0 * v)
+        need = v * v / (2.0 * g)
+        if need < self.stop_onset * self.idm.b_comf:
+            return np.inf
+        return -need
 
     # --- lane choice -------------------------------------------------------------------------
     def _choose_lane(self, world: World, lanes: list[_Lane], current: _Lane) -> _Lane:
@@ -211,7 +233,7 @@ class ExpertPlanner:
                     continue
                 gain = 10.0
             else:
-                if not self._change_safe(world, lane):
+                if not self._change_safe(world, lane, current):
                     continue
                 gain = self._acceleration(world, lane, lanes) - acc_current
                 if lane.spec.preferred:
@@ -239,17 +261,20 @@ class ExpertPlanner:
         own = [ln for ln in lanes if ln.spec.kind == "lane"]
         return min(own, key=lambda ln: abs(ln.lat_ego)) if own else None
 
-    def _change_safe(self, world: World, lane: _Lane) -> bool:
+    def _change_safe(self, world: World, lane: _Lane, current: _Lane) -> bool:
+        """MOBIL's safety criterion, with room beside; relaxed once the change is under way."""
         v = world.ego.speed
+        committed = abs(lane.lat_ego) < LANE_CAPTURE + 0.2
         beside = (np.abs(lane.lat) < LANE_CAPTURE) & (np.abs(lane.s - lane.s_ego) < (lane.length + 5.0) / 2.0 + 1.0)
         if beside.any():
             return False
+        safe = 6.0 if committed else self.mandatory_decel if self._blocked(world, current) else self.safe_decel
         follower = lane.follower()
         if follower is not None:
-            gap, v_f, k = follower
-            agent = world.agents[k]
-            a_f = idm_acceleration(agent.idm, max(v_f, 0.0), max(agent.desired_speed, 1.0), gap, v)
-            if gap < 2.0 or a_f < -self.safe_decel:
+            gap, v_f, _ = follower
+            # the follower must be able to slow to the ego's speed braking at most `safe`
+            need = max(0.0, v_f - v) ** 2 / (2.0 * safe) + 0.5 * max(v_f, 0.0) + 2.0
+            if gap < need:
                 return False
         leader = lane.leader()
         if leader is not None:
@@ -257,6 +282,34 @@ class ExpertPlanner:
             if gap < 2.0 or idm_acceleration(self.idm, v, self._desired_speed(world), gap, v_l) < -self.safe_decel - 1.0:
                 return False
         return True
+
+    def _gap_seeking(self, world: World, lanes: list[_Lane], current: _Lane) -> float:
+        """Acceleration that slots the ego behind a vehicle of the best neighbouring lane.
+
+        Used while the ego must leave its lane (blocked, or an ending ramp) and cannot yet: it
+        falls in behind the neighbour beside or ahead rather than racing it, braking at most
+        ``b_comf`` for it.
+        """
+        v = world.ego.speed
+        desired = self._desired_speed(world)
+        best = -np.inf
+        for lane in lanes:
+            if lane is current or lane.spec.kind == "opposing" or not self._reachable(current, lane):
+                continue
+            near = (np.abs(lane.lat) < LANE_CAPTURE) & (lane.s > lane.s_ego - (lane.length + 5.0) / 2.0 - 2.0)
+            if not near.any():
+                return np.inf
+            k = int(np.where(near, lane.s, np.inf).argmin())
+            gap = lane.s[k] - lane.s_ego - (lane.length[k] + 5.0) / 2.0
+            acc = idm_acceleration(self.idm, v, desired, max(gap, 0.5), lane.along[k])
+            best = max(best, max(acc, -self.idm.b_comf))
+        return best
+
+    @staticmethod
+    def _blocked(world: World, lane: _Lane) -> bool:
+        """A standing vehicle or obstacle ahead in ``lane`` within 120 m."""
+        leader = lane.leader()
+        return leader is not None and leader[0] < 120.0 and world.agents[leader[2]].static
 
     def _overtake_wanted(self, world: World, current: _Lane) -> bool:
         leader = current.leader()
@@ -330,14 +383,16 @@ class ExpertPlanner:
     def _waypoints(self, world: World, target: _Lane, current: _Lane, lanes: list[_Lane]) -> np.ndarray:
         ego = world.ego
         desired = self._desired_speed(world)
-        leaders = []
-        for lane in {id(target): target, id(current): current}.values():
-            if lane is not target and abs(target.lat_ego) <= 1.0:
-                continue
+        leaders, stops = [], []
+        for lane in (target, current) if abs(target.lat_ego) > 1.0 and target is not current else (target,):
             ld = lane.leader()
-            if ld is not None:
+            if ld is None:
+                continue
+            if world.agents[ld[2]].static:
+                stops.append(ld[0] - self.idm.min_gap + 1.0)
+            else:
                 leaders.append((ld[0], ld[1]))
-        stops = [s - target.s_ego - ego.LENGTH / 2.0 for s in self._stops(world, target, lanes)]
+        stops += [s - target.s_ego - ego.LENGTH / 2.0 for s in self._stops(world, target, lanes)]
         s, v = 0.0, ego.speed
         dt = WAYPOINT_DT
         s_out = np.empty(NUM_WAYPOINTS)
@@ -347,7 +402,7 @@ class ExpertPlanner:
             for gap0, v_lead in leaders:
                 acc = min(acc, idm_acceleration(self.idm, v, desired, gap0 + v_lead * t - s, v_lead))
             for g in stops:
-                acc = min(acc, idm_acceleration(self.idm, v, desired, g - s + self.idm.min_gap - 1.0, 0.0))
+                acc = min(acc, self._stop_at(v, g - s))
             acc = float(np.clip(acc, *ACCELERATION_RANGE))
             v_new = max(0.0, v + acc * dt)
             s += (v + v_new) / 2.0 * dt
