@@ -189,6 +189,12 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
         )
         result.config["policy"] = args.policy
         result.config["argv"] = args.argv
+        cfg = result.config
+        print(
+            f"policy {args.policy}: {len(cfg['abilities'])} abilities x "
+            f"{cfg['routes_per_ability']} routes (evaluation seed {cfg['seed']}), "
+            f"{cfg['workers']} worker(s), {cfg['wall_time']:.1f} s"
+        )
         print(result.table())
         if args.out is not None:
             write_json_atomic(args.out, {**result.to_dict(), "versions": versions()})

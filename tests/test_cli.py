@@ -60,7 +60,8 @@ def test_eval_writes_json(tmp_path, capsys):
                "--workers", "1", "--abilities", "Merge,TSign", "--no-progress", "--out", str(out)])
     assert rc == 0
     stdout = capsys.readouterr().out
-    table = stdout.splitlines()
+    table = stdout.splitlines()[1:]
+    assert stdout.startswith("policy expert: 2 abilities x 1 routes")
     assert table[0].split()[:2] == ["ability", "routes"]
     assert {line.split()[0] for line in table[1:3]} == {"Merge", "TSign"}
     assert any(line.startswith("all ") for line in table)

@@ -17,7 +17,9 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import os
 import pickle
 import time
 from collections.abc import Mapping, Sequence
@@ -134,6 +136,28 @@ class _Runner:
 
 
 _WORKER: _Runner | None = None
+#: thread-pool sizes of the numeric libraries, read when a spawned worker imports them
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Spawned children start with one BLAS / OpenMP thread each.
+
+    Two workers with a default-sized OpenBLAS pool each oversubscribe the cores and ran the
+    routes 2-3x slower than one process; the variables must be set before the child imports
+    numpy, so they are set here around the pool's start and restored afterwards.
+    """
+    saved = {k: os.environ.get(k) for k in _THREAD_ENV}
+    os.environ.update({k: "1" for k in _THREAD_ENV})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _init_worker(payload: bytes) -> None:
@@ -235,7 +259,9 @@ def evaluate(
                     f"local functions); pickling failed: {err}. Use workers=1 instead."
                 ) from err
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(payload,)) as pool:
+            with _single_threaded_children():
+                pool = ctx.Pool(workers, initializer=_init_worker, initargs=(payload,))
+            with pool:
                 indexed = [(*job, i) for i, job in enumerate(jobs)]
                 for i, record in pool.imap_unordered(_run_job, indexed, chunksize=1):
                     done(i, record)
