@@ -17,6 +17,7 @@ Targets (issue 2): full >= 150 steps/s on one core, and full >= 2x reference.
 Usage:
     python benchmarks/env_speed.py                 # all abilities, 1000 steps each
     python benchmarks/env_speed.py --steps 300 --abilities Merge,TSign --json speed.json
+    python benchmarks/env_speed.py --repeats 3     # best of 3 on a noisy (shared) machine
 """
 
 from __future__ import annotations
@@ -143,6 +144,26 @@ def bench(ability: str, steps: int, warmup: int, env_config: dict) -> Result:
     )
 
 
+def best_of(ability: str, steps: int, warmup: int, env_config: dict, repeats: int) -> Result:
+    """:func:`bench` ``repeats`` times; keep the best steps/s of each env (noise only slows)."""
+    runs = [bench(ability, steps, warmup, env_config) for _ in range(repeats)]
+    full = max(runs, key=lambda r: r.full_steps_per_s)
+    ref = max(runs, key=lambda r: r.reference_steps_per_s)
+    ratio = full.full_steps_per_s / ref.reference_steps_per_s
+    return Result(
+        ability=ability,
+        full_steps=full.full_steps,
+        full_steps_per_s=full.full_steps_per_s,
+        reference_steps=ref.reference_steps,
+        reference_steps_per_s=ref.reference_steps_per_s,
+        ratio=ratio,
+        episodes=full.episodes,
+        replay_matched=min(r.replay_matched for r in runs),
+        passes_speed=full.full_steps_per_s >= MIN_STEPS_PER_S,
+        passes_ratio=ratio >= MIN_RATIO,
+    )
+
+
 def format_table(results: list[Result]) -> str:
     head = (
         f"{'ability':<10} {'full st/s':>10} {'ref st/s':>10} {'ratio':>7} {'replay':>9} "
@@ -175,13 +196,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=1000, help="timed steps per ability (default 1000)")
     parser.add_argument("--warmup", type=int, default=20, help="untimed warm-up steps per env (default 20)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs per ability; the best steps/s of each env is kept (default 1)")
     parser.add_argument("--abilities", default=",".join(ABILITIES), help="comma-separated (default all)")
     parser.add_argument("--env-config", default="{}", help="JSON object merged into every env config")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the results here")
     parser.add_argument("--strict", action="store_true", help="exit 1 if any target is missed")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.warmup < 0:
-        parser.error("--steps must be >= 1 and --warmup >= 0")
+    if args.steps < 1 or args.warmup < 0 or args.repeats < 1:
+        parser.error("--steps and --repeats must be >= 1, --warmup >= 0")
     abilities = [a.strip() for a in args.abilities.split(",") if a.strip()]
     try:
         for a in abilities:
@@ -196,7 +219,7 @@ def main(argv=None) -> int:
     print(f"env speed, one process on CPU {cpu}, {args.steps} timed steps per ability", flush=True)
     results = []
     for a in abilities:
-        results.append(bench(a, args.steps, args.warmup, env_config))
+        results.append(best_of(a, args.steps, args.warmup, env_config, args.repeats))
         print(f"  {a}: {results[-1].full_steps_per_s:.0f} / {results[-1].reference_steps_per_s:.0f} steps/s",
               file=sys.stderr, flush=True)
     print(format_table(results))
@@ -208,7 +231,7 @@ def main(argv=None) -> int:
             "results": [asdict(r) for r in results],
             "targets": {"min_steps_per_s": MIN_STEPS_PER_S, "min_ratio": MIN_RATIO},
             "config": {"steps": args.steps, "warmup": args.warmup, "env_config": env_config,
-                       "cpu": cpu, "bench_eval_seed": BENCH_EVAL_SEED},
+                       "repeats": args.repeats, "cpu": cpu, "bench_eval_seed": BENCH_EVAL_SEED},
             "versions": _versions(),
         })
         print(f"wrote {args.json}")

@@ -81,7 +81,7 @@ class InfractionMonitor:
                 found.append("fail_to_yield")
                 self._yield_counted.add(id(gw))
         found += self._speeding()
-        if not self._on_road():
+        if not w.route_done() and not self._on_road():
             found.append("off_road")
         for name in found:
             self.counts[name] += 1

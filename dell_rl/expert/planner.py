@@ -118,6 +118,7 @@ class ExpertPlanner:
     cross_margin: float = 1.5
     junction_speed: float = 8.0
     stop_margin: float = 1.0
+    obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it
     stop_onset: float = 0.8
     mandatory_decel: float = 3.0
 
@@ -133,7 +134,7 @@ class ExpertPlanner:
         target = self._choose_lane(world, lanes, current)
         acc = self._acceleration(world, target, lanes)
         if target is not current and abs(target.lat_ego) > 1.0:
-            acc = min(acc, self._acceleration(world, current, lanes))
+            acc = min(acc, self._acceleration(world, current, lanes, leaving=True))
         if target is current and (current.spec.kind == "ramp" or self._blocked(world, current)):
             acc = min(acc, self._gap_seeking(world, lanes, current))
         waypoints = self._waypoints(world, target, current, lanes)
@@ -191,7 +192,9 @@ class ExpertPlanner:
             stops.append(lane.spec.end_s)
         return stops
 
-    def _acceleration(self, world: World, lane: _Lane, lanes: list[_Lane], passing: bool = False) -> float:
+    def _acceleration(self, world: World, lane: _Lane, lanes: list[_Lane], leaving: bool = False) -> float:
+        """IDM acceleration along ``lane``; ``leaving``: the ego is changing out of it, so it
+        may creep closer to a standing obstacle in it."""
         v = world.ego.speed
         desired = self._desired_speed(world)
         acc = idm_acceleration(self.idm, v, desired)
@@ -199,7 +202,7 @@ class ExpertPlanner:
         if leader is not None:
             gap, v_lead, k = leader
             if world.agents[k].static:
-                acc = min(acc, self._stop_at(v, gap - self.idm.min_gap + 1.0))
+                acc = min(acc, self._stop_at(v, gap - (0.0 if leaving else self.obstacle_gap)))
             else:
                 acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
         for s_stop in self._stops(world, lane, lanes):
@@ -389,7 +392,7 @@ class ExpertPlanner:
             if ld is None:
                 continue
             if world.agents[ld[2]].static:
-                stops.append(ld[0] - self.idm.min_gap + 1.0)
+                stops.append(ld[0] - (0.0 if lane is current and lane is not target else self.obstacle_gap))
             else:
                 leaders.append((ld[0], ld[1]))
         stops += [s - target.s_ego - ego.LENGTH / 2.0 for s in self._stops(world, target, lanes)]

@@ -67,6 +67,9 @@ class ModelConfig:
         dropout: dropout of every transformer layer.
         dpmm_gamma0: DP concentration ``γ0`` of both knowledge spaces' DPMMs.
         dpmm_n_laps: memoVB laps per :meth:`refit`.
+        dpmm_feature_projection_dim: PCA dimension the feature space's DPMM clusters in
+            (``None``: the full ``11·D`` space, where a diagonal DPMM tends to collapse to one
+            cluster; see ``notes/dpmm.md``).
         size: the preset the values started from (informative; ``from_dict`` applies it first).
     """
 
@@ -93,6 +96,7 @@ class ModelConfig:
     dropout: float = 0.0
     dpmm_gamma0: float = 5.0
     dpmm_n_laps: int = 10
+    dpmm_feature_projection_dim: int | None = 32
     size: str = "default"
 
     def __post_init__(self) -> None:

@@ -70,10 +70,13 @@ class KnowledgeSpace(nn.Module):
         gamma0: DP concentration of the DPMM.
         n_laps: default memoVB laps of :meth:`refit`.
         seed: seed of the DPMM.
+        dpmm_kwargs: more keyword arguments of :class:`dell_rl.dpmm.DPMM` (e.g.
+            ``projection_dim``, ``prior_variance``).
     """
 
     def __init__(
-        self, dim: int, max_anchors: int, *, gamma0: float = 5.0, n_laps: int = 10, seed: int = 0
+        self, dim: int, max_anchors: int, *, gamma0: float = 5.0, n_laps: int = 10, seed: int = 0,
+        dpmm_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         if dim < 1 or max_anchors < 1:
@@ -83,6 +86,7 @@ class KnowledgeSpace(nn.Module):
         self.gamma0 = float(gamma0)
         self.n_laps = int(n_laps)
         self.seed = int(seed)
+        self.dpmm_kwargs = dict(dpmm_kwargs or {})
         self.register_buffer("ids", torch.full((max_anchors,), -1, dtype=torch.int64))
         self.register_buffer("means", torch.zeros(max_anchors, dim))
         self.register_buffer("variances", torch.ones(max_anchors, dim))
@@ -205,7 +209,7 @@ class KnowledgeSpace(nn.Module):
             )
         return DPMM(
             self.dim, gamma0=self.gamma0, max_components=self.max_anchors, device=device,
-            seed=self.seed,
+            seed=self.seed, **self.dpmm_kwargs,
         )
 
     @torch.no_grad()
@@ -243,8 +247,8 @@ class KnowledgeSpace(nn.Module):
             ids, weights, means, variances = (
                 comps["ids"], comps["weights"], comps["means"], comps["variances"]
             )
-        else:
-            ids, weights, means, variances = comps
+        else:  # dell_rl.dpmm.Components (ids, weights, means, variances, counts)
+            ids, weights, means, variances = comps.ids, comps.weights, comps.means, comps.variances
         means = torch.as_tensor(means)
         order = torch.as_tensor(weights).reshape(-1).argsort(descending=True)
         if order.numel() > self.max_anchors:
@@ -319,6 +323,14 @@ class FeatureKnowledgeSpace(KnowledgeSpace):
 
     def __init__(self, fused_dim: int, max_anchors: int = 64, **kwargs: Any) -> None:
         super().__init__(fused_dim, max_anchors, **kwargs)
+
+    def refit(self, x: torch.Tensor, n_laps: int | None = None) -> int:
+        """Fit the DPMM to fused features ``[N, 11, D]`` (or ``[N, 11·D]``), load its anchors.
+
+        With the config's ``dpmm_feature_projection_dim`` the DPMM clusters a PCA projection
+        (fixed by the first data) and returns the means in the full ``11·D`` space.
+        """
+        return super().refit(x, n_laps)
 
 
 class TrajectoryKnowledgeSpace(KnowledgeSpace):

@@ -191,6 +191,7 @@ class DeLLModel(BaselineModel):
         self.feature_space = FeatureKnowledgeSpace(
             cfg.fused_dim, cfg.feature_anchors_max, gamma0=cfg.dpmm_gamma0,
             n_laps=cfg.dpmm_n_laps,
+            dpmm_kwargs={"projection_dim": cfg.dpmm_feature_projection_dim},
         )
         self.trajectory_space = TrajectoryKnowledgeSpace(
             cfg.trajectory_anchors_max, gamma0=cfg.dpmm_gamma0, n_laps=cfg.dpmm_n_laps,

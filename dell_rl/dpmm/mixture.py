@@ -1,0 +1,842 @@
+"""The DP mixture of diagonal Gaussians fitted by memoized online VB with birth/merge/delete.
+
+Memos (see :mod:`dell_rl.dpmm.stats`):
+
+* ``frozen``: statistics whose data is gone: finished tasks (:meth:`DPMM.end_task`) and
+  streamed batches (:meth:`DPMM.partial_fit`). Their ``q(z)`` is a fixed factor of the
+  variational family, so the ELBO stays a bound and their components never vanish.
+* ``task``: the current task's statistics from the last :meth:`DPMM.fit`. Each call of ``fit``
+  treats its ``x`` as the whole data of the current task and rebuilds this memo, one memo
+  batch at a time, lap after lap (Hughes & Sudderth 2013).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dell_rl.dpmm.kmeans import kmeans_pp, sq_distances
+from dell_rl.dpmm.moves import Move, merge_pair_gains, restricted_split
+from dell_rl.dpmm.posterior import (
+    Posterior,
+    alloc_elbo,
+    elbo,
+    expected_log_pi,
+    global_step,
+    local_logits,
+    local_terms,
+)
+from dell_rl.dpmm.prior import NormalGammaPrior, estimate_within_variance
+from dell_rl.dpmm.standardize import FeatureMap
+from dell_rl.dpmm.stats import Stats
+
+__all__ = ["DPMM", "Components"]
+
+_STATE_VERSION = 1
+
+
+class Components(NamedTuple):
+    """Active components in input space, in model order (largest first after a fit).
+
+    ``ids`` are stable across refits and moves; ``weights`` are ``E[pi_k]``; ``variances`` are
+    ``1 / E[lambda_kd]`` (diagonal); ``counts`` are soft counts over all memos.
+    """
+
+    ids: Tensor
+    weights: Tensor
+    means: Tensor
+    variances: Tensor
+    counts: Tensor
+
+
+@dataclass
+class _Batch:
+    z: Tensor
+    z2: Tensor
+    r: Tensor
+    stats: Stats
+
+
+def _sum(memos: list[Stats]) -> Stats:
+    out = Stats(memos[0].N.clone(), memos[0].Sx.clone(), memos[0].Sxx.clone(), memos[0].H.clone())
+    for m in memos[1:]:
+        out.N += m.N
+        out.Sx += m.Sx
+        out.Sxx += m.Sxx
+        out.H += m.H
+    return out
+
+
+def _row_update(b: _Batch, rows: Tensor, r_rows: Tensor, n_new: int) -> Stats:
+    """Batch statistics after replacing the responsibilities of ``rows`` by ``r_rows``.
+
+    ``r_rows`` may have ``n_new`` extra columns at the end. Only the changed rows are touched.
+    """
+    old = b.r[rows]
+    if n_new:
+        old = torch.cat([old, old.new_zeros(old.shape[0], n_new)], 1)
+    zr, z2r = b.z[rows], b.z2[rows]
+    st = b.stats.append(n_new) if n_new else b.stats.clone()
+    add, sub = Stats.from_resp(zr, z2r, r_rows), Stats.from_resp(zr, z2r, old)
+    st.N += add.N - sub.N
+    st.Sx += add.Sx - sub.Sx
+    st.Sxx += add.Sxx - sub.Sxx
+    st.H += add.H - sub.H
+    return st
+
+
+class DPMM:
+    """Dirichlet-process mixture of diagonal Gaussians, memoized VB with birth/merge/delete.
+
+    Args:
+        dim: input dimension.
+        gamma0: DP concentration (stick prior ``Beta(1, gamma0)``).
+        kappa0: prior pseudo-count of the component means.
+        nu0: prior pseudo-count of the component precisions.
+        prior_variance: expected within-component variance in standardised units (scalar or
+            ``[D]``); ``None`` estimates it from the first data (k-means residuals).
+        max_components: hard cap on the number of components.
+        init_components: components seeded by k-means++ when fitting from scratch.
+        births, merges, deletes: enable the moves.
+        birth_children: children proposed per birth; births_per_lap: targets tried per lap;
+        min_birth_size: smallest current-task mass a birth target may have.
+        projection_dim: optional PCA projection (fitted on the first data, kept in the state)
+            applied after standardisation; ``None`` clusters the full space.
+        standardize: per-dimension standardisation fixed by the first data.
+        batch_size: rows per memo batch in :meth:`fit`.
+        tol: relative ELBO change per lap below which a lap without moves ends the fit.
+        device: where the statistics live (``"cpu"``, ``"cuda"``...).
+        seed: seeds every random choice (batches, seeds of births); saved in the state.
+
+    >>> import torch
+    >>> g = torch.Generator().manual_seed(0)
+    >>> x = torch.cat([torch.randn(300, 2, generator=g) + 6 * i for i in range(3)])
+    >>> model = DPMM(dim=2, seed=0).fit(x)
+    >>> model.n_components
+    3
+    >>> model.predict(x[:2]).shape
+    torch.Size([2])
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        gamma0: float = 5.0,
+        kappa0: float = 1e-3,
+        nu0: float = 3.0,
+        prior_variance: float | Tensor | None = None,
+        max_components: int = 100,
+        init_components: int = 1,
+        births: bool = True,
+        merges: bool = True,
+        deletes: bool = True,
+        birth_children: int = 6,
+        births_per_lap: int = 8,
+        min_birth_size: int = 16,
+        projection_dim: int | None = None,
+        standardize: bool = True,
+        batch_size: int = 2048,
+        tol: float = 1e-7,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+    ):
+        if int(dim) < 1:
+            raise ValueError(f"dim must be >= 1, got {dim}")
+        for name, v in (("gamma0", gamma0), ("kappa0", kappa0), ("nu0", nu0)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if int(max_components) < 1:
+            raise ValueError(f"max_components must be >= 1, got {max_components}")
+        if projection_dim is not None and not 1 <= int(projection_dim) <= int(dim):
+            raise ValueError(f"projection_dim must be in [1, dim={dim}] or None, got {projection_dim}")
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.dim = int(dim)
+        self.gamma0 = float(gamma0)
+        self.kappa0 = float(kappa0)
+        self.nu0 = float(nu0)
+        if isinstance(prior_variance, Tensor):
+            prior_variance = prior_variance.detach().double().cpu()
+        elif prior_variance is not None:
+            prior_variance = float(prior_variance)
+        self.prior_variance = prior_variance
+        self.max_components = int(max_components)
+        self.init_components = max(1, int(init_components))
+        self.births, self.merges, self.deletes = bool(births), bool(merges), bool(deletes)
+        self.birth_children = max(2, int(birth_children))
+        self.births_per_lap = int(births_per_lap)
+        self.min_birth_size = int(min_birth_size)
+        self.projection_dim = None if projection_dim is None else int(projection_dim)
+        self.standardize = bool(standardize)
+        self.batch_size = int(batch_size)
+        self.tol = float(tol)
+        self.device = torch.device(device)
+        self.seed = int(seed)
+        self._gen = torch.Generator().manual_seed(self.seed)
+        self._fmap: FeatureMap | None = None
+        self._prior: NormalGammaPrior | None = None
+        self._ids: list[int] = []
+        self._next_id = 0
+        self._frozen: Stats | None = None
+        self._task: Stats | None = None
+        self._history: list[Move] = []
+        self._trace: list[tuple[int, float]] = []
+        self._lap = 0
+        self._task_index = 0
+        # transient, only during a fit
+        self._fixed_names: list[str] = []
+        self._batches: list[_Batch] = []
+
+    # ------------------------------------------------------------------ public properties
+    @property
+    def n_components(self) -> int:
+        return len(self._ids)
+
+    @property
+    def ids(self) -> Tensor:
+        return torch.tensor(self._ids, dtype=torch.int64)
+
+    @property
+    def history(self) -> list[Move]:
+        """Accepted moves, oldest first."""
+        return list(self._history)
+
+    @property
+    def elbo_trace(self) -> list[tuple[int, float]]:
+        """``(lap, ELBO)`` after every lap of every fit (moves of that lap included)."""
+        return list(self._trace)
+
+    @property
+    def task_index(self) -> int:
+        """Number of :meth:`end_task` calls so far."""
+        return self._task_index
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.n_components > 0
+
+    # ------------------------------------------------------------------ input handling
+    def _rows(self, x, name: str = "x", allow_empty: bool = True) -> Tensor:
+        if isinstance(x, np.ndarray):
+            x = torch.from_numpy(x)
+        elif not isinstance(x, Tensor):
+            x = torch.as_tensor(x)
+        if x.is_complex() or x.dtype == torch.bool:
+            raise ValueError(f"{name} must be real-valued, got dtype {x.dtype}")
+        if x.ndim == 1 and x.shape[0] == self.dim:
+            x = x[None]
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"{name} must have shape [n, {self.dim}], got {tuple(x.shape)}")
+        if x.shape[0] == 0 and not allow_empty:
+            raise ValueError(f"{name} is empty: fit needs at least one row")
+        x = x.detach().to(device=self.device, dtype=torch.float64)
+        bad = ~torch.isfinite(x).all(1)
+        if bool(bad.any()):
+            rows = bad.nonzero().squeeze(1)
+            raise ValueError(
+                f"{name} has {rows.numel()} row(s) with NaN or infinite values "
+                f"(first at rows {rows[:5].tolist()}); drop or impute them before calling the DPMM"
+            )
+        return x
+
+    def _z(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        z = self._fmap.transform(x)
+        z2 = z * z
+        if not bool(torch.isfinite(z2).all()):
+            raise ValueError(
+                "input values overflow float64 after the scaling fixed by the first task "
+                "(values far outside that task's range); rescale the input"
+            )
+        return z, z2
+
+    def _setup(self, x: Tensor) -> None:
+        if self._fmap is not None:
+            return
+        self._fmap = FeatureMap.fit(x, self.projection_dim, self._gen, standardize=self.standardize)
+        z = self._fmap.transform(x)
+        d = self._fmap.out_dim
+        if self.prior_variance is None:
+            var = estimate_within_variance(z, self._gen)
+        elif isinstance(self.prior_variance, Tensor):
+            var = self.prior_variance.to(self.device).expand(d).clone()
+        else:
+            var = torch.full((d,), self.prior_variance, dtype=torch.float64, device=self.device)
+        if not bool((var > 0).all() & torch.isfinite(var).all()):
+            raise ValueError("prior_variance must be positive and finite")
+        self._prior = NormalGammaPrior.from_variance(var, kappa=self.kappa0, nu=self.nu0)
+
+    def _require_fitted(self) -> None:
+        if not self.is_fitted:
+            raise RuntimeError("this DPMM has no components yet: call fit() or partial_fit() first")
+
+    # ------------------------------------------------------------------ memo bookkeeping
+    def _fixed(self) -> list[Stats]:
+        return [getattr(self, n) for n in self._fixed_names if getattr(self, n) is not None]
+
+    def _set_fixed(self, fn) -> None:
+        for n in self._fixed_names:
+            m = getattr(self, n)
+            if m is not None:
+                setattr(self, n, fn(m))
+
+    def _stored(self) -> list[Stats]:
+        return [m for m in (self._frozen, self._task) if m is not None]
+
+    def _total(self) -> Stats:
+        memos = self._fixed() + [b.stats for b in self._batches]
+        return _sum(memos)
+
+    def _state_total(self) -> Stats:
+        return _sum(self._stored())
+
+    def _elbo_of(self, total: Stats) -> float:
+        return float(elbo(total, self._prior, self.gamma0))
+
+    def _best_order(self, n: Tensor) -> tuple[Tensor | None, float]:
+        """Permutation (or None for identity) maximising the stick term, and that term."""
+        base = float(alloc_elbo(n, self.gamma0))
+        perm = torch.sort(n, descending=True, stable=True).indices
+        if bool((perm == torch.arange(n.shape[0], device=n.device)).all()):
+            return None, base
+        val = float(alloc_elbo(n[perm], self.gamma0))
+        return (perm, val) if val > base else (None, base)
+
+    def _elbo_best_order(self, total: Stats) -> tuple[float, Tensor | None]:
+        perm, alloc = self._best_order(total.N)
+        return self._elbo_of(total) - float(alloc_elbo(total.N, self.gamma0)) + alloc, perm
+
+    def _permute(self, perm: Tensor) -> None:
+        self._set_fixed(lambda m: m.select(perm))
+        for b in self._batches:
+            b.r = b.r[:, perm]
+            b.stats = b.stats.select(perm)
+        self._ids = [self._ids[i] for i in perm.tolist()]
+
+    def _new_ids(self, n: int) -> list[int]:
+        out = list(range(self._next_id, self._next_id + n))
+        self._next_id += n
+        return out
+
+    # ------------------------------------------------------------------ the fitting engine
+    def _local(self, b: _Batch, post: Posterior) -> None:
+        logits = local_logits(b.z, b.z2, local_terms(post))
+        b.r = torch.softmax(logits, 1)
+        b.stats = Stats.from_resp(b.z, b.z2, b.r)
+
+    def _pass(self) -> None:
+        for b in self._batches:
+            self._local(b, global_step(self._total(), self._prior, self.gamma0))
+
+    def _init_batches(self, z: Tensor, z2: Tensor, warm: list[Stats]) -> None:
+        n = z.shape[0]
+        nb = max(1, math.ceil(n / self.batch_size))
+        perm = torch.randperm(n, generator=self._gen).to(self.device)
+        if self.n_components == 0:
+            k0 = min(self.init_components, self.max_components, n)
+            if k0 > 1:
+                sub = perm[: min(n, 20000)]
+                centers = kmeans_pp(z[sub], k0, self._gen)
+                lab = sq_distances(z, centers).argmin(1)
+                k0 = centers.shape[0]
+            else:
+                lab = torch.zeros(n, dtype=torch.int64, device=self.device)
+            r_all = torch.zeros(n, k0, dtype=torch.float64, device=self.device)
+            r_all.scatter_(1, lab[:, None], 1.0)
+            self._ids = self._new_ids(k0)
+            d = self._fmap.out_dim
+            self._frozen = Stats.zeros(k0, d, self.device, with_c=True)
+            self._task = None
+            rs = None
+        else:
+            post = global_step(_sum(warm), self._prior, self.gamma0)
+            terms = local_terms(post)
+            rs = terms
+        self._batches = []
+        for idx in torch.tensor_split(perm, nb):
+            zb, z2b = z[idx], z2[idx]
+            if rs is None:
+                r = r_all[idx]
+            else:
+                r = torch.softmax(local_logits(zb, z2b, rs), 1)
+            self._batches.append(_Batch(zb, z2b, r, Stats.from_resp(zb, z2b, r)))
+
+    def _run(self, z: Tensor, z2: Tensor, n_laps: int, warm: list[Stats]) -> Stats:
+        """Laps of memoVB over ``z`` (the active memo) with moves; returns its statistics."""
+        self._init_batches(z, z2, warm)
+        fail: dict[int, float] = {}
+        last = None
+        try:
+            for lap in range(n_laps):
+                if lap > 0:
+                    self._pass()
+                self._lap += 1
+                accepted = 0
+                pending = False
+                if lap < n_laps - 2:
+                    if self.births:
+                        acc, pending = self._do_births(fail)
+                        accepted += acc
+                    if self.merges:
+                        accepted += self._do_merges()
+                    if self.deletes:
+                        accepted += self._do_deletes()
+                self._sort()
+                cur = self._elbo_of(self._total())
+                self._trace.append((self._lap, cur))
+                if (
+                    last is not None and accepted == 0 and not pending
+                    and abs(cur - last) <= self.tol * abs(cur)
+                ):
+                    break
+                last = cur
+            out = Stats.zeros(self.n_components, self._fmap.out_dim, self.device, with_c=True)
+            for b in self._batches:
+                out = out + Stats.from_resp(b.z, b.z2, b.r, with_c=True)
+            return out
+        finally:
+            self._batches = []
+
+    def _sort(self) -> None:
+        perm, _ = self._best_order(self._total().N)
+        if perm is not None:
+            self._permute(perm)
+
+    def _record(self, kind: str, gain: float, new_elbo: float, ids: list[int]) -> None:
+        self._history.append(Move(kind, self._lap, self._task_index, gain, new_elbo, tuple(ids)))
+
+    # ------------------------------------------------------------------ births
+    def _do_births(self, fail: dict[int, float]) -> tuple[int, bool]:
+        act = _sum([b.stats for b in self._batches])
+        order = torch.argsort(act.N, descending=True).tolist()
+        cands = []
+        for k in order:
+            nk = float(act.N[k])
+            if nk < self.min_birth_size:
+                break
+            f = fail.get(self._ids[k])
+            if f is not None and 0.9 * f <= nk <= 1.1 * f:
+                continue
+            cands.append(self._ids[k])
+        if not cands:
+            return 0, False
+        tried = cands[: self.births_per_lap]
+        cur = self._elbo_of(self._total())
+        accepted = 0
+        for cid in tried:
+            room = self.max_components - self.n_components
+            if room < 1:
+                break
+            k = self._ids.index(cid)
+            res = self._propose_birth(k, min(self.birth_children, room + 1))
+            if res is None:
+                fail[cid] = float(_sum([b.stats for b in self._batches]).N[k])
+                continue
+            new_r, new_stats, n_new = res
+            old = ([b.r for b in self._batches], [b.stats for b in self._batches],
+                   [getattr(self, n) for n in self._fixed_names])
+            for b, r, s in zip(self._batches, new_r, new_stats, strict=True):
+                b.r, b.stats = r, s
+            self._set_fixed(lambda m, n_new=n_new: m.append(n_new))
+            new, perm = self._elbo_best_order(self._total())
+            if new > cur:
+                children = self._new_ids(n_new)
+                self._ids = self._ids + children
+                if perm is not None:
+                    self._permute(perm)
+                new = self._elbo_of(self._total())
+                self._record("birth", new - cur, new, [cid] + children)
+                cur = new
+                accepted += 1
+            else:
+                for b, r, s in zip(self._batches, old[0], old[1], strict=True):
+                    b.r, b.stats = r, s
+                for name, m in zip(self._fixed_names, old[2], strict=True):
+                    setattr(self, name, m)
+                fail[cid] = float(_sum([b.stats for b in self._batches]).N[k])
+        return accepted, len(cands) > len(tried)
+
+    def _propose_birth(self, k: int, n_children: int):
+        rows, xs, x2s, ws = [], [], [], []
+        for b in self._batches:
+            idx = (b.r[:, k] > 1e-6).nonzero().squeeze(1)
+            rows.append(idx)
+            xs.append(b.z[idx])
+            x2s.append(b.z2[idx])
+            ws.append(b.r[idx, k])
+        x, x2, w = torch.cat(xs), torch.cat(x2s), torch.cat(ws)
+        if float(w.sum()) < self.min_birth_size:
+            return None
+        fixed = self._fixed()
+        fixed0 = None
+        first = None
+        if fixed:
+            fs = _sum(fixed)
+            if float(fs.N[k]) > 1e-8:
+                fixed0 = Stats(fs.N[k], fs.Sx[k], fs.Sxx[k], fs.H[k])
+                first = fs.Sx[k] / fs.N[k]
+        s = restricted_split(x, x2, w, self._prior, self.gamma0, n_children, self._gen,
+                             fixed0=fixed0, first=first)
+        j = s.shape[1]
+        if j < 2:
+            return None
+        new_r, new_stats = [], []
+        off = 0
+        for b, idx in zip(self._batches, rows, strict=True):
+            m = idx.numel()
+            sb = s[off: off + m]
+            off += m
+            kb = b.r.shape[1]
+            r = torch.cat([b.r, torch.zeros(b.r.shape[0], j - 1, dtype=b.r.dtype,
+                                            device=b.r.device)], 1)
+            wk = b.r[idx, k][:, None]
+            r[idx, k] = (wk * sb[:, :1]).squeeze(1)
+            r[idx, kb:] = wk * sb[:, 1:]
+            new_r.append(r)
+            new_stats.append(_row_update(b, idx, r[idx], j - 1))
+        return new_r, new_stats, j - 1
+
+    # ------------------------------------------------------------------ merges
+    def _do_merges(self) -> int:
+        if self.n_components < 2:
+            return 0
+        fixed = self._fixed()
+        total = self._total()
+        k = total.K
+        c = torch.zeros(k, k, dtype=torch.float64, device=self.device)
+        for m in fixed:
+            if m.C is not None:
+                c += m.C
+        from dell_rl.dpmm.stats import entropy_correction
+
+        for b in self._batches:
+            c += entropy_correction(b.r)
+        g = merge_pair_gains(total, c, self._prior, self.gamma0)
+        flat = g.flatten()
+        ncand = min(flat.numel(), max(8, 3 * k))
+        vals, idx = flat.topk(ncand)
+        pairs = [(self._ids[i // k], self._ids[i % k]) for v, i in zip(vals.tolist(), idx.tolist(),
+                                                                     strict=True) if v > 0.0]
+        used: set[int] = set()
+        cur = self._elbo_of(total)
+        accepted = 0
+        for a_id, b_id in pairs:
+            if a_id in used or b_id in used:
+                continue
+            ja, jb = self._ids.index(a_id), self._ids.index(b_id)
+            tot = self._total()
+            keep, gone = (ja, jb) if float(tot.N[ja]) >= float(tot.N[jb]) else (jb, ja)
+            fixed_new = [m.merged(keep, gone) for m in self._fixed()]
+            batch_new = []
+            for b in self._batches:
+                r = b.r.clone()
+                r[:, keep] += r[:, gone]
+                r = torch.cat([r[:, :gone], r[:, gone + 1:]], 1)
+                kk = keep if keep < gone else keep - 1
+                st = b.stats.merged(keep, gone)
+                st.H[kk] = -torch.special.xlogy(r[:, kk], r[:, kk]).sum()
+                batch_new.append((r, st))
+            prop = _sum(fixed_new + [s for _, s in batch_new])
+            new, perm = self._elbo_best_order(prop)
+            if new > cur:
+                names = [n for n in self._fixed_names if getattr(self, n) is not None]
+                for n, m in zip(names, fixed_new, strict=True):
+                    setattr(self, n, m)
+                for b, (r, st) in zip(self._batches, batch_new, strict=True):
+                    b.r, b.stats = r, st
+                kept_id, gone_id = self._ids[keep], self._ids[gone]
+                del self._ids[gone]
+                if perm is not None:
+                    self._permute(perm)
+                new = self._elbo_of(self._total())
+                self._record("merge", new - cur, new, [kept_id, gone_id])
+                cur = new
+                used.update((a_id, b_id))
+                accepted += 1
+        return accepted
+
+    # ------------------------------------------------------------------ deletes
+    def _do_deletes(self) -> int:
+        if self.n_components < 2 or not self._batches:
+            return 0
+        act = _sum([b.stats for b in self._batches])
+        fixed = self._fixed()
+        fixed_n = _sum(fixed).N if fixed else torch.zeros_like(act.N)
+        limit = max(float(self.min_birth_size), 0.02 * float(act.N.sum()))
+        cand = [(float(act.N[i]), self._ids[i]) for i in range(act.K)
+                if float(fixed_n[i]) < 1e-8 and float(act.N[i]) < limit]
+        cand.sort()
+        cur = self._elbo_of(self._total())
+        accepted = 0
+        for _, cid in cand[:4]:
+            if self.n_components < 2:
+                break
+            k = self._ids.index(cid)
+            terms = local_terms(global_step(self._total(), self._prior, self.gamma0))
+            const = terms.const.clone()
+            const[k] = float("-inf")
+            terms = terms._replace(const=const)
+            keep = torch.tensor([i for i in range(self.n_components) if i != k], device=self.device)
+            batch_new = []
+            for b in self._batches:
+                r = b.r.clone()
+                rows = (r[:, k] > 0).nonzero().squeeze(1)
+                st = b.stats
+                if rows.numel():
+                    soft = torch.softmax(local_logits(b.z[rows], b.z2[rows], terms), 1)
+                    r[rows] += r[rows, k: k + 1] * soft
+                    r[rows, k] = 0.0
+                    st = _row_update(b, rows, r[rows], 0)
+                batch_new.append((r[:, keep], st.select(keep)))
+            fixed_new = [m.select(keep) for m in self._fixed()]
+            new, perm = self._elbo_best_order(_sum(fixed_new + [s for _, s in batch_new]))
+            if new > cur:
+                names = [n for n in self._fixed_names if getattr(self, n) is not None]
+                for n, m in zip(names, fixed_new, strict=True):
+                    setattr(self, n, m)
+                for b, (r, st) in zip(self._batches, batch_new, strict=True):
+                    b.r, b.stats = r, st
+                del self._ids[k]
+                if perm is not None:
+                    self._permute(perm)
+                new = self._elbo_of(self._total())
+                self._record("delete", new - cur, new, [cid])
+                cur = new
+                accepted += 1
+        return accepted
+
+    # ------------------------------------------------------------------ public fitting API
+    def fit(self, x, n_laps: int = 50) -> DPMM:
+        """Fit on ``x [n, dim]``, the whole data of the current task.
+
+        Keeps the frozen memo (past tasks, streamed batches) and every component; rebuilds the
+        current task's memo from ``x``. Calling ``fit`` again on the same ``x`` continues.
+        Stops early once a lap accepts no move and the ELBO changes by less than ``tol``.
+        """
+        x = self._rows(x, allow_empty=False)
+        if int(n_laps) < 1:
+            raise ValueError(f"n_laps must be >= 1, got {n_laps}")
+        self._setup(x)
+        z, z2 = self._z(x)
+        warm = self._stored()
+        self._fixed_names = ["_frozen"]
+        task_before = self._task
+        self._task = None
+        try:
+            self._task = self._run(z, z2, int(n_laps), warm)
+        except BaseException:
+            if self._task is None:
+                self._task = task_before
+            raise
+        finally:
+            self._fixed_names = []
+        return self
+
+    def partial_fit(self, batch, n_laps: int = 5) -> DPMM:
+        """Stream one batch: fit it for ``n_laps`` laps, then freeze its statistics.
+
+        Births are judged on the batch; the batch's data is not kept. An empty batch is a no-op.
+        """
+        x = self._rows(batch, name="batch")
+        if x.shape[0] == 0:
+            return self
+        self._setup(x)
+        z, z2 = self._z(x)
+        warm = self._stored()
+        self._fixed_names = ["_frozen", "_task"]
+        try:
+            stats = self._run(z, z2, max(1, int(n_laps)), warm)
+        finally:
+            self._fixed_names = []
+        self._frozen = self._frozen + stats
+        return self
+
+    def end_task(self) -> DPMM:
+        """Fold the current task's memo into the frozen past memo (no data is kept)."""
+        if self._task is not None:
+            self._frozen = self._task if self._frozen is None else self._frozen + self._task
+            self._task = None
+        self._task_index += 1
+        return self
+
+    # ------------------------------------------------------------------ inference
+    def _posterior(self) -> Posterior:
+        self._require_fitted()
+        return global_step(self._state_total(), self._prior, self.gamma0)
+
+    def _logits(self, x) -> Tensor:
+        x = self._rows(x)
+        z, z2 = self._z(x)
+        return local_logits(z, z2, local_terms(self._posterior()))
+
+    def predict_proba(self, x) -> Tensor:
+        """Responsibilities ``[n, K]`` (columns in the order of :meth:`components`)."""
+        return torch.softmax(self._logits(x), 1)
+
+    def predict(self, x) -> Tensor:
+        """Stable component id of the most responsible component, ``int64 [n]``."""
+        ids = self.ids.to(self.device)
+        return ids[self._logits(x).argmax(1)]
+
+    def score_samples(self, x) -> Tensor:
+        """Log density of the posterior predictive (Student-t mixture) at ``x``, ``[n]``.
+
+        In input units when there is no projection; in projected units otherwise.
+        """
+        x = self._rows(x)
+        z, _ = self._z(x)
+        post = self._posterior()
+        k, d = post.mean.shape
+        logw = torch.log(post.a / (post.a + post.b))
+        logw = logw + torch.cumsum(torch.log(post.b / (post.a + post.b)), 0) - torch.log(
+            post.b / (post.a + post.b))
+        nu = post.nu[:, None]
+        s2 = post.beta * (post.kappa[:, None] + 1) / (post.kappa[:, None] * post.nu[:, None])
+        lg = torch.special.gammaln
+        const = (lg(0.5 * (nu + 1)) - lg(0.5 * nu) - 0.5 * torch.log(nu * math.pi * s2)).sum(1)
+        out = torch.empty(z.shape[0], dtype=torch.float64, device=self.device)
+        rows = max(1, 2**24 // max(1, k * d))
+        for i in range(0, z.shape[0], rows):
+            zz = z[i: i + rows, None, :]
+            q = torch.log1p((zz - post.mean) ** 2 / (nu * s2))
+            lp = const - (0.5 * (nu + 1) * q).sum(2)
+            out[i: i + rows] = torch.logsumexp(lp + logw, 1)
+        if self._fmap.projection is None:
+            out += self._fmap.log_det()
+        return out
+
+    def sample(self, n: int) -> tuple[Tensor, Tensor]:
+        """Draw ``n`` points (input space) and the ids of the components that generated them."""
+        self._require_fitted()
+        post = self._posterior()
+        w = torch.exp(expected_log_pi(post.a, post.b))
+        w = (post.a / (post.a + post.b)) * torch.exp(
+            torch.cumsum(torch.log(post.b / (post.a + post.b)), 0)
+            - torch.log(post.b / (post.a + post.b)))
+        comp = torch.multinomial((w / w.sum()).cpu(), int(n), replacement=True, generator=self._gen)
+        eps = torch.randn(int(n), post.mean.shape[1], generator=self._gen, dtype=torch.float64)
+        comp, eps = comp.to(self.device), eps.to(self.device)
+        z = post.mean[comp] + eps * torch.sqrt(post.beta[comp] / post.nu[comp, None])
+        return self._fmap.inverse_mean(z), self.ids.to(self.device)[comp]
+
+    def components(self) -> Components:
+        """Ids, weights ``E[pi]``, means and diagonal variances (input space), soft counts."""
+        post = self._posterior()
+        frac = post.b / (post.a + post.b)
+        w = (post.a / (post.a + post.b)) * torch.exp(torch.cumsum(torch.log(frac), 0) - torch.log(frac))
+        return Components(
+            self.ids.to(self.device), w, self._fmap.inverse_mean(post.mean),
+            self._fmap.inverse_variance(post.beta / post.nu[:, None]), self._state_total().N.clone(),
+        )
+
+    def elbo(self) -> float:
+        """ELBO of the stored memos (frozen + current task)."""
+        self._require_fitted()
+        return self._elbo_of(self._state_total())
+
+    # ------------------------------------------------------------------ persistence
+    def _config(self) -> dict:
+        pv = self.prior_variance
+        return dict(
+            dim=self.dim, gamma0=self.gamma0, kappa0=self.kappa0, nu0=self.nu0,
+            prior_variance=pv.clone() if isinstance(pv, Tensor) else pv,
+            max_components=self.max_components, init_components=self.init_components,
+            births=self.births, merges=self.merges, deletes=self.deletes,
+            birth_children=self.birth_children, births_per_lap=self.births_per_lap,
+            min_birth_size=self.min_birth_size, projection_dim=self.projection_dim,
+            standardize=self.standardize, batch_size=self.batch_size, tol=self.tol,
+            device=str(self.device), seed=self.seed,
+        )
+
+    def state_dict(self) -> dict:
+        """Everything needed to predict and to continue fitting identically (CPU tensors)."""
+        return {
+            "version": _STATE_VERSION,
+            "config": self._config(),
+            "feature_map": None if self._fmap is None else self._fmap.state(),
+            "prior": None if self._prior is None else {
+                "mean": self._prior.mean.cpu().clone(), "beta": self._prior.beta.cpu().clone(),
+                "kappa": self._prior.kappa, "nu": self._prior.nu},
+            "ids": list(self._ids),
+            "next_id": self._next_id,
+            "frozen": None if self._frozen is None else self._frozen.state(),
+            "task": None if self._task is None else self._task.state(),
+            "history": [m.as_dict() for m in self._history],
+            "trace": [[float(a), float(b)] for a, b in self._trace],
+            "lap": self._lap,
+            "task_index": self._task_index,
+            "rng": self._gen.get_state().clone(),
+        }
+
+    def load_state_dict(self, state: dict) -> DPMM:
+        """Restore a :meth:`state_dict` (config included) onto this model's device."""
+        if not isinstance(state, dict) or state.get("version") != _STATE_VERSION:
+            raise ValueError(
+                f"not a DPMM state (expected a dict with version={_STATE_VERSION}, got "
+                f"{type(state).__name__} version={getattr(state, 'get', lambda _k: None)('version')})")
+        cfg = dict(state["config"])
+        cfg.pop("device", None)
+        if int(cfg["dim"]) != self.dim:
+            raise ValueError(f"state has dim={cfg['dim']}, this model has dim={self.dim}")
+        self.__init__(**cfg, device=self.device)
+        dev = self.device
+        if state["feature_map"] is not None:
+            self._fmap = FeatureMap.from_state(state["feature_map"], dev)
+        if state["prior"] is not None:
+            p = state["prior"]
+            self._prior = NormalGammaPrior(p["mean"].to(dev, torch.float64), float(p["kappa"]),
+                                           float(p["nu"]), p["beta"].to(dev, torch.float64))
+        self._ids = [int(i) for i in state["ids"]]
+        self._next_id = int(state["next_id"])
+        self._frozen = None if state["frozen"] is None else Stats.from_state(state["frozen"], dev)
+        self._task = None if state["task"] is None else Stats.from_state(state["task"], dev)
+        self._history = [Move.from_dict(m) for m in state["history"]]
+        self._trace = [(int(a), float(b)) for a, b in state["trace"]]
+        self._lap = int(state["lap"])
+        self._task_index = int(state["task_index"])
+        self._gen.set_state(state["rng"])
+        return self
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the state to ``path`` atomically (temporary file in the same folder, rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(self.state_dict(), f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device | None = None) -> DPMM:
+        """Load a model written by :meth:`save` (onto ``device``, default: the saved one)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no DPMM state at {path}")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # corrupt or foreign file
+            raise ValueError(f"{path} is not a readable DPMM state: {e}") from e
+        if not isinstance(state, dict) or "config" not in state:
+            raise ValueError(f"{path} is not a DPMM state file")
+        dev = device if device is not None else state["config"].get("device", "cpu")
+        model = cls(dim=int(state["config"]["dim"]), device=dev)
+        return model.load_state_dict(state)
+
+    def __repr__(self) -> str:
+        return (f"DPMM(dim={self.dim}, n_components={self.n_components}, gamma0={self.gamma0}, "
+                f"task_index={self._task_index})")

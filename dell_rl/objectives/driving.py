@@ -1,0 +1,255 @@
+"""The training losses of the driving models, in torchrl's ``LossModule`` style.
+
+* :class:`DeLLLoss`: ``L = L_sem + L_det + L_traj + L_speed`` (paper eq. 6–9), with the
+  anchor trajectory loss of :func:`~dell_rl.objectives.trajectory.anchor_trajectory_loss`
+  (when the model's evolutionary decoder is switched off, ``L_traj`` is the baseline's L1).
+* :class:`BaselineLoss`: L1 on the waypoints plus the same semantic, detection and speed terms.
+
+The output TensorDict holds the four terms ``loss_sem``, ``loss_det``, ``loss_traj``,
+``loss_speed`` (each multiplied by its coefficient; summing every ``loss_*`` entry, as torchrl's
+trainers do, gives ``L``) and detached diagnostics that do *not* start with ``loss``, so they
+are never summed twice: ``det_heatmap``, ``det_offset``, ``det_size``, ``det_yaw``,
+``traj_prob``, ``traj_best``, ``traj_weighted`` (DeLL), ``ade`` (waypoint ADE, m) and
+``speed_accuracy``.
+
+The paper's first stage trains with the auxiliary losses only: set ``traj_coef`` and
+``speed_coef`` to 0 (those terms are then not computed) or use ``aux_only=True``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torch.nn import functional as F
+from torchrl.objectives.common import LossModule
+
+from dell_rl.data import keys
+from dell_rl.modules import BaselineModel, DeLLModel, outputs, semantic_grid_size
+from dell_rl.objectives.aux import centernet_targets, detection_loss, semantic_loss, speed_loss
+from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error
+
+__all__ = ["BaselineLoss", "DeLLLoss", "total_loss"]
+
+
+def total_loss(losses: TensorDictBase) -> torch.Tensor:
+    """Sum of the ``loss_*`` entries of a loss output (what the optimizer minimises)."""
+    terms = [v for k, v in losses.items() if isinstance(k, str) and k.startswith("loss")]
+    return torch.stack(terms).sum()
+
+
+class _DrivingLoss(LossModule):
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (defaults: :mod:`dell_rl.data.keys`).
+
+        Attributes:
+            waypoints: expert waypoints ``[10, 2]``. Defaults to ``("expert", "waypoints")``.
+            target_speed: expert target-speed class ``[]`` or ``[1]``.
+                Defaults to ``("expert", "target_speed")``.
+            bev_semantic: BEV semantic labels. Defaults to ``("aux", "bev_semantic")``.
+            boxes: agent boxes ``[M, 7]``. Defaults to ``("aux", "boxes")``.
+            boxes_mask: valid boxes ``[M]``. Defaults to ``("aux", "boxes_mask")``.
+        """
+
+        waypoints: NestedKey = keys.EXPERT_WAYPOINTS
+        target_speed: NestedKey = keys.EXPERT_TARGET_SPEED
+        bev_semantic: NestedKey = keys.AUX_BEV_SEMANTIC
+        boxes: NestedKey = keys.AUX_BOXES
+        boxes_mask: NestedKey = keys.AUX_BOXES_MASK
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    model: BaselineModel
+    model_params: TensorDictParams
+    target_model_params: TensorDictParams
+
+    def __init__(
+        self,
+        model: BaselineModel,
+        *,
+        sem_coef: float = 1.0,
+        det_coef: float = 1.0,
+        traj_coef: float = 1.0,
+        speed_coef: float = 1.0,
+        aux_only: bool = False,
+    ) -> None:
+        if not isinstance(model, BaselineModel):
+            raise TypeError(
+                f"{type(self).__name__} needs a dell_rl.modules BaselineModel/DeLLModel, got "
+                f"{type(model).__name__}"
+            )
+        super().__init__()
+        self._in_keys = None
+        self.spec = model.spec
+        self.grid = semantic_grid_size(model.spec)
+        self.convert_to_functional(model, "model")
+        self.sem_coef, self.det_coef = float(sem_coef), float(det_coef)
+        self.traj_coef = 0.0 if aux_only else float(traj_coef)
+        self.speed_coef = 0.0 if aux_only else float(speed_coef)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _set_in_keys(self):
+        t = self.tensor_keys
+        self._in_keys = list(dict.fromkeys([
+            *self.model.in_keys, t.waypoints, t.target_speed, t.bev_semantic, t.boxes,
+            t.boxes_mask,
+        ]))
+
+    def set_keys(self, **kwargs) -> None:
+        super().set_keys(**kwargs)
+        self._in_keys = None
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        pred = td.get(keys.MODEL_WAYPOINTS)
+        return F.l1_loss(pred, target), {}
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Run the model on ``tensordict`` and return the loss terms (see the module docs)."""
+        td = tensordict.copy()
+        if td.batch_dims != 1:
+            td = td.reshape(-1)
+        t = self.tensor_keys
+        with self.model_params.to_module(self.model):
+            td = self.model(td)
+        out = {}
+        aux_on = self.model.compute_aux
+        if self.sem_coef or self.det_coef:
+            if not aux_on:
+                raise RuntimeError(
+                    "the model's compute_aux is off but the loss has auxiliary terms; "
+                    "set model.compute_aux = True or sem_coef = det_coef = 0"
+                )
+        if self.sem_coef:
+            out["loss_sem"] = self.sem_coef * semantic_loss(
+                td.get(outputs.MODEL_BEV_SEMANTIC_LOGITS), td.get(t.bev_semantic)
+            )
+        if self.det_coef:
+            targets = centernet_targets(td.get(t.boxes).float(), td.get(t.boxes_mask), self.spec,
+                                        self.grid)
+            det = detection_loss(
+                td.get(outputs.MODEL_DET_HEATMAP), td.get(outputs.MODEL_DET_OFFSET),
+                td.get(outputs.MODEL_DET_SIZE), td.get(outputs.MODEL_DET_YAW), targets,
+            )
+            out["loss_det"] = self.det_coef * sum(det.values())
+            out.update({f"det_{k}": v.detach() for k, v in det.items()})
+        target = td.get(t.waypoints).float()
+        if self.traj_coef:
+            traj, extra = self._traj_terms(td, target)
+            out["loss_traj"] = self.traj_coef * traj
+            out.update({k: v.detach() for k, v in extra.items()})
+        logits = td.get(keys.MODEL_TARGET_SPEED_LOGITS)
+        speed_target = td.get(t.target_speed)
+        if self.speed_coef:
+            out["loss_speed"] = self.speed_coef * speed_loss(logits, speed_target)
+        with torch.no_grad():
+            out["ade"] = average_displacement_error(td.get(keys.MODEL_WAYPOINTS), target)
+            st = speed_target.long().reshape(logits.shape[:-1])
+            out["speed_accuracy"] = (logits.argmax(-1) == st).float().mean()
+        td_out = TensorDict(out, batch_size=[])
+        self._clear_weakrefs(tensordict, td_out, "model_params")
+        return td_out
+
+
+class BaselineLoss(_DrivingLoss):
+    """TF++-style loss: L1 waypoints + BEV semantic CE + CenterNet + target-speed CE.
+
+    Args:
+        model: a :class:`~dell_rl.modules.BaselineModel` (or any model of
+            :mod:`dell_rl.modules`; its waypoints get the L1 loss).
+
+    Keyword Args:
+        sem_coef, det_coef, traj_coef, speed_coef: multipliers of the four terms (a zero
+            coefficient drops the term from the output).
+        aux_only: the first stage of the paper's protocol: ``traj_coef = speed_coef = 0``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from dell_rl.data import keys
+        >>> from dell_rl.modules import BaselineModel, ModelConfig
+        >>> from dell_rl.objectives import BaselineLoss, total_loss
+        >>> loss = BaselineLoss(BaselineModel(ModelConfig.from_size("tiny")))
+        >>> b = 2
+        >>> data = TensorDict({
+        ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
+        ...     keys.OBS_EGO: torch.zeros(b, 12), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
+        ...     keys.EXPERT_TARGET_SPEED: torch.zeros(b, dtype=torch.long),
+        ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
+        ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),
+        ...     keys.AUX_BOXES_MASK: torch.zeros(b, 16, dtype=torch.bool)}, [b])
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith("loss"))
+        ['loss_det', 'loss_sem', 'loss_speed', 'loss_traj']
+        >>> total_loss(out).backward()
+    """
+
+
+class DeLLLoss(_DrivingLoss):
+    """DeLL loss: ``L_sem + L_det + L_traj + L_speed`` (eq. 6) with the anchor ``L_traj``.
+
+    Args:
+        model: a :class:`~dell_rl.modules.DeLLModel`; its trajectory knowledge space needs
+            active anchors when the evolutionary decoder is on.
+
+    Keyword Args:
+        temperature: ``τ`` of ``Y_probs`` and ``Ŷ_probs`` (default: the model's).
+        sem_coef, det_coef, traj_coef, speed_coef, aux_only: as for :class:`BaselineLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from dell_rl.data import keys
+        >>> from dell_rl.modules import DeLLModel, ModelConfig
+        >>> from dell_rl.objectives import DeLLLoss, total_loss
+        >>> model = DeLLModel(ModelConfig.from_size("tiny"))
+        >>> model.trajectory_space.set_anchors(torch.randn(6, 10, 2))
+        >>> loss = DeLLLoss(model)
+        >>> b = 2
+        >>> data = TensorDict({
+        ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
+        ...     keys.OBS_EGO: torch.zeros(b, 12), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
+        ...     keys.EXPERT_TARGET_SPEED: torch.zeros(b, 1, dtype=torch.long),
+        ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
+        ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),
+        ...     keys.AUX_BOXES_MASK: torch.zeros(b, 16, dtype=torch.bool)}, [b])
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith(("loss", "traj")))
+        ['loss_det', 'loss_sem', 'loss_speed', 'loss_traj', 'traj_best', 'traj_prob', 'traj_weighted']
+        >>> total_loss(out).backward()
+    """
+
+    def __init__(self, model: DeLLModel, *, temperature: float | None = None, **kwargs) -> None:
+        if not isinstance(model, DeLLModel):
+            raise TypeError(
+                f"DeLLLoss needs a DeLLModel, got {type(model).__name__}; use BaselineLoss for "
+                "the baseline"
+            )
+        super().__init__(model, **kwargs)
+        self.temperature = float(model.cfg.temperature if temperature is None else temperature)
+        self.evolutionary = model.trajectory_decoder is not None
+
+    def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        if not self.evolutionary:
+            return super()._traj_terms(td, target)
+        terms = anchor_trajectory_loss(
+            td.get(outputs.MODEL_TRAJECTORY_CANDIDATES), td.get(keys.MODEL_ANCHOR_LOGITS),
+            td.get(outputs.MODEL_ANCHOR_MASK), target, self.temperature,
+        )
+        return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}

@@ -1,0 +1,74 @@
+"""The anchor trajectory loss of DeLL (paper eq. 7–9).
+
+``L_traj = L_prob + L_best + L_weighted`` with, for candidates ``Ŷ_trajs`` (anchors + offsets)
+and the expert trajectory ``Y``:
+
+* ``Y_probs = softmax(−‖Ŷ_trajs − Y‖₂ / τ)`` over the active anchors (a target, no gradient);
+* ``L_prob = KL(Y_probs ‖ Ŷ_probs)`` with ``Ŷ_probs = softmax(logits / τ)``;
+* ``L_best = SmoothL1(Ŷ_trajs[k*] − Y)``, ``k*`` the candidate closest to ``Y``;
+* ``L_weighted = Σ_k Y_probs[k] · SmoothL1(Ŷ_trajs[k] − Y)``.
+
+SmoothL1 is averaged over the 20 coordinates (metres, ``beta = 1``); everything is averaged
+over the batch. Inactive anchor rows (``mask`` false) take no part.
+
+Example:
+    >>> import torch
+    >>> from dell_rl.objectives.trajectory import anchor_trajectory_loss
+    >>> target = torch.zeros(2, 10, 2)
+    >>> cands = torch.stack([torch.zeros(2, 20), torch.full((2, 20), 5.0)], dim=1)
+    >>> logits = torch.tensor([[10.0, 0.0], [10.0, 0.0]])
+    >>> mask = torch.ones(2, 2, dtype=torch.bool)
+    >>> terms = anchor_trajectory_loss(cands, logits, mask, target, temperature=1.0)
+    >>> sorted(terms), float(terms["best"])
+    (['best', 'prob', 'weighted'], 0.0)
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn import functional as F
+
+from dell_rl.data import keys
+
+__all__ = ["anchor_trajectory_loss", "average_displacement_error"]
+
+
+def average_displacement_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean Euclidean distance (m) between waypoints ``[..., 10, 2]``."""
+    return (pred - target).norm(dim=-1).mean()
+
+
+def anchor_trajectory_loss(
+    candidates: torch.Tensor,
+    logits: torch.Tensor,
+    mask: torch.Tensor,
+    target: torch.Tensor,
+    temperature: float = 1.0,
+) -> dict[str, torch.Tensor]:
+    """``prob``, ``best`` and ``weighted`` terms of eq. 7–9.
+
+    Args:
+        candidates: ``[B, K, 20]`` candidate trajectories (``model/trajectory_candidates``).
+        logits: ``[B, K]`` selection logits (``model/anchor_logits``; ``-inf`` where inactive).
+        mask: ``[B, K]`` or ``[K]`` bool, active rows.
+        target: ``[B, 10, 2]`` or ``[B, 20]`` expert waypoints.
+        temperature: ``τ``.
+    """
+    b, k, _ = candidates.shape
+    target = target.reshape(b, 1, keys.NUM_WAYPOINTS * 2).to(candidates.dtype)
+    mask = mask.expand(b, k) if mask.ndim == 1 else mask
+    if not bool(mask.any(-1).all()):
+        raise ValueError("anchor_trajectory_loss: a sample has no active anchor")
+    dist = (candidates - target).norm(dim=-1)  # [B, K]
+    neg_inf = torch.finfo(candidates.dtype).min
+    with torch.no_grad():
+        y_log = (-dist / temperature).masked_fill(~mask, float("-inf")).log_softmax(-1)
+        y_probs = y_log.exp()
+    pred_log = (logits / temperature).masked_fill(~mask, float("-inf")).log_softmax(-1)
+    kl = torch.where(mask, y_probs * (y_log - pred_log), torch.zeros_like(dist)).sum(-1)
+    per_cand = F.smooth_l1_loss(
+        candidates, target.expand(b, k, -1), reduction="none"
+    ).mean(-1)  # [B, K]
+    best = per_cand.gather(1, dist.masked_fill(~mask, -neg_inf).argmin(-1, keepdim=True))
+    weighted = (y_probs * per_cand.masked_fill(~mask, 0.0)).sum(-1)
+    return {"prob": kl.mean(), "best": best.mean(), "weighted": weighted.mean()}
