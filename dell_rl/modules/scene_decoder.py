@@ -4,7 +4,10 @@ As in TransFuser++ (``team_code``): the 8×8 BEV map is flattened to 64 tokens w
 positional embedding, one more token encodes the ego state (speed, target point and the rest of
 ``obs/ego``, normalised by :data:`~dell_rl.modules.backbone.EGO_SCALES`), and a pre-norm
 ``nn.TransformerDecoder`` with 11 learnable queries (10 waypoints + 1 target speed) pools
-them into the fused scene representation.
+them into the fused scene representation. The ego embedding is also added to every query
+(a small departure from TF++: the ego speed and target point decide most of a highway plan, and
+conditioning the queries on them makes that information available from the first step on
+instead of only through attention to one memory token among 65).
 
 Example:
     >>> import torch
@@ -46,6 +49,6 @@ class SceneDecoder(nn.Module):
 
     def forward(self, bev_map: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         tokens = bev_map.flatten(2).transpose(1, 2) + self.bev_pos
-        ego_tok = self.ego(normalize_ego(ego)).unsqueeze(1) + self.ego_pos
-        memory = torch.cat([tokens, ego_tok], dim=1)
-        return self.decoder(self.queries.expand(bev_map.shape[0], -1, -1), memory)
+        ego_emb = self.ego(normalize_ego(ego)).unsqueeze(1)
+        memory = torch.cat([tokens, ego_emb + self.ego_pos], dim=1)
+        return self.decoder(self.queries + ego_emb, memory)
