@@ -121,6 +121,7 @@ class ExpertPlanner:
     obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it
     stop_onset: float = 0.8
     mandatory_decel: float = 3.0
+    emergency_decel: float = 2.0
 
     def __post_init__(self) -> None:
         if self.controller is None:
@@ -228,6 +229,10 @@ class ExpertPlanner:
     def _choose_lane(self, world: World, lanes: list[_Lane], current: _Lane) -> _Lane:
         best, best_gain = current, 0.0
         acc_current = self._acceleration(world, current, lanes)
+        leader = current.leader()
+        emergency = leader is not None and world.agents[leader[2]].acceleration < -self.emergency_decel
+        if emergency and current.spec.kind == "lane":
+            return current  # brake in lane behind a hard-braking leader; do not swerve
         for lane in lanes:
             if lane is current or not self._reachable(current, lane):
                 continue
