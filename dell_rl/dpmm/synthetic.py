@@ -114,7 +114,7 @@ def trajectory_families(
 
 
 def separated_clusters(
-    n: int, dim: int = 2816, k: int = 30, seed: int = 0, separation: float = 12.0,
+    n: int, dim: int = 2816, k: int = 30, seed: int = 0, separation: float = 30.0,
 ) -> tuple[Tensor, Tensor]:
     """``n`` points from ``k`` Gaussian clusters in ``dim`` dimensions: ``(x float32, label)``.
 
