@@ -27,6 +27,7 @@ from dell_rl.modules.knowledge_space import (
     TrajectoryKnowledgeSpace,
 )
 from dell_rl.modules.model import AUX_OUT_KEYS, BaselineModel, DeLLModel, make_model
+from dell_rl.modules.policy import DrivingPolicy
 from dell_rl.modules.scene_decoder import SceneDecoder
 from dell_rl.modules.trajectory_decoder import (
     OFFSET_SCALE_M,
@@ -50,6 +51,7 @@ __all__ = [
     "BackboneOutput",
     "BaselineModel",
     "DeLLModel",
+    "DrivingPolicy",
     "EvolutionaryTrajectoryDecoder",
     "FeatureKnowledgeSpace",
     "FrontDoorEnhancement",

@@ -166,7 +166,7 @@ class BaselineModel(TensorDictModuleBase):
         lead, fused, writes = self.perceive(tensordict)
         writes.update(self.plan(fused))
         for key, val in writes.items():
-            tensordict.set(key, val.reshape(*lead, *val.shape[1:]))
+            tensordict.set(key, val.reshape(tuple(lead) + tuple(val.shape[1:])))
         return tensordict
 
 

@@ -1,0 +1,121 @@
+"""Shapes and contracts of the building blocks: backbone, aux heads, scene decoder, FFEM/TFEM,
+the evolutionary decoder."""
+
+import pytest
+import torch
+
+from dell_rl.data import keys
+from dell_rl.modules import (
+    FFEM,
+    TFEM,
+    AuxiliaryHeads,
+    EvolutionaryTrajectoryDecoder,
+    ModelConfig,
+    PerceptionBackbone,
+    SceneDecoder,
+    bev_cell_of,
+)
+
+CFG = ModelConfig.from_size("tiny")
+
+
+def test_backbone_aux_and_decoder_shapes(obs):
+    td = obs(3)
+    net = PerceptionBackbone(CFG)
+    out = net(td[keys.OBS_BEV], td[keys.OBS_OBJECTS])
+    assert out.bev_map.shape == (3, CFG.dim, 8, 8)
+    assert out.fusion_attention.shape == (3, 64, 1 + 16)
+    aux = AuxiliaryHeads(CFG)(out.bev_map, out.stage_maps)
+    h = keys.ObservationSpec().shapes()[keys.AUX_BEV_SEMANTIC]
+    assert aux["bev_semantic_logits"].shape == (3, len(keys.BEV_SEMANTIC_CLASSES), *h)
+    for name in ("det_offset", "det_size", "det_yaw"):
+        assert aux[name].shape == (3, 2, *h)
+    assert aux["det_heatmap"].shape == (3, 1, *h)
+    fused = SceneDecoder(CFG)(out.bev_map, td[keys.OBS_EGO])
+    assert fused.shape == (3, 11, CFG.dim)
+
+
+def test_backbone_rejects_wrong_channels():
+    with pytest.raises(ValueError, match="channels"):
+        PerceptionBackbone(CFG)(torch.rand(1, 5, 64, 64), torch.zeros(1, 16, 10))
+
+
+def test_empty_scene_is_finite():
+    out = PerceptionBackbone(CFG)(torch.zeros(2, 7, 64, 64), torch.zeros(2, 16, 10))
+    assert torch.isfinite(out.bev_map).all()
+
+
+def test_bev_cell_matches_the_raster_convention():
+    spec = keys.ObservationSpec()
+    # ego (0, 0): 16 m behind the bottom edge of 64 m, centred laterally
+    row, col = bev_cell_of(torch.tensor(0.0), torch.tensor(0.0), spec, grid=64)
+    assert (float(row), float(col)) == (48.0, 32.0)
+    row, col = bev_cell_of(torch.tensor(47.5), torch.tensor(31.5), spec, grid=64)
+    assert (float(row), float(col)) == (0.5, 0.5)  # far front-left cell
+
+
+@pytest.mark.parametrize("cls, n_tokens, anchor_dim", [(FFEM, 11, 11 * 32), (TFEM, 10, 20)])
+def test_enhancement_masks_inactive_anchors(cls, n_tokens, anchor_dim):
+    torch.manual_seed(0)
+    mod = cls(dim=32, heads=2)
+    x = torch.randn(4, n_tokens, 32)
+    anchors = torch.randn(8, anchor_dim)
+    mask = torch.tensor([True, True, True, False, False, False, False, False])
+    out, gate, attn = mod(x, anchors, mask)
+    assert out.shape == x.shape and gate.shape == x.shape and attn.shape == (4, n_tokens, 8)
+    assert ((gate > 0) & (gate < 1)).all()
+    assert attn[..., 3:].abs().max() == 0 and (attn.sum(-1) <= 1 + 1e-5).all()
+    # content of inactive rows does not matter
+    anchors2 = anchors.clone()
+    anchors2[3:] = 1e3
+    torch.testing.assert_close(mod(x, anchors2, mask)[0], out)
+    # no active anchor at all: finite, and no attention to anchors
+    out0, _, attn0 = mod(x, anchors, torch.zeros(8, dtype=torch.bool))
+    assert torch.isfinite(out0).all() and attn0.abs().max() == 0
+
+
+def test_evolutionary_decoder_outputs_and_routing():
+    torch.manual_seed(0)
+    dec = EvolutionaryTrajectoryDecoder(32, 2, 1, temperature=0.5, top_k=1)
+    anchors = torch.randn(6, 20) * 5
+    mask = torch.tensor([True, False, True, True, False, True])
+    out = dec(torch.randn(3, 10, 32), anchors, mask)
+    assert out["logits"].shape == (3, 6) and out["offsets"].shape == (3, 6, 20)
+    assert out["logits"][:, ~mask].isinf().all() and out["probs"][:, ~mask].eq(0).all()
+    torch.testing.assert_close(out["probs"].sum(-1), torch.ones(3))
+    # candidates = anchors + offsets on active rows
+    torch.testing.assert_close(out["candidates"][:, mask], anchors[mask] + out["offsets"][:, mask])
+    # top-1 routing executes the most probable candidate
+    best = out["probs"].argmax(-1)
+    torch.testing.assert_close(out["waypoints"].reshape(3, 20), out["candidates"][torch.arange(3), best])
+    assert out["attention"].shape == (3, 6, 10)
+
+
+def test_evolutionary_decoder_top_k_blends():
+    torch.manual_seed(0)
+    dec = EvolutionaryTrajectoryDecoder(32, 2, 1, top_k=3)
+    anchors, mask = torch.randn(4, 20), torch.ones(4, dtype=torch.bool)
+    out = dec(torch.randn(2, 10, 32), anchors, mask)
+    p, i = out["probs"].topk(3, -1)
+    want = (out["candidates"].gather(1, i[..., None].expand(-1, -1, 20)) * (p / p.sum(-1, keepdim=True))[..., None]).sum(1)
+    torch.testing.assert_close(out["waypoints"].reshape(2, 20), want)
+
+
+def test_evolutionary_decoder_without_anchors_says_what_to_do():
+    dec = EvolutionaryTrajectoryDecoder(32, 2, 1)
+    with pytest.raises(RuntimeError, match="refit"):
+        dec(torch.randn(1, 10, 32), torch.zeros(4, 20), torch.zeros(4, dtype=torch.bool))
+
+
+def test_new_anchor_adds_a_token_and_no_parameter():
+    dec = EvolutionaryTrajectoryDecoder(32, 2, 1)
+    n_params = sum(p.numel() for p in dec.parameters())
+    anchors = torch.randn(8, 20)
+    mask = torch.zeros(8, dtype=torch.bool)
+    mask[:3] = True
+    x = torch.randn(2, 10, 32)
+    before = dec(x, anchors, mask)
+    mask[3] = True
+    after = dec(x, anchors, mask)
+    assert sum(p.numel() for p in dec.parameters()) == n_params
+    assert before["logits"][:, 3].isinf().all() and torch.isfinite(after["logits"][:, 3]).all()

@@ -1,0 +1,193 @@
+"""Key contracts of the full models, anchor growth, checkpoints, the closed-loop policy."""
+
+import io
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_obs
+
+from dell_rl.control import WaypointController
+from dell_rl.data import keys
+from dell_rl.modules import (
+    BaselineModel,
+    DeLLModel,
+    DrivingPolicy,
+    ModelConfig,
+    expected_speed,
+    make_model,
+    outputs,
+)
+
+TINY = ModelConfig.from_size("tiny")
+D, KF, KT = TINY.dim, TINY.feature_anchors_max, TINY.trajectory_anchors_max
+H = keys.ObservationSpec().shapes()[keys.AUX_BEV_SEMANTIC]
+
+COMMON = {
+    keys.MODEL_FUSED: (11, D),
+    keys.MODEL_WAYPOINTS: (10, 2),
+    keys.MODEL_TARGET_SPEED_LOGITS: (keys.NUM_SPEED_CLASSES,),
+    outputs.MODEL_TARGET_SPEED: (),
+    outputs.MODEL_BEV_SEMANTIC_LOGITS: (len(keys.BEV_SEMANTIC_CLASSES), *H),
+    outputs.MODEL_DET_HEATMAP: (1, *H),
+    outputs.MODEL_DET_OFFSET: (2, *H),
+    outputs.MODEL_DET_SIZE: (2, *H),
+    outputs.MODEL_DET_YAW: (2, *H),
+}
+FFEM_KEYS = {outputs.MODEL_FFEM_GATE: (11, D), outputs.MODEL_FFEM_ATTENTION: (11, KF)}
+TFEM_KEYS = {outputs.MODEL_TFEM_GATE: (10, D), outputs.MODEL_TFEM_ATTENTION: (10, KT)}
+EVO_KEYS = {
+    keys.MODEL_ANCHOR_LOGITS: (KT,),
+    keys.MODEL_ANCHOR_OFFSETS: (KT, 20),
+    outputs.MODEL_ANCHOR_PROBS: (KT,),
+    outputs.MODEL_ANCHOR_MASK: (KT,),
+    outputs.MODEL_TRAJECTORY_CANDIDATES: (KT, 20),
+    outputs.MODEL_PLANNER_ATTENTION: (KT, 10),
+}
+
+
+def dell(seed=0, n_traj=5, n_feat=4, **overrides):
+    torch.manual_seed(seed)
+    model = DeLLModel(TINY.replace(**overrides))
+    g = torch.Generator().manual_seed(seed)
+    model.trajectory_space.set_anchors(torch.randn(n_traj, 10, 2, generator=g) * 5)
+    model.feature_space.set_anchors(torch.randn(n_feat, 11, D, generator=g))
+    return model
+
+
+def _check(out, expected, batch):
+    for key, shape in expected.items():
+        assert out.get(key).shape == (*batch, *shape), key
+        if out.get(key).dtype.is_floating_point and key != keys.MODEL_ANCHOR_LOGITS:
+            assert torch.isfinite(out.get(key)).all(), key
+
+
+@pytest.mark.parametrize(
+    "switches, expected",
+    [
+        ({}, {**COMMON, **FFEM_KEYS, **TFEM_KEYS, **EVO_KEYS}),
+        ({"ffem": False}, {**COMMON, **TFEM_KEYS, **EVO_KEYS}),
+        ({"tfem": False}, {**COMMON, **FFEM_KEYS, **EVO_KEYS}),
+        ({"evolutionary_decoder": False}, {**COMMON, **FFEM_KEYS, **TFEM_KEYS}),
+        ({"ffem": False, "tfem": False, "evolutionary_decoder": False}, COMMON),
+    ],
+)
+def test_dell_key_contract_and_ablations(switches, expected):
+    model = dell(**switches)
+    out = model(random_obs(3))
+    _check(out, expected, (3,))
+    assert set(model.out_keys) == set(expected)
+    absent = set(FFEM_KEYS) | set(TFEM_KEYS) | set(EVO_KEYS)
+    absent -= set(expected)
+    assert not any(k in out.keys(include_nested=True) for k in absent)
+
+
+def test_baseline_key_contract_and_no_knowledge_space():
+    model = make_model(TINY.replace(architecture="baseline"))
+    assert type(model) is BaselineModel and not hasattr(model, "trajectory_space")
+    _check(model(random_obs(2)), COMMON, (2,))
+    assert set(model.out_keys) == set(COMMON)
+
+
+@pytest.mark.parametrize("batch", [(), (2, 3)])
+def test_any_batch_shape(batch):
+    out = dell()(random_obs(*batch))
+    _check(out, {**COMMON, **EVO_KEYS}, batch)
+
+
+def test_gates_and_attention_are_inspectable():
+    out = dell()(random_obs(2))
+    gate = out.get(outputs.MODEL_FFEM_GATE)
+    assert ((gate > 0) & (gate < 1)).all()
+    attn = out.get(outputs.MODEL_FFEM_ATTENTION)
+    assert attn[..., 4:].abs().max() == 0 and attn[..., :4].sum() > 0  # 4 feature anchors
+    probs = out.get(outputs.MODEL_ANCHOR_PROBS)
+    torch.testing.assert_close(probs.sum(-1), torch.ones(2))
+    assert out.get(outputs.MODEL_ANCHOR_MASK)[:, :5].all()
+    torch.testing.assert_close(out.get(outputs.MODEL_TARGET_SPEED),
+                               expected_speed(out.get(keys.MODEL_TARGET_SPEED_LOGITS)))
+
+
+def test_compute_aux_off_skips_the_aux_heads():
+    model = dell()
+    model.compute_aux = False
+    out = model(random_obs(2))
+    assert outputs.MODEL_BEV_SEMANTIC_LOGITS not in out.keys(include_nested=True)
+    assert out.get(keys.MODEL_WAYPOINTS).shape == (2, 10, 2)
+
+
+def test_wrong_observation_shape_is_named():
+    td = random_obs(2)
+    td.set(keys.OBS_EGO, torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="obs.*ego.*per-frame shape"):
+        dell()(td)
+
+
+def test_growing_anchors_leaves_parameters_and_optimizer_untouched():
+    model = dell(n_traj=3, n_feat=2)
+    params = list(model.parameters())
+    n_params = sum(p.numel() for p in params)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    td = random_obs(2)
+    loss = model(td.clone()).get(keys.MODEL_WAYPOINTS).square().mean()
+    loss.backward()
+    opt.step()
+    opt.zero_grad()
+    # grow K -> K + n in both spaces (buffers change in place)
+    means_ptr = model.trajectory_space.means.data_ptr()
+    model.trajectory_space.set_anchors(torch.randn(3 + 7, 20) * 5)
+    model.feature_space.set_anchors(torch.randn(2 + 5, 11 * D))
+    assert model.trajectory_space.means.data_ptr() == means_ptr
+    assert list(model.parameters()) == params and sum(p.numel() for p in params) == n_params
+    assert all(p is q for p, q in zip(opt.param_groups[0]["params"], params, strict=True))
+    out = model(td.clone())
+    assert torch.isfinite(out.get(keys.MODEL_ANCHOR_LOGITS)[:, :10]).all()
+    assert out.get(keys.MODEL_ANCHOR_LOGITS)[:, 10:].isinf().all()
+    out.get(keys.MODEL_WAYPOINTS).square().mean().backward()
+    opt.step()  # the same optimizer keeps working
+
+
+def test_checkpoint_with_another_anchor_count_restores_it():
+    src = dell(seed=1, n_traj=9, n_feat=6)
+    src.eval()
+    buf = io.BytesIO()
+    torch.save(src.state_dict(), buf)
+    buf.seek(0)
+    dst = dell(seed=2, n_traj=3, n_feat=1)
+    dst.eval()
+    dst.load_state_dict(torch.load(buf, weights_only=False))
+    assert dst.trajectory_space.num_active == 9 and dst.feature_space.num_active == 6
+    td = random_obs(2)
+    torch.testing.assert_close(dst(td.clone()).get(keys.MODEL_WAYPOINTS),
+                               src(td.clone()).get(keys.MODEL_WAYPOINTS))
+
+
+def test_checkpoint_into_a_model_with_other_table_sizes():
+    src = dell(n_traj=6)
+    dst = DeLLModel(TINY.replace(trajectory_anchors_max=8, feature_anchors_max=4))
+    dst.load_state_dict(src.state_dict())
+    assert dst.trajectory_space.num_active == 6 and dst.trajectory_space.means.shape == (8, 20)
+
+
+def test_backbone_and_head_parameter_groups_partition_the_model():
+    model = dell()
+    n = sum(p.numel() for p in model.parameters())
+    assert sum(p.numel() for p in model.backbone_parameters()) + sum(
+        p.numel() for p in model.head_parameters()) == n
+
+
+@pytest.mark.parametrize("factory", [lambda: dell(), lambda: BaselineModel(TINY)])
+def test_policy_drives_with_the_world_controller(factory):
+    model = factory()
+    model.train()
+    policy = DrivingPolicy(model)
+    td = random_obs()
+    out = policy(td.clone())
+    assert out[keys.ACTION].shape == (2,) and out[keys.ACTION].dtype == torch.float32
+    ctrl = WaypointController()
+    want = ctrl(out[keys.MODEL_WAYPOINTS].numpy(), target_speed=float(out[outputs.MODEL_TARGET_SPEED]),
+                speed=float(td[keys.OBS_EGO][0]))
+    np.testing.assert_allclose(out[keys.ACTION].numpy(), want, rtol=1e-5, atol=1e-6)
+    assert model.training and model.compute_aux  # restored
+    batch = policy(random_obs(4))
+    assert batch[keys.ACTION].shape == (4, 2)
