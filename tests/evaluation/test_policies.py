@@ -111,3 +111,10 @@ class TestRegistry:
     def test_register_twice(self):
         with pytest.raises(ValueError, match="already registered"):
             register_policy("expert", ExpertPolicy)
+
+
+def test_float_speed_key_agrees_with_the_model():
+    """The model's DrivingPolicy writes the same float target-speed key the evaluation reads."""
+    from dell_rl.modules import outputs
+
+    assert MODEL_TARGET_SPEED == outputs.MODEL_TARGET_SPEED
