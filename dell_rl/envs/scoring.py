@@ -76,10 +76,10 @@ class InfractionMonitor:
                 found.append("stop_sign")
             elif line.kind == LIGHT and line.light.state(w.time) == RED:
                 found.append("red_light")
-        for gw in w.give_ways:
-            if gw.zone[0] <= w.route_s <= gw.zone[1] and events.forced_brakes and id(gw) not in self._yield_counted:
+        for i, (start, end) in enumerate(w.yield_zones):
+            if start <= w.route_s <= end and events.forced_brakes and i not in self._yield_counted:
                 found.append("fail_to_yield")
-                self._yield_counted.add(id(gw))
+                self._yield_counted.add(i)
         found += self._speeding()
         if not w.route_done() and not self._on_road():
             found.append("off_road")

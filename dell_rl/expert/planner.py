@@ -120,8 +120,10 @@ class ExpertPlanner:
     stop_margin: float = 1.0
     obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it
     stop_onset: float = 0.8
+    ramp_end_onset: float = 1.5
     mandatory_decel: float = 3.0
     emergency_decel: float = 2.0
+    priority_decel: float = 2.5  # below the 3 m/s² that counts as not yielding
 
     def __post_init__(self) -> None:
         if self.controller is None:
@@ -171,8 +173,10 @@ class ExpertPlanner:
         allowed = np.sqrt(v_next**2 + 2.0 * 2.0 * max(0.0, d_next - 2.0))
         return float(min(world.cruise_speed, limit, allowed))
 
-    def _stops(self, world: World, lane: _Lane, lanes: list[_Lane]) -> list[float]:
-        """Arc lengths on ``lane`` of virtual stopped obstacles (the ego's front must stay behind)."""
+    def _stops(self, world: World, lane: _Lane, lanes: list[_Lane]) -> list[tuple[float, float]]:
+        """Virtual stopped obstacles on ``lane``: (arc length the ego's front must stay behind,
+        stopping-law onset). The end of an on-ramp is braked for late: merging should happen
+        well before it."""
         ego = world.ego
         front_route = world.route_s + ego.LENGTH / 2.0
         to_lane = lane.s_ego - world.route_s  # route s → lane s (parallel lanes)
@@ -185,12 +189,12 @@ class ExpertPlanner:
             gap = line.s - front_route
             if line.kind != STOP_SIGN and line.state(world.time) == YELLOW and ego.speed**2 / (2 * 4.0) > gap - 0.5:
                 continue
-            stops.append(line.s + to_lane)
+            stops.append((line.s + to_lane, self.stop_onset))
         for gw in world.give_ways:
             if front_route < gw.s_line + 0.5 and not self._clear_to_go(world, gw):
-                stops.append(gw.s_line + to_lane)
+                stops.append((gw.s_line + to_lane, self.stop_onset))
         if lane.spec.end_s is not None:
-            stops.append(lane.spec.end_s)
+            stops.append((lane.spec.end_s, self.ramp_end_onset))
         return stops
 
     def _acceleration(self, world: World, lane: _Lane, lanes: list[_Lane], leaving: bool = False) -> float:
@@ -206,11 +210,11 @@ class ExpertPlanner:
                 acc = min(acc, self._stop_at(v, gap - (0.0 if leaving else self.obstacle_gap)))
             else:
                 acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
-        for s_stop in self._stops(world, lane, lanes):
-            acc = min(acc, self._stop_at(v, s_stop - lane.s_ego - world.ego.LENGTH / 2.0))
+        for s_stop, onset in self._stops(world, lane, lanes):
+            acc = min(acc, self._stop_at(v, s_stop - lane.s_ego - world.ego.LENGTH / 2.0, onset))
         return float(np.clip(acc, *ACCELERATION_RANGE))
 
-    def _stop_at(self, v: float, gap: float) -> float:
+    def _stop_at(self, v: float, gap: float, onset: float | None = None) -> float:
         """Stopping law for a standing target ``gap`` metres ahead (front bumper to stop point).
 
         Constant deceleration ``v²/2g`` once it reaches ``stop_onset·b_comf``, free before:
@@ -221,44 +225,72 @@ class ExpertPlanner:
         if g <= 0.0:
             return -max(4.0, 2.0 * v)
         need = v * v / (2.0 * g)
-        if need < self.stop_onset * self.idm.b_comf:
+        if need < (self.stop_onset if onset is None else onset) * self.idm.b_comf:
             return np.inf
         return -need
 
     # --- lane choice -------------------------------------------------------------------------
     def _choose_lane(self, world: World, lanes: list[_Lane], current: _Lane) -> _Lane:
-        best, best_gain = current, 0.0
-        acc_current = self._acceleration(world, current, lanes)
+        if current.spec.kind == "opposing":
+            return self._while_passing(world, lanes, current)
+        midway = self._continuing(world, lanes, current)
+        if midway is not None:
+            return midway
         leader = current.leader()
-        emergency = leader is not None and world.agents[leader[2]].acceleration < -self.emergency_decel
-        if emergency and current.spec.kind == "lane":
+        if leader is not None and world.agents[leader[2]].acceleration < -self.emergency_decel:
             return current  # brake in lane behind a hard-braking leader; do not swerve
+        best, best_gain = current, self.change_threshold
+        acc_current = self._acceleration(world, current, lanes)
         for lane in lanes:
-            if lane is current or not self._reachable(current, lane):
+            if lane is current or lane.spec.kind == "ramp" or not self._reachable(current, lane):
                 continue
             if lane.spec.kind == "opposing":
-                if not self._overtake_wanted(world, current) or not self._pass_fits(world, lane, current, lanes):
+                if not self._overtake_wanted(world, current) or not self._pass_fits(world, lane, current):
                     continue
                 gain = 10.0
             else:
                 if not self._change_safe(world, lane, current):
                     continue
                 gain = self._acceleration(world, lane, lanes) - acc_current
-                if lane.spec.preferred:
-                    gain += self.keep_right_bias
-                if current.spec.preferred:
-                    gain -= self.keep_right_bias
+                gain += self.keep_right_bias * (float(lane.spec.preferred) - float(current.spec.preferred))
                 if current.spec.kind == "ramp":
                     gain += 5.0
-                if current.spec.kind == "opposing":
-                    gain += 10.0
-            if gain > self.change_threshold and gain > best_gain:
+            if gain > best_gain:
                 best, best_gain = lane, gain
-        if current.spec.kind == "opposing" and best is current:
-            own = self._own_lane(lanes)
-            if own is not None and not self._pass_fits(world, current, own, lanes, started=True):
-                return own  # abort: fall back behind the vehicle being passed
         return best
+
+    def _continuing(self, world: World, lanes: list[_Lane], current: _Lane) -> _Lane | None:
+        """Mid-way through a lane change: the lane the ego is moving towards, if still safe."""
+        if abs(current.lat_ego) < 0.8:
+            return None
+        ego = world.ego
+        v_lat = ego.speed * np.sin(ego.heading - float(current.spec.path.heading(current.s_ego)))
+        if abs(v_lat) < 0.05:
+            return None
+        for lane in lanes:
+            if lane is current or lane.spec.kind in ("ramp", "opposing") or not self._reachable(current, lane):
+                continue
+            toward = np.sign(current.lat_ego - lane.lat_ego) == np.sign(v_lat)
+            if toward and self._change_safe(world, lane, current):
+                return lane
+        return None
+
+    def _while_passing(self, world: World, lanes: list[_Lane], current: _Lane) -> _Lane:
+        """On the oncoming lane: return when past and safe; abort while the ego can fall back."""
+        own = self._own_lane(lanes)
+        if own is None:
+            return current
+        if self._change_safe(world, own, current) and self._passed(own):
+            return own
+        if not self._pass_fits(world, current, own, started=True):
+            return own
+        return current
+
+    @staticmethod
+    def _passed(own: _Lane) -> bool:
+        """Nothing in the own lane overlaps the ego or is just ahead of it."""
+        near = (np.abs(own.lat) < LANE_CAPTURE) & (own.s > own.s_ego - (own.length + 5.0) / 2.0 - 1.0) & (own.s < own.s_ego + 25.0)
+        return not near.any()
 
     @staticmethod
     def _reachable(current: _Lane, lane: _Lane) -> bool:
@@ -279,11 +311,16 @@ class ExpertPlanner:
         safe = 6.0 if committed else self.mandatory_decel if self._blocked(world, current) else self.safe_decel
         follower = lane.follower()
         if follower is not None:
-            gap, v_f, _ = follower
+            gap, v_f, k = follower
             # the follower must be able to slow to the ego's speed braking at most `safe`
             need = max(0.0, v_f - v) ** 2 / (2.0 * safe) + 0.5 * max(v_f, 0.0) + 2.0
             if gap < need:
                 return False
+            agent = world.agents[k]
+            if agent.priority and not committed:  # it must not have to brake hard for the ego
+                a_f = idm_acceleration(agent.idm, max(v_f, 0.0), max(agent.desired_speed, 1.0), gap, v)
+                if a_f < -self.priority_decel:
+                    return False
         leader = lane.leader()
         if leader is not None:
             gap, v_l, _ = leader
@@ -292,26 +329,48 @@ class ExpertPlanner:
         return True
 
     def _gap_seeking(self, world: World, lanes: list[_Lane], current: _Lane) -> float:
-        """Acceleration that slots the ego behind a vehicle of the best neighbouring lane.
+        """Acceleration that lines the ego up with a usable gap of a neighbouring lane.
 
-        Used while the ego must leave its lane (blocked, or an ending ramp) and cannot yet: it
-        falls in behind the neighbour beside or ahead rather than racing it, braking at most
-        ``b_comf`` for it.
+        Used while the ego must leave its lane (blocked, or an ending ramp) and cannot yet. The
+        gaps between consecutive vehicles of each neighbouring lane that are long enough are
+        candidates; the one the ego can line up with soonest (faster than its traffic to reach a
+        gap ahead, slower for one behind), before its own lane ends, is chosen, and the ego
+        follows that gap's front vehicle (braking at most ``b_comf`` to fall back).
         """
         v = world.ego.speed
         desired = self._desired_speed(world)
-        best = -np.inf
+        room = current.spec.end_s - current.s_ego if current.spec.end_s is not None else np.inf
+        best_t, best_acc = np.inf, None
         for lane in lanes:
-            if lane is current or lane.spec.kind == "opposing" or not self._reachable(current, lane):
+            if lane is current or lane.spec.kind != "lane" or not self._reachable(current, lane):
                 continue
-            near = (np.abs(lane.lat) < LANE_CAPTURE) & (lane.s > lane.s_ego - (lane.length + 5.0) / 2.0 - 2.0)
-            if not near.any():
-                return np.inf
-            k = int(np.where(near, lane.s, np.inf).argmin())
-            gap = lane.s[k] - lane.s_ego - (lane.length[k] + 5.0) / 2.0
-            acc = idm_acceleration(self.idm, v, desired, max(gap, 0.5), lane.along[k])
-            best = max(best, max(acc, -self.idm.b_comf))
-        return best
+            on = np.nonzero((np.abs(lane.lat) < LANE_CAPTURE) & (np.abs(lane.s - lane.s_ego) < 150.0))[0]
+            order = on[np.argsort(lane.s[on])]
+            # gaps: (rear index or None, front index or None)
+            bounds = [None, *order.tolist(), None]
+            for rear, front in zip(bounds[:-1], bounds[1:]):
+                s_rear = lane.s[rear] + lane.length[rear] / 2.0 if rear is not None else -np.inf
+                s_front = lane.s[front] - lane.length[front] / 2.0 if front is not None else np.inf
+                speeds = [lane.along[i] for i in (rear, front) if i is not None]
+                v_gap = float(np.mean(speeds)) if speeds else desired
+                need = 5.0 + 2.0 * (self.idm.min_gap + self.idm.headway * v_gap)
+                if s_front - s_rear < need:
+                    continue
+                # a spot just far enough behind the front car and ahead of the rear car
+                spot = np.clip(lane.s_ego, s_rear + need / 2.0, s_front - need / 2.0)
+                d = spot - lane.s_ego
+                rel = desired - v_gap if d > 0 else 5.0
+                if rel < 0.5:
+                    continue
+                t = abs(d) / rel
+                if v_gap * t > room - 10.0:
+                    continue
+                if t < best_t:
+                    # close in on the spot at up to 8 m/s relative, then ride at the gap's speed
+                    v_star = min(desired, v_gap + float(np.clip(0.5 * d, -5.0, 8.0)))
+                    acc = float(np.clip(v_star - v, -self.idm.b_comf, self.idm.a_max))
+                    best_t, best_acc = t, acc
+        return np.inf if best_acc is None else best_acc
 
     @staticmethod
     def _blocked(world: World, lane: _Lane) -> bool:
@@ -326,7 +385,7 @@ class ExpertPlanner:
         gap, v_lead, _ = leader
         return gap < 40.0 and v_lead < 0.5 * self._desired_speed(world)
 
-    def _pass_fits(self, world: World, opposing: _Lane, own: _Lane, lanes, started: bool = False) -> bool:
+    def _pass_fits(self, world: World, opposing: _Lane, own: _Lane, started: bool = False) -> bool:
         """Whether passing the own-lane leader via the oncoming lane ends before oncoming traffic."""
         v = world.ego.speed
         leader = own.leader()
@@ -397,10 +456,10 @@ class ExpertPlanner:
             if ld is None:
                 continue
             if world.agents[ld[2]].static:
-                stops.append(ld[0] - (0.0 if lane is current and lane is not target else self.obstacle_gap))
+                stops.append((ld[0] - (0.0 if lane is current and lane is not target else self.obstacle_gap), self.stop_onset))
             else:
                 leaders.append((ld[0], ld[1]))
-        stops += [s - target.s_ego - ego.LENGTH / 2.0 for s in self._stops(world, target, lanes)]
+        stops += [(s - target.s_ego - ego.LENGTH / 2.0, onset) for s, onset in self._stops(world, target, lanes)]
         s, v = 0.0, ego.speed
         dt = WAYPOINT_DT
         s_out = np.empty(NUM_WAYPOINTS)
@@ -409,8 +468,8 @@ class ExpertPlanner:
             acc = idm_acceleration(self.idm, v, desired)
             for gap0, v_lead in leaders:
                 acc = min(acc, idm_acceleration(self.idm, v, desired, gap0 + v_lead * t - s, v_lead))
-            for g in stops:
-                acc = min(acc, self._stop_at(v, g - s))
+            for g, onset in stops:
+                acc = min(acc, self._stop_at(v, g - s, onset))
             acc = float(np.clip(acc, *ACCELERATION_RANGE))
             v_new = max(0.0, v + acc * dt)
             s += (v + v_new) / 2.0 * dt

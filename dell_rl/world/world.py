@@ -97,6 +97,7 @@ class World:
         flows: list[Flow] | None = None,
         time_limit: float = 60.0,
         cruise_speed: float = 15.0,
+        yield_zones: list[tuple[float, float]] | None = None,
     ):
         self.road = road
         self.ego = ego
@@ -109,6 +110,8 @@ class World:
         for i, line in enumerate(self.stop_lines):
             line.index = i
         self.give_ways = give_ways or []
+        #: route intervals where forcing priority traffic to brake is failing to yield
+        self.yield_zones = list(yield_zones or []) + [gw.zone for gw in self.give_ways]
         self.flows = flows or []
         self.time_limit = time_limit
         self.cruise_speed = cruise_speed
