@@ -63,6 +63,7 @@ class _DrivingLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
+    out_keys = ["loss_sem", "loss_det", "loss_traj", "loss_speed"]
     model: BaselineModel
     model_params: TensorDictParams
     target_model_params: TensorDictParams
@@ -115,6 +116,16 @@ class _DrivingLoss(LossModule):
     def in_keys(self, values):
         self._in_keys = values
 
+    @staticmethod
+    def _need(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+        val = td.get(key, None)
+        if val is None:
+            raise KeyError(
+                f"the loss needs {key!r} in the batch; store it, or point the loss at your key "
+                f"with loss.set_keys(...) (accepted: {', '.join(_DrivingLoss._AcceptedKeys.__annotations__)})"
+            )
+        return val
+
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
         pred = td.get(keys.MODEL_WAYPOINTS)
         return F.l1_loss(pred, target), {}
@@ -138,10 +149,10 @@ class _DrivingLoss(LossModule):
                 )
         if self.sem_coef:
             out["loss_sem"] = self.sem_coef * semantic_loss(
-                td.get(outputs.MODEL_BEV_SEMANTIC_LOGITS), td.get(t.bev_semantic)
+                td.get(outputs.MODEL_BEV_SEMANTIC_LOGITS), self._need(td, t.bev_semantic)
             )
         if self.det_coef:
-            targets = centernet_targets(td.get(t.boxes).float(), td.get(t.boxes_mask), self.spec,
+            targets = centernet_targets(self._need(td, t.boxes).float(), self._need(td, t.boxes_mask), self.spec,
                                         self.grid)
             det = detection_loss(
                 td.get(outputs.MODEL_DET_HEATMAP), td.get(outputs.MODEL_DET_OFFSET),
@@ -149,13 +160,13 @@ class _DrivingLoss(LossModule):
             )
             out["loss_det"] = self.det_coef * sum(det.values())
             out.update({f"det_{k}": v.detach() for k, v in det.items()})
-        target = td.get(t.waypoints).float()
+        target = self._need(td, t.waypoints).float()
         if self.traj_coef:
             traj, extra = self._traj_terms(td, target)
             out["loss_traj"] = self.traj_coef * traj
             out.update({k: v.detach() for k, v in extra.items()})
         logits = td.get(keys.MODEL_TARGET_SPEED_LOGITS)
-        speed_target = td.get(t.target_speed)
+        speed_target = self._need(td, t.target_speed)
         if self.speed_coef:
             out["loss_speed"] = self.speed_coef * speed_loss(logits, speed_target)
         with torch.no_grad():

@@ -1,0 +1,99 @@
+"""The LossModules: output keys, key remapping, stage-1 mode, ablations, anchors seen live."""
+
+import pytest
+import torch
+from synthetic_frames import make_frames
+
+from dell_rl.data import keys
+from dell_rl.modules import BaselineModel, DeLLModel, ModelConfig
+from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
+
+TINY = ModelConfig.from_size("tiny")
+FRAMES = make_frames(8, seed=3)
+
+
+def dell_model(**overrides):
+    torch.manual_seed(0)
+    model = DeLLModel(TINY.replace(**overrides))
+    model.trajectory_space.set_anchors(FRAMES[keys.EXPERT_WAYPOINTS][:4])
+    return model
+
+
+def test_dell_loss_terms_are_separate_and_sum_to_l():
+    loss = DeLLLoss(dell_model())
+    out = loss(FRAMES.clone())
+    terms = {k for k in out.keys() if k.startswith("loss")}
+    assert terms == {"loss_sem", "loss_det", "loss_traj", "loss_speed"}
+    torch.testing.assert_close(
+        out["loss_traj"], out["traj_prob"] + out["traj_best"] + out["traj_weighted"])
+    torch.testing.assert_close(
+        out["loss_det"], out["det_heatmap"] + out["det_offset"] + out["det_size"] + out["det_yaw"])
+    for k in ("traj_prob", "det_heatmap", "ade", "speed_accuracy"):
+        assert not out[k].requires_grad
+    total = total_loss(out)
+    total.backward()
+    grads = [p.grad for p in loss.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_baseline_loss_is_l1_on_waypoints():
+    model = BaselineModel(TINY)
+    loss = BaselineLoss(model)
+    out = loss(FRAMES.clone())
+    model.eval()
+    loss.eval()
+    out = loss(FRAMES.clone())
+    pred = model(FRAMES.clone())[keys.MODEL_WAYPOINTS]
+    torch.testing.assert_close(out["loss_traj"], (pred - FRAMES[keys.EXPERT_WAYPOINTS]).abs().mean())
+
+
+def test_target_speed_with_a_trailing_dim():
+    frames = FRAMES.clone()
+    frames.set(keys.EXPERT_TARGET_SPEED, frames[keys.EXPERT_TARGET_SPEED][:, None])
+    loss = BaselineLoss(BaselineModel(TINY))
+    loss.eval()
+    a, b = loss(frames)["loss_speed"], loss(FRAMES.clone())["loss_speed"]
+    torch.testing.assert_close(a, b)
+
+
+def test_set_keys_reads_renamed_labels():
+    frames = FRAMES.clone()
+    frames.set(("teacher", "wp"), frames.pop(keys.EXPERT_WAYPOINTS))
+    loss = DeLLLoss(dell_model())
+    with pytest.raises(KeyError):
+        loss(frames.clone())
+    loss.set_keys(waypoints=("teacher", "wp"))
+    assert ("teacher", "wp") in loss.in_keys
+    assert torch.isfinite(loss(frames)["loss_traj"])
+
+
+def test_aux_only_stage_and_coefficients():
+    loss = DeLLLoss(dell_model(), aux_only=True, det_coef=0.5)
+    out = loss(FRAMES.clone())
+    assert {k for k in out.keys() if k.startswith("loss")} == {"loss_sem", "loss_det"}
+    sum_det = out["det_heatmap"] + out["det_offset"] + out["det_size"] + out["det_yaw"]
+    torch.testing.assert_close(out["loss_det"], 0.5 * sum_det)
+
+
+def test_ablation_without_evolutionary_decoder_uses_l1():
+    out = DeLLLoss(dell_model(evolutionary_decoder=False))(FRAMES.clone())
+    assert "traj_prob" not in out.keys() and torch.isfinite(out["loss_traj"])
+
+
+def test_loss_sees_anchors_set_after_construction():
+    model = dell_model()
+    loss = DeLLLoss(model)
+    loss.eval()
+    before = loss(FRAMES.clone())["loss_traj"].detach()
+    model.trajectory_space.set_anchors(FRAMES[keys.EXPERT_WAYPOINTS])  # the exact answers
+    after = loss(FRAMES.clone())
+    assert float(after["traj_best"]) < float(before) and after["traj_best"] < 0.5
+    n_params = sum(p.numel() for p in loss.parameters())
+    assert n_params == sum(p.numel() for p in model.parameters())
+
+
+def test_wrong_model_types_are_refused():
+    with pytest.raises(TypeError, match="BaselineLoss"):
+        DeLLLoss(BaselineModel(TINY))
+    with pytest.raises(TypeError, match="dell_rl.modules"):
+        BaselineLoss(torch.nn.Linear(2, 2))

@@ -1,0 +1,106 @@
+"""The loss terms on hand-made inputs."""
+
+import math
+
+import pytest
+import torch
+
+from dell_rl.data import keys
+from dell_rl.modules import bev_cell_of
+from dell_rl.objectives import (
+    anchor_trajectory_loss,
+    centernet_targets,
+    detection_loss,
+    focal_heatmap_loss,
+    semantic_loss,
+    speed_loss,
+)
+
+SPEC = keys.ObservationSpec()
+
+
+def test_speed_loss_accepts_b_and_b1_targets():
+    logits = torch.randn(4, keys.NUM_SPEED_CLASSES)
+    t = torch.tensor([0, 3, 9, 2])
+    torch.testing.assert_close(speed_loss(logits, t), speed_loss(logits, t[:, None]))
+    with pytest.raises(ValueError, match="class indices"):
+        speed_loss(logits, torch.tensor([0, 3, 12, 2]))
+    with pytest.raises(ValueError, match="shape"):
+        speed_loss(logits, torch.zeros(4, 2, dtype=torch.long))
+
+
+def test_semantic_loss_checks_resolution():
+    with pytest.raises(ValueError, match="ObservationSpec"):
+        semantic_loss(torch.zeros(1, 6, 16, 16), torch.zeros(1, 32, 32, dtype=torch.long))
+
+
+def test_centernet_targets_place_boxes_where_the_raster_draws_them():
+    boxes = torch.zeros(1, 3, 7)
+    boxes[0, 0] = torch.tensor([10.3, -2.2, 5.0, 2.0, 0.5, 3.0, 0.0])
+    boxes[0, 1] = torch.tensor([200.0, 0.0, 5.0, 2.0, 0.0, 0.0, 0.0])  # off the grid
+    mask = torch.tensor([[True, True, False]])
+    t = centernet_targets(boxes, mask, SPEC, grid=32)
+    row, col = bev_cell_of(torch.tensor(10.3), torch.tensor(-2.2), SPEC, grid=32)
+    assert t["cell"][0, 0].tolist() == [math.floor(row), math.floor(col)]
+    assert t["valid"].tolist() == [[True, False, False]]
+    assert t["heatmap"][0, math.floor(row), math.floor(col)] == 1.0
+    assert int(t["heatmap"].eq(1.0).sum()) == 1
+    torch.testing.assert_close(t["yaw"][0, 0], torch.tensor([math.sin(0.5), math.cos(0.5)]))
+    assert ((t["offset"][0, 0] >= 0) & (t["offset"][0, 0] < 1)).all()
+
+
+def test_detection_loss_is_small_for_a_perfect_prediction():
+    boxes = torch.zeros(2, 2, 7)
+    boxes[:, 0] = torch.tensor([12.0, 3.0, 5.0, 2.0, 0.3, 1.0, 0.0])
+    mask = torch.tensor([[True, False], [True, False]])
+    t = centernet_targets(boxes, mask, SPEC, grid=32)
+    good = torch.logit(t["heatmap"].clamp(1e-4, 1 - 1e-4)).unsqueeze(1)
+    r, c = t["cell"][0, 0]
+
+    def maps(v):
+        m = torch.zeros(2, 2, 32, 32)
+        m[:, :, r, c] = v
+        return m
+
+    perfect = detection_loss(good, maps(t["offset"][0, 0]), maps(t["size"][0, 0]), maps(t["yaw"][0, 0]), t)
+    bad = detection_loss(-good, maps(0.0), maps(0.0), maps(0.0), t)
+    for k in ("offset", "size", "yaw"):
+        assert perfect[k] < 1e-6 < bad[k]
+    assert perfect["heatmap"] < 0.05 < bad["heatmap"]
+
+
+def test_focal_loss_with_no_boxes_is_finite():
+    loss = focal_heatmap_loss(torch.zeros(2, 8, 8), torch.zeros(2, 8, 8), torch.tensor(0.0))
+    assert torch.isfinite(loss)
+
+
+def test_anchor_loss_terms():
+    target = torch.zeros(1, 10, 2)
+    cands = torch.stack([torch.full((20,), 0.5), torch.full((20,), 3.0), torch.full((20,), 9.0)])[None]
+    mask = torch.tensor([[True, True, False]])
+    tau = 2.0
+    dist = torch.tensor([0.5 * math.sqrt(20), 3.0 * math.sqrt(20)])
+    y = torch.softmax(-dist / tau, 0)
+    # logits that reproduce Y exactly give zero KL
+    logits = torch.tensor([[*(torch.log(y) * tau).tolist(), float("-inf")]])
+    terms = anchor_trajectory_loss(cands, logits, mask, target, temperature=tau)
+    assert abs(float(terms["prob"])) < 1e-5
+    assert float(terms["best"]) == pytest.approx(0.5 * 0.5**2)  # smooth L1 of 0.5 (beta 1)
+    want_weighted = float(y[0]) * 0.125 + float(y[1]) * 2.5
+    assert float(terms["weighted"]) == pytest.approx(want_weighted, rel=1e-5)
+    # inactive rows take no part, whatever they hold
+    cands2 = cands.clone()
+    cands2[0, 2] = -1e4
+    for k, v in anchor_trajectory_loss(cands2, logits, mask, target, tau).items():
+        torch.testing.assert_close(v, terms[k])
+
+
+def test_anchor_loss_gradients_are_finite_with_masked_rows():
+    cands = torch.randn(3, 5, 20, requires_grad=True)
+    logits = torch.randn(3, 5, requires_grad=True)
+    mask = torch.tensor([True, True, False, True, False])
+    masked_logits = logits.masked_fill(~mask, float("-inf"))
+    terms = anchor_trajectory_loss(cands, masked_logits, mask, torch.randn(3, 10, 2))
+    sum(terms.values()).backward()
+    assert torch.isfinite(cands.grad).all() and torch.isfinite(logits.grad).all()
+    assert logits.grad[:, ~mask].abs().max() == 0
