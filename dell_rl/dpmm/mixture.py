@@ -100,7 +100,12 @@ class DPMM:
         dim: input dimension.
         gamma0: DP concentration (stick prior ``Beta(1, gamma0)``).
         kappa0: prior pseudo-count of the component means.
-        nu0: prior pseudo-count of the component precisions.
+        nu0: prior pseudo-count of the component precisions (per dimension). ``None`` sets it
+            from the first data: when ``dim <= 256``, 1% of its rows clipped to [3, 200] (a
+            variance floor that keeps diagonal components from shattering large clusters
+            of correlated features, e.g. trajectories, into thin pieces); above, 22
+            (births in high dimensions must be able to set up components of a few hundred
+            points; a Normal-Wishart's ``dim + 2`` would swamp them).
         prior_variance: expected within-component variance in standardised units (scalar or
             ``[D]``); ``None`` estimates it from the first data (k-means residuals).
         max_components: hard cap on the number of components.
@@ -110,6 +115,9 @@ class DPMM:
         min_birth_size: smallest current-task mass a birth target may have.
         projection_dim: optional PCA projection (fitted on the first data, kept in the state)
             applied after standardisation; ``None`` clusters the full space.
+        decorrelate: rotate the standardised space onto its principal axes (a lossless PCA
+            fitted on the first data) so diagonal components fit correlated features better;
+            ``None`` means "when ``dim <= 256`` and there is no projection".
         standardize: per-dimension standardisation fixed by the first data.
         batch_size: rows per memo batch in :meth:`fit`.
         tol: relative ELBO change per lap below which a lap without moves ends the fit.
@@ -131,7 +139,7 @@ class DPMM:
         dim: int,
         gamma0: float = 5.0,
         kappa0: float = 1e-3,
-        nu0: float = 3.0,
+        nu0: float | None = None,
         prior_variance: float | Tensor | None = None,
         max_components: int = 100,
         init_components: int = 1,
@@ -142,6 +150,7 @@ class DPMM:
         births_per_lap: int = 8,
         min_birth_size: int = 16,
         projection_dim: int | None = None,
+        decorrelate: bool | None = None,
         standardize: bool = True,
         batch_size: int = 2048,
         tol: float = 1e-7,
@@ -150,7 +159,7 @@ class DPMM:
     ):
         if int(dim) < 1:
             raise ValueError(f"dim must be >= 1, got {dim}")
-        for name, v in (("gamma0", gamma0), ("kappa0", kappa0), ("nu0", nu0)):
+        for name, v in (("gamma0", gamma0), ("kappa0", kappa0), ("nu0", 1.0 if nu0 is None else nu0)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
         if int(max_components) < 1:
@@ -162,7 +171,7 @@ class DPMM:
         self.dim = int(dim)
         self.gamma0 = float(gamma0)
         self.kappa0 = float(kappa0)
-        self.nu0 = float(nu0)
+        self.nu0 = None if nu0 is None else float(nu0)
         if isinstance(prior_variance, Tensor):
             prior_variance = prior_variance.detach().double().cpu()
         elif prior_variance is not None:
@@ -175,6 +184,9 @@ class DPMM:
         self.births_per_lap = int(births_per_lap)
         self.min_birth_size = int(min_birth_size)
         self.projection_dim = None if projection_dim is None else int(projection_dim)
+        if decorrelate is None:
+            decorrelate = self.dim <= 256 and self.projection_dim is None
+        self.decorrelate = bool(decorrelate)
         self.standardize = bool(standardize)
         self.batch_size = int(batch_size)
         self.tol = float(tol)
@@ -260,7 +272,10 @@ class DPMM:
     def _setup(self, x: Tensor) -> None:
         if self._fmap is not None:
             return
-        self._fmap = FeatureMap.fit(x, self.projection_dim, self._gen, standardize=self.standardize)
+        pdim = self.projection_dim
+        if pdim is None and self.decorrelate:
+            pdim = self.dim
+        self._fmap = FeatureMap.fit(x, pdim, self._gen, standardize=self.standardize)
         z = self._fmap.transform(x)
         d = self._fmap.out_dim
         if self.prior_variance is None:
@@ -271,7 +286,10 @@ class DPMM:
             var = torch.full((d,), self.prior_variance, dtype=torch.float64, device=self.device)
         if not bool((var > 0).all() & torch.isfinite(var).all()):
             raise ValueError("prior_variance must be positive and finite")
-        self._prior = NormalGammaPrior.from_variance(var, kappa=self.kappa0, nu=self.nu0)
+        nu0 = self.nu0
+        if nu0 is None:
+            nu0 = float(min(max(0.01 * x.shape[0], 3.0), 200.0)) if self.dim <= 256 else 22.0
+        self._prior = NormalGammaPrior.from_variance(var, kappa=self.kappa0, nu=nu0)
 
     def _require_fitted(self) -> None:
         if not self.is_fitted:
@@ -436,32 +454,42 @@ class DPMM:
                 break
             k = self._ids.index(cid)
             res = self._propose_birth(k, min(self.birth_children, room + 1))
+            if res is not None:
+                res = self._judge_birth(res, cur)
+            if res is None and min(self.birth_children, room + 1) > 2:
+                res = self._propose_birth(k, 2)  # the many-children split lost: try two
+                if res is not None:
+                    res = self._judge_birth(res, cur)
             if res is None:
                 fail[cid] = float(_sum([b.stats for b in self._batches]).N[k])
                 continue
-            new_r, new_stats, n_new = res
-            old = ([b.r for b in self._batches], [b.stats for b in self._batches],
-                   [getattr(self, n) for n in self._fixed_names])
-            for b, r, s in zip(self._batches, new_r, new_stats, strict=True):
-                b.r, b.stats = r, s
-            self._set_fixed(lambda m, n_new=n_new: m.append(n_new))
-            new, perm = self._elbo_best_order(self._total())
-            if new > cur:
-                children = self._new_ids(n_new)
-                self._ids = self._ids + children
-                if perm is not None:
-                    self._permute(perm)
-                new = self._elbo_of(self._total())
-                self._record("birth", new - cur, new, [cid] + children)
-                cur = new
-                accepted += 1
-            else:
-                for b, r, s in zip(self._batches, old[0], old[1], strict=True):
-                    b.r, b.stats = r, s
-                for name, m in zip(self._fixed_names, old[2], strict=True):
-                    setattr(self, name, m)
-                fail[cid] = float(_sum([b.stats for b in self._batches]).N[k])
+            new, perm, n_new = res
+            children = self._new_ids(n_new)
+            self._ids = self._ids + children
+            if perm is not None:
+                self._permute(perm)
+            new = self._elbo_of(self._total())
+            self._record("birth", new - cur, new, [cid] + children)
+            cur = new
+            accepted += 1
         return accepted, len(cands) > len(tried)
+
+    def _judge_birth(self, res, cur: float):
+        """Install a birth proposal if it raises the ELBO; else restore and return None."""
+        new_r, new_stats, n_new = res
+        old = ([b.r for b in self._batches], [b.stats for b in self._batches],
+               [getattr(self, n) for n in self._fixed_names])
+        for b, r, s in zip(self._batches, new_r, new_stats, strict=True):
+            b.r, b.stats = r, s
+        self._set_fixed(lambda m: m.append(n_new))
+        new, perm = self._elbo_best_order(self._total())
+        if new > cur:
+            return new, perm, n_new
+        for b, r, s in zip(self._batches, old[0], old[1], strict=True):
+            b.r, b.stats = r, s
+        for name, m in zip(self._fixed_names, old[2], strict=True):
+            setattr(self, name, m)
+        return None
 
     def _propose_birth(self, k: int, n_children: int):
         rows, xs, x2s, ws = [], [], [], []
@@ -672,6 +700,7 @@ class DPMM:
         return global_step(self._state_total(), self._prior, self.gamma0)
 
     def _logits(self, x) -> Tensor:
+        self._require_fitted()
         x = self._rows(x)
         z, z2 = self._z(x)
         return local_logits(z, z2, local_terms(self._posterior()))
@@ -688,8 +717,9 @@ class DPMM:
     def score_samples(self, x) -> Tensor:
         """Log density of the posterior predictive (Student-t mixture) at ``x``, ``[n]``.
 
-        In input units when there is no projection; in projected units otherwise.
+        In input units unless a reducing projection is used (then in projected units).
         """
+        self._require_fitted()
         x = self._rows(x)
         z, _ = self._z(x)
         post = self._posterior()
@@ -708,8 +738,8 @@ class DPMM:
             q = torch.log1p((zz - post.mean) ** 2 / (nu * s2))
             lp = const - (0.5 * (nu + 1) * q).sum(2)
             out[i: i + rows] = torch.logsumexp(lp + logw, 1)
-        if self._fmap.projection is None:
-            out += self._fmap.log_det()
+        if self._fmap.projection is None or self._fmap.out_dim == self.dim:
+            out += self._fmap.log_det()  # a full rotation has unit Jacobian
         return out
 
     def sample(self, n: int) -> tuple[Tensor, Tensor]:
@@ -751,6 +781,7 @@ class DPMM:
             births=self.births, merges=self.merges, deletes=self.deletes,
             birth_children=self.birth_children, births_per_lap=self.births_per_lap,
             min_birth_size=self.min_birth_size, projection_dim=self.projection_dim,
+            decorrelate=self.decorrelate,
             standardize=self.standardize, batch_size=self.batch_size, tol=self.tol,
             device=str(self.device), seed=self.seed,
         )

@@ -43,6 +43,7 @@ class FeatureMap:
                 d, dtype=x.dtype, device=x.device)
         proj = None
         if projection_dim is not None:
+            projection_dim = min(int(projection_dim), d)
             z = (x - shift) / scale
             if z.shape[0] > max_pca_points:
                 z = z[torch.randperm(z.shape[0], generator=generator)[:max_pca_points].to(z.device)]

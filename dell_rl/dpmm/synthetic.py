@@ -2,7 +2,8 @@
 
 * :func:`trajectory_families`: 20-d "expert trajectories" (10 future waypoints x (x, y), ego
   frame, 0.5 s apart) from 10 manoeuvre families that vary continuously inside a family
-  (speed, curvature, timing), with waypoint noise and a small heading error.
+  (speed, deceleration, curvature, timing: normally distributed parameters), with waypoint
+  noise and a small heading error.
 * :func:`separated_clusters`: well-separated Gaussian clusters in high dimension (the
   2816 = 11 x 256 feature space of the paper).
 * :func:`family_survival`: which families survive a clustering (>= ``threshold`` of their
@@ -50,32 +51,35 @@ _T = torch.arange(1, 11, dtype=torch.float64) * 0.5  # 10 waypoints, 0.5 s apart
 
 
 def _u(n: int, lo: float, hi: float, g: torch.Generator) -> Tensor:
-    return lo + (hi - lo) * torch.rand(n, 1, generator=g, dtype=torch.float64)
+    """A manoeuvre parameter: normal with 95% of its mass in ``[lo, hi]``, clipped at 3 sd."""
+    mid, sd = 0.5 * (lo + hi), 0.25 * (hi - lo)
+    z = torch.randn(n, 1, generator=g, dtype=torch.float64).clamp(-3.0, 3.0)
+    return mid + sd * z
 
 
 def _family(name: str, n: int, g: torch.Generator) -> tuple[Tensor, Tensor]:
     t = _T[None, :]
     zero = torch.zeros(n, 10, dtype=torch.float64)
     if name in ("straight_slow", "straight_cruise", "straight_fast"):
-        lo, hi = {"straight_slow": (2.0, 6.0), "straight_cruise": (9.0, 15.0),
-                  "straight_fast": (20.0, 28.0)}[name]
+        lo, hi = {"straight_slow": (3.0, 6.0), "straight_cruise": (10.0, 14.0),
+                  "straight_fast": (20.0, 26.0)}[name]
         return _u(n, lo, hi, g) * t, zero
     if name == "accelerate":
-        v0, a = _u(n, 4.0, 12.0, g), _u(n, 1.5, 3.0, g)
+        v0, a = _u(n, 5.0, 10.0, g), _u(n, 1.5, 2.5, g)
         return v0 * t + 0.5 * a * t**2, zero
     if name in ("brake", "emergency_brake"):
-        v0 = _u(n, 8.0, 20.0, g)
-        dec = _u(n, 1.5, 3.0, g) if name == "brake" else _u(n, 5.0, 8.0, g)
+        v0 = _u(n, 10.0, 16.0, g)
+        dec = _u(n, 1.5, 2.5, g) if name == "brake" else _u(n, 5.0, 7.0, g)
         ts = torch.minimum(t, v0 / dec)
         return v0 * ts - 0.5 * dec * ts**2, zero
     if name in ("lane_change_left", "lane_change_right"):
-        v = _u(n, 8.0, 22.0, g)
-        width, dur, start = _u(n, 3.0, 4.0, g), _u(n, 2.5, 4.0, g), _u(n, 0.0, 1.0, g)
+        v = _u(n, 10.0, 20.0, g)
+        width, dur, start = _u(n, 3.2, 3.8, g), _u(n, 3.0, 4.0, g), _u(n, 0.0, 0.5, g)
         p = ((t - start) / dur).clamp(0.0, 1.0)
         y = width * (3 * p**2 - 2 * p**3)
         return v * t, y if name == "lane_change_left" else -y
     if name in ("turn_left", "turn_right"):
-        v, w = _u(n, 3.0, 8.0, g), _u(n, 0.2, 0.45, g)
+        v, w = _u(n, 4.0, 7.0, g), _u(n, 0.25, 0.4, g)
         x = (v / w) * torch.sin(w * t)
         y = (v / w) * (1 - torch.cos(w * t))
         return x, y if name == "turn_left" else -y
@@ -83,8 +87,8 @@ def _family(name: str, n: int, g: torch.Generator) -> tuple[Tensor, Tensor]:
 
 
 def trajectory_families(
-    n: int, families: tuple[str, ...] | list[str] = FAMILIES, seed: int = 0, noise: float = 0.15,
-    heading_deg: float = 1.5,
+    n: int, families: tuple[str, ...] | list[str] = FAMILIES, seed: int = 0, noise: float = 0.5,
+    heading_deg: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
     """``n`` trajectories split evenly over ``families``: ``(x float32 [n, 20], label int64 [n])``.
 
