@@ -46,7 +46,7 @@ class MergeConfig:
     accel_lane_length: tuple[float, float] = (150.0, 220.0)
     speed_limit: float = 22.22
     ego_speed: tuple[float, float] = (11.0, 15.0)
-    traffic_headway: tuple[float, float] = (2.0, 5.0)
+    traffic_headway: tuple[float, float] = (2.5, 6.0)
     traffic_speed: tuple[float, float] = (13.0, 19.0)
 
 
