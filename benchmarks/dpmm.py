@@ -43,8 +43,16 @@ def _sklearn(x: torch.Tensor, y: torch.Tensor, n_components: int, max_iter: int)
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import BayesianGaussianMixture
 
+    from contextlib import nullcontext
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        threadpool_limits = None
+    limit = (threadpool_limits(limits=torch.get_num_threads()) if threadpool_limits
+             else nullcontext())
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), limit:
         warnings.simplefilter("ignore", ConvergenceWarning)
         bg = BayesianGaussianMixture(
             n_components=n_components, weight_concentration_prior_type="dirichlet_process",
@@ -116,7 +124,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="CPU threads for torch, and for sklearn's BLAS (default: torch's)")
     ap.add_argument("--no-sklearn", action="store_true", help="skip the sklearn reference runs")
     ap.add_argument("--sklearn-max-iter", type=int, default=100)
     ap.add_argument("--json", default=None, help="write the results to this JSON file")

@@ -27,9 +27,10 @@ def _xlogx(x: Tensor) -> Tensor:
 def entropy_correction(r: Tensor, top: int = 8) -> Tensor:
     """Pairwise merge entropy loss ``C_jk = sum_n [f(r_nj + r_nk) - f(r_nj) - f(r_nk)]``.
 
-    ``f(x) = x log x``. Computed over each row's ``top`` largest responsibilities (rows are
-    sparse in practice; a responsibility outside a row's top ``top`` is below 1/``top``... and
-    usually underflows). Returns a symmetric ``[K, K]`` float64 matrix with a zero diagonal.
+    ``f(x) = x log x``. Computed over each row's ``top`` largest responsibilities: exact when
+    a row has at most ``top`` non-zero entries (the usual case; the rest underflow), else it
+    leaves out pairs whose smaller member is below the row's ``top``-th largest value.
+    Returns a symmetric ``[K, K]`` float64 matrix with a zero diagonal.
 
     >>> import torch
     >>> r = torch.tensor([[0.5, 0.5, 0.0]], dtype=torch.float64)
