@@ -40,10 +40,10 @@ def _ari(a, b) -> float:
 
 
 def _sklearn(x: torch.Tensor, y: torch.Tensor, n_components: int, max_iter: int) -> dict:
+    from contextlib import nullcontext
+
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import BayesianGaussianMixture
-
-    from contextlib import nullcontext
 
     try:
         from threadpoolctl import threadpool_limits
