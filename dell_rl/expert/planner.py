@@ -71,13 +71,22 @@ class _Lane:
     lat: np.ndarray
     along: np.ndarray  # agents' speed along the path direction
     length: np.ndarray
+    v_ego: float = 0.0
 
     def ahead(self, margin: float = 0.0) -> np.ndarray:
         return (np.abs(self.lat) < LANE_CAPTURE) & (self.s > self.s_ego - margin)
 
     def leader(self):
-        """(gap, speed, agent index) of the nearest agent ahead in this lane, or None."""
+        """(gap, speed, agent index) of the nearest agent ahead in this lane, or None.
+
+        On an oncoming lane, oncoming vehicles count only when a collision is under 2 s away
+        (the pass logic keeps clear of them otherwise).
+        """
         mask = self.ahead()
+        if self.spec.kind == "opposing":
+            gap = self.s - self.s_ego - (self.length + 5.0) / 2.0
+            closing = np.maximum(self.v_ego - self.along, 1e-3)
+            mask &= (self.along > -0.5) | (gap / closing < 2.0)
         if not mask.any():
             return None
         k = int(np.where(mask, self.s, np.inf).argmin())
@@ -114,10 +123,12 @@ class ExpertPlanner:
     safe_decel: float = 2.0
     change_threshold: float = 0.3
     keep_right_bias: float = 0.2
-    pass_margin: float = 3.0
+    pass_margin: float = 2.0
+    pass_acceleration: float = 3.0
     cross_margin: float = 1.5
     junction_speed: float = 8.0
     stop_margin: float = 1.0
+    overlap: float = 2.3  # m of lateral offset below which the ego still blocks a lane
     obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it
     stop_onset: float = 0.8
     ramp_end_onset: float = 1.5
@@ -136,7 +147,7 @@ class ExpertPlanner:
         current = min(lanes, key=lambda ln: abs(ln.lat_ego))
         target = self._choose_lane(world, lanes, current)
         acc = self._acceleration(world, target, lanes)
-        if target is not current and abs(target.lat_ego) > 1.0:
+        if target is not current and abs(current.lat_ego) < self.overlap:
             acc = min(acc, self._acceleration(world, current, lanes, leaving=True))
         if target is current and (current.spec.kind == "ramp" or self._blocked(world, current)):
             acc = min(acc, self._gap_seeking(world, lanes, current))
@@ -161,7 +172,7 @@ class ExpertPlanner:
         for i, spec in enumerate(world.ego_paths):
             s, lat = spec.path.project(pos)
             along = speed * np.cos(head - spec.path.heading(s))
-            out.append(_Lane(i, spec, float(s[0]), float(lat[0]), s[1:], lat[1:], along[1:], length[1:]))
+            out.append(_Lane(i, spec, float(s[0]), float(lat[0]), s[1:], lat[1:], along[1:], length[1:], float(along[0])))
         return out
 
     # --- speed -------------------------------------------------------------------------------
@@ -199,10 +210,13 @@ class ExpertPlanner:
 
     def _acceleration(self, world: World, lane: _Lane, lanes: list[_Lane], leaving: bool = False) -> float:
         """IDM acceleration along ``lane``; ``leaving``: the ego is changing out of it, so it
-        may creep closer to a standing obstacle in it."""
+        may creep closer to a standing obstacle in it. On the oncoming lane the ego
+        accelerates at ``pass_acceleration`` to keep the pass short."""
         v = world.ego.speed
         desired = self._desired_speed(world)
         acc = idm_acceleration(self.idm, v, desired)
+        if lane.spec.kind == "opposing":
+            acc = idm_acceleration(IDM(a_max=self.pass_acceleration, b_comf=self.idm.b_comf), v, desired)
         leader = lane.leader()
         if leader is not None:
             gap, v_lead, k = leader
@@ -392,13 +406,13 @@ class ExpertPlanner:
         if leader is None:
             return True
         gap, v_slow, k = leader
-        if started and gap < -3.0:
-            return True  # alongside or past it: committed
+        if started and gap < max(0.0, v - v_slow) ** 2 / (2.0 * 5.0) + 3.0:
+            return True  # too close to fall back behind it any more: committed, complete the pass
         v_pass = max(self._desired_speed(world), v_slow + 5.0)
         rel_needed = gap + world.agents[k].LENGTH + 5.0 + 12.0  # get fully past, with room to return
         t, travelled, rel, vel = 0.0, 0.0, 0.0, v
         while rel < rel_needed and t < 30.0:
-            vel = min(v_pass, vel + self.idm.a_max * 0.1)
+            vel = min(v_pass, vel + self.pass_acceleration * 0.1)
             travelled += vel * 0.1
             rel += (vel - v_slow) * 0.1
             t += 0.1

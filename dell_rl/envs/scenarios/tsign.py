@@ -24,7 +24,7 @@ import numpy as np
 from dell_rl.envs.base import DrivingEnv
 from dell_rl.envs.scenarios.roads import LANE_WIDTH, RoadBuilder
 from dell_rl.world.agents import Agent
-from dell_rl.world.path import SOLID
+from dell_rl.world.path import DASHED, SOLID
 from dell_rl.world.regulations import LIGHT, STOP_SIGN, StopLine, TrafficLight
 from dell_rl.world.world import EgoPath, EgoVehicle, Flow, World
 
@@ -72,8 +72,8 @@ class TSignEnv(DrivingEnv):
         zones = [(0.0, limits[0])] + [(float(b), v) for b, v in zip(bounds, limits[1:])]
 
         rb = RoadBuilder(rng)
-        (route,) = rb.straight_road("a", "b", (0.0, 0.0), length, 1, limits[0], speed_limits=zones, outer_lines=("dashed", SOLID))
-        (oncoming,) = rb.straight_road("c", "d", (length, LANE_WIDTH), length, 1, max(limits), heading=np.pi, outer_lines=("dashed", SOLID))
+        (route,) = rb.straight_road("a", "b", (0.0, 0.0), length, 1, limits[0], speed_limits=zones, outer_lines=(DASHED, SOLID))
+        (oncoming,) = rb.straight_road("c", "d", (length + 150.0, LANE_WIDTH), length + 150.0, 1, max(limits), heading=np.pi, outer_lines=(DASHED, SOLID))
         cross_x = line_s + 8.0  # the crossroads, drawn for the BEV (no cross traffic)
         rb.straight_road("e", "f", (cross_x - LANE_WIDTH / 2.0, -40.0), 84.0, 2, 13.9, heading=np.pi / 2.0)
         road = rb.road()
