@@ -125,7 +125,7 @@ class ExpertPlanner:
     keep_right_bias: float = 0.2
     pass_margin: float = 2.0
     pass_acceleration: float = 3.0
-    cross_margin: float = 1.5
+    cross_margin: float = 1.0
     junction_speed: float = 8.0
     stop_margin: float = 1.0
     overlap: float = 2.3  # m of lateral offset below which the ego still blocks a lane
@@ -202,8 +202,17 @@ class ExpertPlanner:
                 continue
             stops.append((line.s + to_lane, self.stop_onset))
         for gw in world.give_ways:
-            if front_route < gw.s_line + 0.5 and not self._clear_to_go(world, gw):
-                stops.append((gw.s_line + to_lane, self.stop_onset))
+            if front_route < gw.s_line + 0.5:
+                if not self._clear_to_go(world, gw):
+                    stops.append((gw.s_line + to_lane, self.stop_onset))
+                continue
+            # past the line: if the conflicts ahead stopped being free, wait before the next one
+            # when there is still room to stop comfortably
+            ahead = sorted((c for c in gw.conflicts if c.s_in - 0.5 > front_route), key=lambda c: c.s_in)
+            if ahead and not self._clear_to_go(world, gw, ahead):
+                room = ahead[0].s_in - 0.5 - front_route
+                if ego.speed**2 / (2.0 * room) < self.idm.b_comf + 1.0:
+                    stops.append((ahead[0].s_in - 0.5 + to_lane, 0.0))
         if lane.spec.end_s is not None:
             stops.append((lane.spec.end_s, self.ramp_end_onset))
         return stops
@@ -431,14 +440,19 @@ class ExpertPlanner:
         return True
 
     # --- give way ----------------------------------------------------------------------------
-    def _clear_to_go(self, world: World, gw) -> bool:
+    def _clear_to_go(self, world: World, gw, conflicts=None) -> bool:
+        """Whether every conflict of a give-way line is free for the ego's whole passage.
+
+        The ego's times to enter and leave each conflict come from rolling out its own free-road
+        IDM from the current speed; priority vehicles are predicted at constant speed. A
+        crossing needs ``cross_margin`` seconds between the two occupancies; a merge needs the
+        priority vehicle, arriving behind the ego, to brake at most ``safe_decel`` for it.
+        """
         ego = world.ego
-        v0 = ego.speed
         v_go = min(self.junction_speed, self._desired_speed(world) + 1e-3)
         s_front = world.route_s + ego.LENGTH / 2.0
-        for c in gw.conflicts:
-            t_in = _travel_time(max(0.0, c.s_in - s_front), v0, self.idm.a_max, v_go)
-            t_out = _travel_time(max(0.0, c.s_out + ego.LENGTH - s_front), v0, self.idm.a_max, v_go)
+        for c in gw.conflicts if conflicts is None else conflicts:
+            t_in, t_out = self._travel_times(ego.speed, v_go, (c.s_in - s_front, c.s_out + ego.LENGTH - s_front))
             for agent in world.agents:
                 if agent.path is not c.path or agent.static:
                     continue
@@ -451,14 +465,29 @@ class ExpertPlanner:
                 if c.kind == "cross":
                     if a_in < t_out + self.cross_margin and a_out > t_in - self.cross_margin:
                         return False
-                else:
-                    if a_out < t_in - 0.5:
-                        continue  # it passes before the ego joins: the ego follows it
-                    gap_then = c.p_out - ego.LENGTH - (front + agent.speed * t_out)
-                    need = agent.speed * 1.0 + max(0.0, agent.speed - v_go) ** 2 / (2 * 2.0) + 4.0
-                    if gap_then < need:
-                        return False
+                    continue
+                if a_out < t_in - 0.5:
+                    continue  # it passes before the ego joins: the ego follows it
+                # the ego joins ahead of it: can it keep following without braking hard?
+                gap_then = c.p_out - ego.LENGTH / 2.0 - (front + agent.speed * t_out)
+                if gap_then < 2.0:
+                    return False
+                a_f = idm_acceleration(agent.idm, agent.speed, max(agent.desired_speed, 1.0), gap_then, v_go)
+                if a_f < -self.safe_decel:
+                    return False
         return True
+
+    def _travel_times(self, v0: float, desired: float, distances) -> list[float]:
+        """Times for the ego's free-road IDM, from speed ``v0``, to cover each distance."""
+        out, t, s, v, dt = [], 0.0, 0.0, v0, 0.1
+        for d in sorted(range(len(distances)), key=lambda i: distances[i]):
+            while s < distances[d] and t < 30.0:
+                acc = idm_acceleration(self.idm, v, desired)
+                v_new = max(0.0, v + acc * dt)
+                s += (v + v_new) / 2.0 * dt
+                v, t = v_new, t + dt
+            out.append((d, t))
+        return [t for _, t in sorted(out)]
 
     # --- waypoints ---------------------------------------------------------------------------
     def _waypoints(self, world: World, target: _Lane, current: _Lane, lanes: list[_Lane]) -> np.ndarray:
@@ -494,16 +523,3 @@ class ExpertPlanner:
         d = world_pts - ego.position
         c, sn = np.cos(ego.heading), np.sin(ego.heading)
         return np.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], axis=1)
-
-
-def _travel_time(distance: float, v0: float, acc: float, v_max: float) -> float:
-    """Time to cover ``distance`` from speed ``v0`` accelerating at ``acc`` up to ``v_max``."""
-    if distance <= 0.0:
-        return 0.0
-    v_max = max(v_max, 0.1)
-    if v0 >= v_max:
-        return distance / v_max
-    d_acc = (v_max**2 - v0**2) / (2.0 * acc)
-    if distance <= d_acc:
-        return (-v0 + np.sqrt(v0**2 + 2.0 * acc * distance)) / acc
-    return (v_max - v0) / acc + (distance - d_acc) / v_max

@@ -90,3 +90,25 @@ class GiveWay:
     s_line: float
     conflicts: tuple[Conflict, ...]
     zone: tuple[float, float]
+
+
+def find_conflict(route: Path, path: Path, reach: float = 3.2) -> Conflict | None:
+    """Where ``route`` comes within ``reach`` m of ``path``'s centreline, as a :class:`Conflict`.
+
+    If the route stays on ``path`` to its end it is a ``"merge"``: the conflict ends where the
+    route is fully in the lane (within 0.5 m of its centre).
+    """
+    import numpy as np
+
+    s_p, lat = path.project(route.points)
+    near = (np.abs(lat) < reach) & (s_p > 0.0) & (s_p < path.length)
+    idx = np.nonzero(near)[0]
+    if not len(idx):
+        return None
+    first = int(idx[0])
+    if near[-1] and near[first:].all():
+        inside = np.nonzero(np.abs(lat[first:]) < 0.5)[0]
+        last = first + int(inside[0]) if len(inside) else len(lat) - 1
+        return Conflict(float(route.s[first]), float(route.s[last]), path, float(s_p[first]), float(s_p[last]), "merge")
+    last = int(idx[-1])
+    return Conflict(float(route.s[first]), float(route.s[last]), path, float(s_p[idx].min()), float(s_p[idx].max()), "cross")
