@@ -126,6 +126,8 @@ class ExpertPlanner:
     pass_margin: float = 2.0
     pass_acceleration: float = 3.0
     cross_margin: float = 1.0
+    merge_decel: float = 1.5  # the most a priority vehicle may have to brake behind a joining ego
+    occupancy_slack: float = 0.5  # s added to the ego's predicted time to clear a conflict
     junction_speed: float = 8.0
     stop_margin: float = 1.0
     overlap: float = 2.3  # m of lateral offset below which the ego still blocks a lane
@@ -453,6 +455,7 @@ class ExpertPlanner:
         s_front = world.route_s + ego.LENGTH / 2.0
         for c in gw.conflicts if conflicts is None else conflicts:
             t_in, t_out = self._travel_times(ego.speed, v_go, (c.s_in - s_front, c.s_out + ego.LENGTH - s_front))
+            t_out += self.occupancy_slack
             for agent in world.agents:
                 if agent.path is not c.path or agent.static:
                     continue
@@ -473,7 +476,7 @@ class ExpertPlanner:
                 if gap_then < 2.0:
                     return False
                 a_f = idm_acceleration(agent.idm, agent.speed, max(agent.desired_speed, 1.0), gap_then, v_go)
-                if a_f < -self.safe_decel:
+                if a_f < -self.merge_decel:
                     return False
         return True
 

@@ -26,6 +26,8 @@ from dell_rl.world.regulations import STOP_SIGN, STOP_SPEED, STOP_ZONE, GiveWay,
 
 #: an NPC reacts to anything whose centre is this close (m) to its lane centre
 LANE_CAPTURE = 2.8
+#: seconds ahead within which an NPC brakes for something crossing its lane
+CROSSING_HORIZON = 1.5
 #: a priority vehicle braking harder than this (m/s²) because of the ego was not yielded to
 FORCED_BRAKE = 3.0
 
@@ -208,13 +210,18 @@ class World:
                 continue
             s_all, lat_all = path.project(pos)
             on = np.abs(lat_all) < LANE_CAPTURE
-            along = speed * np.cos(head - path.heading(s_all))
+            rel_heading = head - path.heading(s_all)
+            along = speed * np.cos(rel_heading)
+            # something crossing the lane (not driving along it) is only braked for when close:
+            # drivers do not stop for a car that will have crossed before they get there
+            crossing = np.abs(np.sin(rel_heading)) > np.sin(np.pi / 4.0)
             for i in members:
                 agent = self.agents[i]
                 j = i + 1  # index in the [ego] + agents arrays
                 ahead = on & (s_all > agent.s)
                 ahead[j] = False
                 ahead &= s_all - agent.s < 120.0
+                ahead &= ~crossing | (s_all - agent.s < agent.speed * CROSSING_HORIZON + 8.0)
                 acc = self._agent_free_acc(agent)
                 agent.leader_is_ego = False
                 if ahead.any():
