@@ -211,7 +211,10 @@ class ExpertPlanner:
             # past the line: if the conflicts ahead stopped being free, wait before the next one
             # when there is still room to stop comfortably
             ahead = sorted((c for c in gw.conflicts if c.s_in - 0.5 > front_route), key=lambda c: c.s_in)
-            if ahead and not self._clear_to_go(world, gw, ahead):
+            behind = [c.s_out for c in gw.conflicts if c.s_in < (ahead[0].s_in if ahead else -np.inf)]
+            # a place to wait only if the whole ego would stand clear of the conflicts before it
+            can_wait = bool(ahead) and ahead[0].s_in - 0.5 - ego.LENGTH > max(behind, default=-np.inf) + 0.5
+            if can_wait and not self._clear_to_go(world, gw, ahead):
                 room = ahead[0].s_in - 0.5 - front_route
                 if ego.speed**2 / (2.0 * room) < self.idm.b_comf + 1.0:
                     stops.append((ahead[0].s_in - 0.5 + to_lane, 0.0))

@@ -26,8 +26,11 @@ from dell_rl.world.regulations import STOP_SIGN, STOP_SPEED, STOP_ZONE, GiveWay,
 
 #: an NPC reacts to anything whose centre is this close (m) to its lane centre
 LANE_CAPTURE = 2.8
-#: seconds ahead within which an NPC brakes for something crossing its lane
-CROSSING_HORIZON = 1.5
+#: an NPC reacts to a vehicle driving against its lane only this close (m) to its lane centre
+ONCOMING_CAPTURE = 1.8
+#: an NPC brakes for something crossing its lane unless it clears this many seconds before
+#: the NPC arrives
+CROSSING_SLACK = 0.5
 #: a priority vehicle braking harder than this (m/s²) because of the ego was not yielded to
 FORCED_BRAKE = 3.0
 
@@ -212,16 +215,22 @@ class World:
             on = np.abs(lat_all) < LANE_CAPTURE
             rel_heading = head - path.heading(s_all)
             along = speed * np.cos(rel_heading)
-            # something crossing the lane (not driving along it) is only braked for when close:
-            # drivers do not stop for a car that will have crossed before they get there
-            crossing = np.abs(np.sin(rel_heading)) > np.sin(np.pi / 4.0)
+            # something crossing the lane (more than 30° off its direction) is braked for only if
+            # it will still be in the lane when the NPC gets there
+            v_lat = speed * np.sin(rel_heading)
+            crossing = np.abs(np.sin(rel_heading)) > 0.5
+            # a vehicle heading against the lane counts only with its centre well inside it
+            on &= (along > -0.5) | (np.abs(lat_all) < ONCOMING_CAPTURE)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_clear = np.where(np.abs(v_lat) > 0.3, (np.sign(v_lat) * LANE_CAPTURE - lat_all) / v_lat, np.inf)
             for i in members:
                 agent = self.agents[i]
                 j = i + 1  # index in the [ego] + agents arrays
                 ahead = on & (s_all > agent.s)
                 ahead[j] = False
                 ahead &= s_all - agent.s < 120.0
-                ahead &= ~crossing | (s_all - agent.s < agent.speed * CROSSING_HORIZON + 8.0)
+                t_arrive = (s_all - agent.s - (length + agent.LENGTH) / 2.0) / max(agent.speed, 0.1)
+                ahead &= ~crossing | (t_clear > t_arrive - CROSSING_SLACK)
                 acc = self._agent_free_acc(agent)
                 agent.leader_is_ego = False
                 if ahead.any():
