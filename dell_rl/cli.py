@@ -83,10 +83,10 @@ def _version(dist: str) -> str | None:
         return None
 
 
-def _git_commit() -> str | None:
+def _git(*args: str) -> str | None:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
+            ["git", *args],
             cwd=Path(__file__).resolve().parent,
             capture_output=True,
             text=True,
@@ -94,15 +94,19 @@ def _git_commit() -> str | None:
         )
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
+    return out.stdout if out.returncode == 0 else None
 
 
 def versions() -> dict:
-    """Versions of Python, the platform, dell-rl (and its git commit) and its dependencies."""
+    """Versions of Python, the platform, dell-rl and its dependencies; the git commit and
+    whether tracked files differ from it (None outside a git checkout)."""
     out = {"python": platform.python_version(), "platform": platform.platform()}
     for dist in ("dell-rl", "torch", "torchrl", "tensordict", "gymnasium", "highway-env", "numpy"):
         out[dist] = _version(dist)
-    out["git_commit"] = _git_commit()
+    commit = _git("rev-parse", "HEAD")
+    out["git_commit"] = commit.strip() if commit else None
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    out["git_dirty"] = None if status is None else bool(status.strip())
     return out
 
 
