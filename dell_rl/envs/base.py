@@ -69,7 +69,7 @@ class DrivingEnv(AbstractEnv):
         self.env_config = EnvConfig.from_dict(self.ability, config)
         self.obs_builder = ObservationBuilder(self.env_config.observation)
         self.expert = ExpertPlanner()
-        self.confounders = ConfounderSampler(self.env_config.confounders)
+        self.confounders = ConfounderSampler(self.env_config.confounders, self.env_config.observation.bev_resolution)
         self.world: World | None = None
         self.monitor: InfractionMonitor | None = None
         self.plan = None
@@ -79,7 +79,11 @@ class DrivingEnv(AbstractEnv):
             "action": {"type": "ContinuousAction"},
             "observation": {"type": "Kinematics"},
         }
+        # AbstractEnv.__init__ calls reset() without a seed; skip it, so that no world exists
+        # (and step() refuses) until the user's own first reset().
+        self._constructing = True
         super().__init__(config=hw, render_mode=render_mode)
+        self._constructing = False
 
     # --- spaces ------------------------------------------------------------------------------
     def define_spaces(self) -> None:
@@ -96,6 +100,8 @@ class DrivingEnv(AbstractEnv):
 
     # --- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if getattr(self, "_constructing", False):
+            return None
         gym.Env.reset(self, seed=seed)
         episode_rng = np.random.default_rng(self.np_random.integers(2**63))
         confounder_rng = np.random.default_rng(self.np_random.integers(2**63))

@@ -17,6 +17,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -94,6 +95,22 @@ class EnvConfig:
         _check_keys(f"{ability} scenario config", scenario, scenario_cls)
         kw["scenario"] = scenario_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in scenario.items()})
         cfg = cls(**kw)
+        for name in ("policy_frequency", "simulation_frequency"):
+            v = getattr(cfg, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"{name} must be a positive integer; got {v!r}")
+        obs = cfg.observation
+        for name in ("bev_size", "semantic_stride", "max_objects"):
+            v = getattr(obs, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"observation.{name} must be a positive integer; got {v!r}")
+        if not obs.bev_resolution > 0 or not 0 <= obs.bev_behind:
+            raise ValueError(
+                f"observation.bev_resolution must be > 0 and bev_behind >= 0; got "
+                f"{obs.bev_resolution!r}, {obs.bev_behind!r}"
+            )
+        if obs.semantic_stride > obs.bev_size:
+            raise ValueError(f"observation.semantic_stride ({obs.semantic_stride}) exceeds bev_size ({obs.bev_size})")
         if cfg.simulation_frequency % cfg.policy_frequency:
             raise ValueError(
                 f"simulation_frequency ({cfg.simulation_frequency}) must be a multiple of "

@@ -20,10 +20,16 @@ from dell_rl.envs.config import Confounders
 
 
 class ConfounderSampler:
-    """Per-episode random state of the confounders; perturbs only the ``obs`` keys."""
+    """Per-episode random state of the confounders; perturbs only the ``obs`` keys.
 
-    def __init__(self, config: Confounders):
+    ``position_jitter`` moves the whole ego frame by one per-episode offset ``(dx, dy)`` (m):
+    object positions gain it and the BEV content shifts the same way, by whole pixels of
+    ``bev_resolution`` metres (rows and columns that enter the raster are empty).
+    """
+
+    def __init__(self, config: Confounders, bev_resolution: float = 1.0):
         self.config = config
+        self.bev_resolution = float(bev_resolution)
         self.rng = np.random.default_rng(0)
         self.offset = np.zeros(2)
 
@@ -39,7 +45,9 @@ class ConfounderSampler:
         if keys.OBS_BEV in obs:
             bev = obs[keys.OBS_BEV]
             if c.position_jitter:
-                bev = np.roll(bev, shift=tuple(int(round(x)) for x in self.offset), axis=(1, 2))
+                # x forward is up (towards row 0), y left is towards column 0
+                rows, cols = (-int(round(x / self.bev_resolution)) for x in self.offset)
+                bev = _shift(bev, rows, cols)
             if c.bev_noise:
                 bev = np.clip(bev + self.rng.normal(0.0, c.bev_noise, bev.shape), 0.0, 1.0)
             out[keys.OBS_BEV] = bev.astype(np.float32)
@@ -59,3 +67,15 @@ class ConfounderSampler:
                 objects[drop] = 0.0
             out[keys.OBS_OBJECTS] = objects.astype(np.float32)
         return out
+
+
+def _shift(a: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """``a[..., H, W]`` moved by ``rows`` down and ``cols`` right; vacated pixels are 0."""
+    out = np.zeros_like(a)
+    h, w = a.shape[-2:]
+    if abs(rows) >= h or abs(cols) >= w:
+        return out
+    src_r, dst_r = slice(max(0, -rows), h - max(0, rows)), slice(max(0, rows), h - max(0, -rows))
+    src_c, dst_c = slice(max(0, -cols), w - max(0, cols)), slice(max(0, cols), w - max(0, -cols))
+    out[..., dst_r, dst_c] = a[..., src_r, src_c]
+    return out

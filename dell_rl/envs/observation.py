@@ -39,7 +39,10 @@ class StaticRaster:
 
     LAYERS = ("drivable", "lane_lines", "route", "speed_limit")
 
-    def __init__(self, lanes: list[Path], route: Path, margin: float = 60.0):
+    def __init__(self, lanes: list[Path], route: Path, margin: float = 60.0, line_width: float = _WORLD_RES):
+        # a lane line is drawn ``line_width`` wide (the BEV pixel size) so that sampling the
+        # raster at BEV pixel centres cannot step over it
+        self.line_width = max(float(line_width), _WORLD_RES)
         pts = np.concatenate([p.points for p in lanes] + [route.points])
         self.origin = pts.min(axis=0) - margin
         size = np.ceil((pts.max(axis=0) + margin - self.origin) / _WORLD_RES).astype(int) + 1
@@ -48,7 +51,7 @@ class StaticRaster:
         for lane in lanes:
             self._strip(lane, 0, lane.width, lambda s, p=lane: 1.0)
             self._strip(lane, 3, lane.width, lambda s, p=lane: p.speed_limit(s) / _SPEED_SCALE)
-            for side, kind in zip((1.0, -1.0), lane.lines):
+            for side, kind in zip((1.0, -1.0), lane.lines, strict=True):
                 if kind != NONE:
                     self._line(lane, side * lane.width / 2.0, dashed=kind == DASHED)
         self._strip(route, 2, route.width * 0.9, lambda s: 1.0)
@@ -68,7 +71,9 @@ class StaticRaster:
         s = np.arange(0.0, path.length, _WORLD_RES / 2.0)
         if dashed:
             s = s[(s % 6.0) < 3.0]
-        i, j = self._index(path.position(s, np.full_like(s, lat)))
+        half = 0.49 * self.line_width
+        offsets = np.linspace(-half, half, int(np.ceil(2.0 * half / (_WORLD_RES / 2.0))) + 1)
+        i, j = self._index(path.position(s[:, None], lat + offsets[None, :]))
         self.layers[1, i, j] = 1.0
 
     def sample(self, xy: np.ndarray) -> np.ndarray:
@@ -94,7 +99,7 @@ class ObservationBuilder:
         self.static: StaticRaster | None = None
 
     def reset(self, world: World) -> None:
-        self.static = StaticRaster(world.lanes, world.route)
+        self.static = StaticRaster(world.lanes, world.route, line_width=self.spec.bev_resolution)
 
     # --- frames ------------------------------------------------------------------------------
     @staticmethod
@@ -111,7 +116,7 @@ class ObservationBuilder:
         return np.stack([ego.position[0] + c * x - s * y, ego.position[1] + s * x + c * y], axis=-1)
 
     def _pixel(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n, r = self.spec.bev_size, self.spec.bev_resolution
+        r = self.spec.bev_resolution
         row = np.floor((self.x_range[1] - local[..., 0]) / r).astype(np.int64)
         col = np.floor((self.y_half - local[..., 1]) / r).astype(np.int64)
         return row, col
