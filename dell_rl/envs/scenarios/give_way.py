@@ -50,7 +50,7 @@ class GiveWayConfig:
     approach_length: tuple[float, float] = (50.0, 80.0)
     speed_limit: float = 13.89
     turn_speed: float = 7.0
-    traffic_headway: tuple[float, float] = (3.0, 10.0)
+    traffic_headway: tuple[float, float] = (3.5, 11.0)
     traffic_speed: tuple[float, float] = (10.0, 13.5)
 
 
