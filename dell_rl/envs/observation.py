@@ -237,7 +237,11 @@ class ObservationBuilder:
     def _semantic(self, bev: np.ndarray) -> np.ndarray:
         k = self.spec.semantic_stride
         n = self.spec.bev_size // k
-        pooled = bev[:, : n * k, : n * k].reshape(bev.shape[0], n, k, n, k).max(axis=(2, 4))
+        pooled = bev[:, 0 : n * k : k, 0 : n * k : k].copy()  # max-pool k×k by strided maxima
+        for di in range(k):
+            for dj in range(k):
+                if di or dj:
+                    np.maximum(pooled, bev[:, di : n * k : k, dj : n * k : k], out=pooled)
         sem = np.zeros((n, n), dtype=np.int64)
         sem[pooled[_C["drivable"]] > 0] = _SEM["road"]
         sem[pooled[_C["route"]] > 0] = _SEM["route"]

@@ -107,7 +107,7 @@ class InfractionMonitor:
         w = self.world
         for lane in w.lanes:
             s, lat = lane.project(w.ego.position)
-            if -1.0 <= s[0] <= lane.length + 1.0 and abs(lat[0]) <= lane.width / 2.0 + OFF_ROAD_MARGIN:
+            if -3.0 <= s[0] <= lane.length + 3.0 and abs(lat[0]) <= lane.width / 2.0 + OFF_ROAD_MARGIN:
                 return True
         return False
 

@@ -47,9 +47,9 @@ def idm_acceleration(
     acc = p.a_max * free
     if gap is not None:
         dv = speed - lead_speed
-        s_star = p.min_gap + max(0.0, speed * p.headway + speed * dv / (2.0 * np.sqrt(p.a_max * p.b_comf)))
+        s_star = p.min_gap + max(0.0, speed * p.headway + speed * dv / (2.0 * (p.a_max * p.b_comf) ** 0.5))
         acc -= p.a_max * (s_star / max(gap, 0.1)) ** 2
-    return float(np.clip(acc, -p.b_max, p.a_max))
+    return float(min(max(acc, -p.b_max), p.a_max))
 
 
 class Agent(Vehicle):

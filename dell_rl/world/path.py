@@ -71,7 +71,8 @@ class Path:
         """Sample highway-env lanes end to end every ``step`` metres."""
         pts, starts, total = [], [], 0.0
         for lane in lanes:
-            n = max(2, int(np.ceil(lane.length / step)) + 1)
+            straight = type(lane).__name__ == "StraightLane"  # exact with its two ends
+            n = 2 if straight else max(2, int(np.ceil(lane.length / step)) + 1)
             ss = np.linspace(0.0, lane.length, n)
             lane_pts = np.array([lane.position(si, 0.0) for si in ss])
             if pts:
@@ -144,12 +145,16 @@ class Path:
         t = np.einsum("nmk,mk->nm", rel, self.seg_dir)
         t_c = np.clip(t, 0.0, self.seg_len[None, :])
         # extend the two end segments so points beyond the ends project linearly
-        t_c[:, 0] = np.minimum(t[:, 0], self.seg_len[0])
-        t_c[:, -1] = np.maximum(t[:, -1], 0.0)
+        if len(self.seg_len) == 1:
+            t_c[:, 0] = t[:, 0]
+        else:
+            t_c[:, 0] = np.minimum(t[:, 0], self.seg_len[0])
+            t_c[:, -1] = np.maximum(t[:, -1], 0.0)
         foot = self.points[None, :-1, :] + t_c[..., None] * self.seg_dir[None]
         d2 = ((xy[:, None, :] - foot) ** 2).sum(-1)
         if s_hint is not None and window is not None:
-            far = np.abs(self.s[None, :-1] - np.asarray(s_hint).reshape(-1, 1)) > window
+            hint = np.asarray(s_hint, dtype=np.float64).reshape(-1, 1)
+            far = (hint < self.s[None, :-1] - window) | (hint > self.s[None, 1:] + window)
             d2 = np.where(far, np.inf, d2)
         j = d2.argmin(axis=1)
         n = np.arange(len(xy))

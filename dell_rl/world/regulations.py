@@ -100,7 +100,8 @@ def find_conflict(route: Path, path: Path, reach: float = 3.2) -> Conflict | Non
     """
     import numpy as np
 
-    s_p, lat = path.project(route.points)
+    s_route = np.arange(0.0, route.length, 0.5)
+    s_p, lat = path.project(route.position(s_route))
     near = (np.abs(lat) < reach) & (s_p > 0.0) & (s_p < path.length)
     idx = np.nonzero(near)[0]
     if not len(idx):
@@ -109,6 +110,6 @@ def find_conflict(route: Path, path: Path, reach: float = 3.2) -> Conflict | Non
     if near[-1] and near[first:].all():
         inside = np.nonzero(np.abs(lat[first:]) < 0.5)[0]
         last = first + int(inside[0]) if len(inside) else len(lat) - 1
-        return Conflict(float(route.s[first]), float(route.s[last]), path, float(s_p[first]), float(s_p[last]), "merge")
+        return Conflict(float(s_route[first]), float(s_route[last]), path, float(s_p[first]), float(s_p[last]), "merge")
     last = int(idx[-1])
-    return Conflict(float(route.s[first]), float(route.s[last]), path, float(s_p[idx].min()), float(s_p[idx].max()), "cross")
+    return Conflict(float(s_route[first]), float(s_route[last]), path, float(s_p[idx].min()), float(s_p[idx].max()), "cross")

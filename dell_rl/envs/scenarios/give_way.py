@@ -83,11 +83,11 @@ class GiveWayEnv(DrivingEnv):
         elif manoeuvre == RIGHT:
             r = _BOX - half
             through = CircularLane([_BOX, -_BOX], r, np.pi, np.pi / 2.0, clockwise=False, width=LANE_WIDTH, line_types=_NONE, speed_limit=cfg.turn_speed)
-            exit_pts = east.points[(east.points[:, 0] > _BOX + 0.5) & (east.points[:, 0] < _BOX + 60.0)]
+            exit_pts = east.position(far + _BOX + np.arange(1.0, 61.0))
         else:
             r = _BOX + half
             through = CircularLane([-_BOX, -_BOX], r, 0.0, np.pi / 2.0, clockwise=True, width=LANE_WIDTH, line_types=_NONE, speed_limit=cfg.turn_speed)
-            exit_pts = west.points[(west.points[:, 0] < -_BOX - 0.5) & (west.points[:, 0] > -_BOX - 60.0)]
+            exit_pts = west.position(far + _BOX + np.arange(1.0, 61.0))
         i_thr = rb.add("j", "k", through)
         turn = rb.path([approach_lane, through], [i_app, i_thr], surface=False)
         s_line = approach - 1.0
