@@ -1,0 +1,169 @@
+"""The privileged expert: plan format, closed-loop success, statelessness, recovery."""
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dell_rl  # noqa: F401  (registers the envs)
+from dell_rl.control import ACCELERATION_RANGE, STEERING_RANGE
+from dell_rl.data import keys
+from dell_rl.envs import env_id
+from dell_rl.expert import ExpertPlan, ExpertPlanner
+
+SEEDS = (0, 1, 2)
+
+
+def world_state(world) -> dict:
+    """Everything of a world that stepping (or a planner with side effects) could change."""
+    ego = world.ego
+    return {
+        "time": world.time,
+        "route_s": world.route_s,
+        "max_route_s": world.max_route_s,
+        "served": sorted(world.served_stops),
+        "ego": (ego.position.copy(), ego.heading, ego.speed, dict(ego.action)),
+        "agents": [
+            (id(a), a.position.copy(), a.heading, a.speed, a.s, a.acceleration, a.leader_is_ego,
+             a.stopped_at, sorted(a.served_stops))
+            for a in world.agents
+        ],
+        "flows": [f.next_entry for f in world.flows],
+        "rng": copy.deepcopy(world.rng.bit_generator.state),
+        "vehicles": [id(v) for v in world.road.vehicles],
+    }
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if key == "ego":
+            np.testing.assert_array_equal(a[key][0], b[key][0])
+            assert a[key][1:] == b[key][1:]
+        elif key == "agents":
+            assert len(a[key]) == len(b[key])
+            for x, y in zip(a[key], b[key], strict=True):
+                np.testing.assert_array_equal(x[1], y[1])
+                assert x[:1] + x[2:] == y[:1] + y[2:]
+        else:
+            assert a[key] == b[key], key
+
+
+def drive(ability, seed, policy=None, max_steps=2000):
+    """Run an episode; ``policy(obs, step)`` or the expert. Returns the last info and the env."""
+    env = gym.make(env_id(ability))
+    obs, _ = env.reset(seed=seed)
+    for step in range(max_steps):
+        action = obs["expert"]["action"] if policy is None else policy(obs, step)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return info, env
+    raise AssertionError("episode did not end")
+
+
+class TestPlan:
+    def test_shapes_and_dtypes(self, ability):
+        env = gym.make(env_id(ability))
+        env.reset(seed=0)
+        plan = env.unwrapped.expert.plan(env.unwrapped.world)
+        assert isinstance(plan, ExpertPlan)
+        assert plan.waypoints.shape == (keys.NUM_WAYPOINTS, 2) and plan.waypoints.dtype == np.float32
+        assert plan.action.shape == (2,) and plan.action.dtype == np.float32
+        assert isinstance(plan.speed_class, int) and 0 <= plan.speed_class < keys.NUM_SPEED_CLASSES
+        assert plan.speed_class == keys.speed_to_class(plan.target_speed)
+        assert plan.target_speed >= 0.0
+        assert 0 <= plan.lane < len(env.unwrapped.world.ego_paths)
+        assert ACCELERATION_RANGE[0] <= plan.action[0] <= ACCELERATION_RANGE[1]
+        assert STEERING_RANGE[0] <= plan.action[1] <= STEERING_RANGE[1]
+
+    def test_labels_in_observation(self):
+        """The env's expert labels are the plan of the state it returns."""
+        env = gym.make(env_id("Merge"))
+        obs, _ = env.reset(seed=1)
+        for _ in range(5):
+            obs, *_ = env.step(obs["expert"]["action"])
+            plan = ExpertPlanner().plan(env.unwrapped.world)
+            np.testing.assert_array_equal(obs["expert"]["waypoints"], plan.waypoints)
+            np.testing.assert_array_equal(obs["expert"]["action"], plan.action)
+            assert int(obs["expert"]["target_speed"]) == plan.speed_class
+
+    def test_waypoints_ahead_and_spaced_by_speed(self):
+        """On a free straight road the waypoints run forward at about the ego speed."""
+        env = gym.make(env_id("EmgBrake"))
+        obs, _ = env.reset(seed=2)
+        wp = obs["expert"]["waypoints"]
+        v = float(obs["obs"]["ego"][0])
+        assert (np.diff(wp[:, 0]) > 0).all()
+        assert wp[-1, 0] == pytest.approx(v * keys.NUM_WAYPOINTS * keys.WAYPOINT_DT, rel=0.25)
+
+
+class TestClosedLoop:
+    @pytest.mark.parametrize("seed", SEEDS)
+    def test_expert_succeeds(self, ability, seed):
+        info, _ = drive(ability, seed)
+        assert info["success"], info
+        assert info["route_completion"] == 100.0 and info["driving_score"] == 100.0
+
+
+class TestStateless:
+    @pytest.mark.parametrize("steps", [0, 25])
+    def test_plan_twice_identical_and_world_unchanged(self, ability, steps):
+        env = gym.make(env_id(ability))
+        obs, _ = env.reset(seed=1)
+        for _ in range(steps):
+            obs, *_ = env.step(obs["expert"]["action"])
+        world = env.unwrapped.world
+        before = world_state(world)
+        planner = ExpertPlanner()
+        a, b = planner.plan(world), planner.plan(world)
+        assert_same_state(before, world_state(world))
+        for field in ("waypoints", "action"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+        assert (a.target_speed, a.speed_class, a.lane) == (b.target_speed, b.speed_class, b.lane)
+        # a fresh planner and the env's own give the same plan: nothing is remembered
+        c = env.unwrapped.expert.plan(world)
+        np.testing.assert_array_equal(a.waypoints, c.waypoints)
+        np.testing.assert_array_equal(a.action, c.action)
+
+    def test_planning_does_not_change_the_episode(self):
+        """Extra plan() calls between steps leave the episode exactly as it was."""
+        def run(extra_plans):
+            env = gym.make(env_id("Overtake"))
+            obs, _ = env.reset(seed=2)
+            out = []
+            for _ in range(15):
+                for _ in range(extra_plans):
+                    env.unwrapped.expert.plan(env.unwrapped.world)
+                obs, *_ = env.step(obs["expert"]["action"])
+                out.append(np.concatenate([obs["obs"]["ego"], obs["expert"]["waypoints"].ravel()]))
+            return np.stack(out)
+
+        np.testing.assert_array_equal(run(0), run(3))
+
+
+class TestRecovery:
+    def test_labels_finite_and_recovers_from_learner_states(self):
+        """After 20 steps of a wobbly learner (expert action + steering noise) the expert's
+        labels stay finite and it completes the route from there on some EmgBrake seed."""
+        outcomes = []
+        for seed in SEEDS:
+            rng = np.random.default_rng(seed)
+            env = gym.make(env_id("EmgBrake"))
+            obs, _ = env.reset(seed=seed)
+            lateral = []
+            info = {}
+            for step in range(2000):
+                for key in ("waypoints", "action"):
+                    assert np.isfinite(obs["expert"][key]).all()
+                action = obs["expert"]["action"].copy()
+                if step < 20:
+                    action[1] += rng.normal(0.0, 0.15)
+                    world = env.unwrapped.world
+                    lateral.append(abs(float(world.route.project(world.ego.position)[1][0])))
+                obs, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+            assert max(lateral) > 0.3, "the wobble did not move the ego off its lane centre"
+            outcomes.append(info.get("route_completion") == 100.0 and not info["infraction_counts"])
+        assert any(outcomes), outcomes
