@@ -109,7 +109,7 @@ class GiveWayEnv(DrivingEnv):
         world = World(
             road, ego, route, rb.surfaces, [EgoPath(route)], rng,
             dt=1.0 / self.env_config.simulation_frequency, give_ways=[give_way], flows=flows,
-            time_limit=route.length / 3.0 + 30.0, cruise_speed=limit,
+            time_limit=route.length / 3.0 + 90.0, cruise_speed=limit,
         )
         for flow in flows:
             world.populate_flow(flow)

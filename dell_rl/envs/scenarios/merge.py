@@ -88,7 +88,7 @@ class MergeEnv(DrivingEnv):
             road, ego, route, rb.surfaces,
             [EgoPath(ramp_path, kind="ramp", end_s=ramp_path.length), EgoPath(highway[0], preferred=True), EgoPath(highway[1])],
             rng, dt=1.0 / self.env_config.simulation_frequency, flows=flows,
-            time_limit=route.length / 8.0 + 20.0, cruise_speed=limit,
+            time_limit=route.length / 8.0 + 40.0, cruise_speed=limit,
             yield_zones=[(s_merge_start - 10.0, s_merge_start + accel_len + 20.0)],
         )
         for flow in flows:

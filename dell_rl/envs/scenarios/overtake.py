@@ -81,7 +81,7 @@ class OvertakeEnv(DrivingEnv):
         world = World(
             road, ego, route, rb.surfaces, ego_paths, rng,
             dt=1.0 / self.env_config.simulation_frequency, flows=flows,
-            time_limit=length / (0.35 * limit) + 30.0, cruise_speed=limit,
+            time_limit=length / (0.35 * limit) + 60.0, cruise_speed=limit,
         )
         for flow in flows:
             world.populate_flow(flow)
