@@ -60,6 +60,7 @@ SOURCE = "source"  # 0 = expert drove, 1 = learner drove (DAgger)
 MODEL_FUSED = ("model", "fused")
 MODEL_WAYPOINTS = ("model", "waypoints")
 MODEL_TARGET_SPEED_LOGITS = ("model", "target_speed_logits")
+MODEL_TARGET_SPEED = ("model", "target_speed")  # float m/s, probability-weighted over the classes
 MODEL_ANCHOR_LOGITS = ("model", "anchor_logits")
 MODEL_ANCHOR_OFFSETS = ("model", "anchor_offsets")
 

@@ -50,7 +50,7 @@ from dell_rl.control import WaypointController
 from dell_rl.data import keys
 
 #: a float target speed (m/s) a policy may return instead of ``target_speed_logits``
-MODEL_TARGET_SPEED = ("model", "target_speed")
+MODEL_TARGET_SPEED = keys.MODEL_TARGET_SPEED
 
 __all__ = [
     "MODEL_TARGET_SPEED",

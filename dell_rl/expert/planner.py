@@ -376,7 +376,7 @@ class ExpertPlanner:
             order = on[np.argsort(lane.s[on])]
             # gaps: (rear index or None, front index or None)
             bounds = [None, *order.tolist(), None]
-            for rear, front in zip(bounds[:-1], bounds[1:]):
+            for rear, front in zip(bounds[:-1], bounds[1:], strict=True):
                 s_rear = lane.s[rear] + lane.length[rear] / 2.0 if rear is not None else -np.inf
                 s_front = lane.s[front] - lane.length[front] / 2.0 if front is not None else np.inf
                 speeds = [lane.along[i] for i in (rear, front) if i is not None]

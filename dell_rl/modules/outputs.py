@@ -15,6 +15,8 @@ Example:
 
 from __future__ import annotations
 
+from dell_rl.data import keys
+
 __all__ = [
     "MODEL_ANCHOR_MASK",
     "MODEL_ANCHOR_PROBS",
@@ -62,4 +64,4 @@ MODEL_ANCHOR_PROBS = ("model", "anchor_probs")
 #: bool ``[K_t]``: which rows of the trajectory anchor table are active
 MODEL_ANCHOR_MASK = ("model", "anchor_mask")
 #: float ``[]``: probability-weighted target speed in m/s over ``keys.TARGET_SPEED_CLASSES``
-MODEL_TARGET_SPEED = ("model", "target_speed")
+MODEL_TARGET_SPEED = keys.MODEL_TARGET_SPEED

@@ -36,6 +36,9 @@ class IDM:
     b_max: float = 8.0  # m/s², the strongest braking the model may command
 
 
+DEFAULT_IDM = IDM()
+
+
 def idm_acceleration(
     p: IDM, speed: float, desired: float, gap: float | None = None, lead_speed: float = 0.0
 ) -> float:
@@ -80,7 +83,7 @@ class Agent(Vehicle):
         priority: bool = False,
         obeys_stops: bool = False,
         brake_event: tuple[float, float, float] | None = None,
-        idm: IDM = IDM(),
+        idm: IDM = DEFAULT_IDM,
         length: float = Vehicle.LENGTH,
         width: float = Vehicle.WIDTH,
     ):

@@ -20,7 +20,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
 from dell_rl.control import ACCELERATION_RANGE, STEERING_RANGE
-from dell_rl.world.agents import IDM, VEHICLE, Agent, idm_acceleration
+from dell_rl.world.agents import DEFAULT_IDM, IDM, VEHICLE, Agent, idm_acceleration
 from dell_rl.world.path import Path
 from dell_rl.world.regulations import STOP_SIGN, STOP_SPEED, STOP_ZONE, GiveWay, StopLine
 
@@ -140,7 +140,7 @@ class World:
         self.agents.remove(agent)
         self.road.vehicles.remove(agent)
 
-    def populate_flow(self, flow: Flow, idm: IDM = IDM()) -> None:
+    def populate_flow(self, flow: Flow, idm: IDM = DEFAULT_IDM) -> None:
         """Fill a flow's path with vehicles at their entry spacing, as if it had been running."""
         s = flow.path.length
         while True:
@@ -298,7 +298,7 @@ class World:
             if first < 12.0:
                 continue  # the entry is still occupied: wait
             v = float(self.rng.uniform(*flow.speed))
-            self.add_agent(self._flow_agent(flow, 0.0, v, IDM()))
+            self.add_agent(self._flow_agent(flow, 0.0, v, DEFAULT_IDM))
             flow.next_entry = self.time + float(self.rng.uniform(*flow.headway))
 
 

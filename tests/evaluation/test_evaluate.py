@@ -2,8 +2,8 @@
 
 import pytest
 import torch
-from conftest import make_tiny_env
 from tensordict import TensorDict
+from tiny_env import make_tiny_env
 
 from dell_rl.data.keys import ABILITIES
 from dell_rl.envs.seeds import EVAL_SEED_BASE, eval_seeds

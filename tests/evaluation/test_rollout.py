@@ -2,8 +2,8 @@
 
 import pytest
 import torch
-from conftest import TinyEnv
 from tensordict import TensorDict
+from tiny_env import TinyEnv
 
 from dell_rl.data import keys
 from dell_rl.evaluation import observation_tensordict, run_route

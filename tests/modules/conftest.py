@@ -1,24 +1,5 @@
 import pytest
-import torch
-from tensordict import TensorDict
-
-from dell_rl.data import keys
-
-
-def random_obs(*batch: int, seed: int = 0) -> TensorDict:
-    """Observation keys of the contract, random, with a few present objects."""
-    g = torch.Generator().manual_seed(seed)
-    spec = keys.ObservationSpec()
-    shapes = spec.shapes()
-    td = TensorDict({}, batch_size=list(batch))
-    for key in (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO):
-        td.set(key, torch.rand(*batch, *shapes[key], generator=g))
-    objects = td.get(keys.OBS_OBJECTS)
-    objects[..., 0] = (objects[..., 0] > 0.5).float()
-    objects[..., 1:3] = objects[..., 1:3] * 60 - 20
-    ego = td.get(keys.OBS_EGO)
-    ego[..., 0] *= 25.0
-    return td
+from random_obs import random_obs
 
 
 @pytest.fixture

@@ -5,7 +5,7 @@ import io
 import numpy as np
 import pytest
 import torch
-from conftest import random_obs
+from random_obs import random_obs
 
 from dell_rl.control import WaypointController
 from dell_rl.data import keys

@@ -69,7 +69,7 @@ class TSignEnv(DrivingEnv):
         for i in range(1, n_zones):  # consecutive zones differ
             while limits[i] == limits[i - 1]:
                 limits[i] = float(rng.choice(cfg.speed_limits))
-        zones = [(0.0, limits[0])] + [(float(b), v) for b, v in zip(bounds, limits[1:])]
+        zones = [(0.0, limits[0])] + [(float(b), v) for b, v in zip(bounds, limits[1:], strict=True)]
 
         rb = RoadBuilder(rng)
         (route,) = rb.straight_road("a", "b", (0.0, 0.0), length, 1, limits[0], speed_limits=zones, outer_lines=(DASHED, SOLID))
