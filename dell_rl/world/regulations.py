@@ -95,8 +95,8 @@ class GiveWay:
 def find_conflict(route: Path, path: Path, reach: float = 3.2) -> Conflict | None:
     """Where ``route`` comes within ``reach`` m of ``path``'s centreline, as a :class:`Conflict`.
 
-    If the route stays on ``path`` to its end it is a ``"merge"``: the conflict ends where the
-    route is fully in the lane (within 0.5 m of its centre).
+    If the route joins ``path`` (comes within 0.5 m of its centre, as when turning into a lane
+    or entering a roundabout) it is a ``"merge"`` ending there; otherwise a ``"cross"``.
     """
     import numpy as np
 
@@ -107,9 +107,11 @@ def find_conflict(route: Path, path: Path, reach: float = 3.2) -> Conflict | Non
     if not len(idx):
         return None
     first = int(idx[0])
-    if near[-1] and near[first:].all():
-        inside = np.nonzero(np.abs(lat[first:]) < 0.5)[0]
-        last = first + int(inside[0]) if len(inside) else len(lat) - 1
+    run = near[first:]
+    run = run[: int(np.argmin(run))] if not run.all() else run  # the first stretch near the path
+    inside = np.nonzero(np.abs(lat[first : first + len(run)]) < 0.5)[0]
+    if len(inside):  # the route joins the path (and may leave it again later): a merge
+        last = first + int(inside[0])
         return Conflict(float(s_route[first]), float(s_route[last]), path, float(s_p[first]), float(s_p[last]), "merge")
     last = int(idx[-1])
     return Conflict(float(s_route[first]), float(s_route[last]), path, float(s_p[idx].min()), float(s_p[idx].max()), "cross")
