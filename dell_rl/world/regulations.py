@@ -109,8 +109,10 @@ def find_conflict(route: Path, path: Path, reach: float = 3.2) -> Conflict | Non
     first = int(idx[0])
     run = near[first:]
     run = run[: int(np.argmin(run))] if not run.all() else run  # the first stretch near the path
-    inside = np.nonzero(np.abs(lat[first : first + len(run)]) < 0.5)[0]
-    if len(inside):  # the route joins the path (and may leave it again later): a merge
+    stretch = slice(first, first + len(run))
+    aligned = np.cos(route.heading(s_route[stretch]) - path.heading(s_p[stretch])) > 0.95
+    inside = np.nonzero((np.abs(lat[stretch]) < 0.5) & aligned)[0]
+    if len(inside):  # the route joins the path, driving along it (it may leave later): a merge
         last = first + int(inside[0])
         return Conflict(float(s_route[first]), float(s_route[last]), path, float(s_p[first]), float(s_p[last]), "merge")
     last = int(idx[-1])

@@ -107,7 +107,8 @@ class TestObjects:
     def test_vehicle_layer_lights_up_at_objects(self, ability):
         spec = keys.ObservationSpec()
         seen = 0
-        for obs, env in frames(ability, seed=2, steps=20):
+        every_frame = (f for seed in (2, 3, 4) for f in frames(ability, seed=seed, steps=60))
+        for obs, env in every_frame:
             bev = obs[keys.OBS_BEV]
             objects = obs[keys.OBS_OBJECTS][obs[keys.AUX_BOXES_MASK]]
             row, col = pixel(spec, objects[:, 1], objects[:, 2])
@@ -124,7 +125,7 @@ class TestObjects:
                 d = np.linalg.norm(np.stack([px, py], 1)[:, None] - local[None], axis=-1).min(axis=1)
                 assert d.max() < np.hypot(5.0, 2.0) / 2.0 + r
             assert (bev[VEHICLE_SPEED] > 0).sum() <= (bev[VEHICLES] > 0).sum()
-        assert seen > 0, "no object inside the BEV in 20 steps"
+        assert seen > 0, "no object inside the BEV in 3 routes of 60 steps"
 
     def test_semantic_marks_vehicles(self):
         spec = keys.ObservationSpec()
