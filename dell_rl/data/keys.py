@@ -56,6 +56,7 @@ TASK = "task"
 EPISODE = "episode"
 STEP = "step"
 SOURCE = "source"  # 0 = expert drove, 1 = learner drove (DAgger)
+ROUND = "round"  # collection round of a task storage (0 = the first expert collection)
 
 MODEL_FUSED = ("model", "fused")
 MODEL_WAYPOINTS = ("model", "waypoints")

@@ -1,0 +1,309 @@
+"""Expert rollouts into task storages with TorchRL collectors.
+
+:func:`collect_task` drives the in-env expert (:class:`ExpertPolicy`: ``action <- expert/action``)
+on training routes with ``torchrl.collectors.Collector`` (1 worker) or ``MultiSyncCollector``
+(2+ ``spawn`` workers, one BLAS/OpenMP thread each), and commits **whole episodes** into the
+task storage ``<out_dir>/<ability>/`` (:class:`~dell_rl.data.storage.TaskStorage`) after every
+batch; partial episodes at the end of a run are dropped. ``resume=True`` continues a storage
+from its last committed episode on routes no earlier round used, so a killed collection is
+completed without a duplicated episode.
+
+Routes: collection seed ``seed`` owns route indices ``[seed * 2**20, (seed + 1) * 2**20)`` of
+:func:`dell_rl.envs.seeds.train_seeds`; worker ``w`` of ``W`` drives indices
+``first + w, first + w + W, ...``. The stored ``episode`` key is the route index. With one
+worker the storage is a deterministic function of (ability, frames, seed, env config); with
+several, which episodes finish first depends on timing.
+
+Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
+scales them by one factor.
+
+Example:
+    >>> import tempfile
+    >>> from dell_rl.collectors import collect_task
+    >>> st = collect_task("Merge", 200, tempfile.mkdtemp(), workers=1, progress=False,
+    ...                   env_config={"observation": {"bev_size": 16, "max_objects": 4}})  # doctest: +SKIP
+    >>> len(st) >= 200, st.meta["complete"]  # doctest: +SKIP
+    (True, True)
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from tqdm.auto import tqdm
+
+from dell_rl.collectors.env_factory import EnvFactory, config_hash
+from dell_rl.data import keys
+from dell_rl.data.keys import ABILITIES
+from dell_rl.data.storage import StorageError, TaskStorage, read_meta
+from dell_rl.envs.seeds import train_seeds
+from dell_rl.evaluation.evaluate import _single_threaded_children
+
+__all__ = [
+    "ExpertPolicy",
+    "PAPER_FRAMES",
+    "ROUTES_PER_SEED",
+    "STORED_KEYS",
+    "collect_all",
+    "collect_task",
+    "expert_policy",
+    "task_frames",
+]
+
+logger = logging.getLogger(__name__)
+
+#: frames per task in the paper (§4.1), lifelong order
+PAPER_FRAMES: dict[str, int] = {
+    "EmgBrake": 184_000,
+    "TSign": 146_000,
+    "Merge": 92_000,
+    "Overtake": 78_000,
+    "GiveWay": 11_000,
+}
+#: training route indices owned by one collection seed
+ROUTES_PER_SEED = 1 << 20
+#: room past the requested frames so that the episode crossing the target fits
+DEFAULT_HEADROOM = 4096
+
+#: keys of a collector batch that go into the storage (``source`` and ``round`` are added)
+STORED_KEYS = (
+    "obs", "expert", "aux", keys.TASK, keys.EPISODE, keys.STEP, keys.ACTION,
+    ("next", "reward"), ("next", "done"), ("next", "terminated"), ("next", "truncated"),
+)
+SOURCE_EXPERT, SOURCE_DAGGER = 0, 1
+
+
+def task_frames(ability: str, scale: float = 1.0) -> int:
+    """Frames of ``ability`` at ``scale`` times the paper's size (at least 1).
+
+    Example:
+        >>> task_frames("GiveWay", 0.01), task_frames("EmgBrake", 0.01)
+        (110, 1840)
+    """
+    keys.task_id(ability)
+    if not scale > 0:
+        raise ValueError(f"scale must be > 0, got {scale}")
+    return max(1, round(PAPER_FRAMES[ability] * scale))
+
+
+class ExpertPolicy(torch.nn.Module):
+    """Copies the in-env expert's action: wrap with :func:`expert_policy` for the keys."""
+
+    def forward(self, expert_action: torch.Tensor) -> torch.Tensor:
+        return expert_action.clone()
+
+
+def expert_policy() -> TensorDictModule:
+    """``TensorDictModule`` reading ``expert/action`` and writing ``action`` (picklable).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("expert", "action"): torch.tensor([1.0, 0.1])})
+        >>> expert_policy()(td)["action"].tolist()
+        [1.0, 0.10000000149011612]
+    """
+    return TensorDictModule(ExpertPolicy(), in_keys=[keys.EXPERT_ACTION], out_keys=[keys.ACTION])
+
+
+def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int):
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    common = dict(total_frames=-1, auto_register_policy_transforms=False)
+    if len(factories) == 1:
+        collector = Collector(factories[0], policy, frames_per_batch=steps_per_worker, **common)
+    else:
+        with _single_threaded_children():
+            collector = MultiSyncCollector(
+                list(factories), policy, frames_per_batch=steps_per_worker * len(factories),
+                num_sub_threads=1, cat_results="stack", **common,
+            )
+    # no collector.set_seed: the route schedule of each env fixes every reset seed
+    torch.manual_seed(seed)
+    return collector
+
+
+class _EpisodeAssembler:
+    """Gathers the frames of each episode across batches; hands out the finished ones."""
+
+    def __init__(self):
+        self.pending: dict[int, list[TensorDictBase]] = {}
+
+    def add(self, batch: TensorDictBase) -> list[tuple[int, TensorDictBase]]:
+        episode = batch[keys.EPISODE]
+        done = batch["next", "done"].reshape(episode.shape[0], -1).any(-1)
+        finished = []
+        for ep in dict.fromkeys(episode.tolist()):
+            mask = episode == ep
+            part = batch[mask]
+            chunks = self.pending.setdefault(ep, [])
+            if not chunks and int(part[keys.STEP][0]) != 0:
+                logger.warning("dropping episode %d: its first frame is step %d", ep, int(part[keys.STEP][0]))
+                self.pending.pop(ep)
+                continue
+            chunks.append(part)
+            if bool(done[mask][-1]):
+                frames = torch.cat(self.pending.pop(ep))
+                steps = frames[keys.STEP]
+                if not torch.equal(steps, torch.arange(len(steps))):
+                    raise RuntimeError(f"episode {ep} has non-consecutive steps; collector bug")
+                finished.append((ep, frames))
+        return finished
+
+
+def collect_task(
+    ability: str,
+    frames: int,
+    out_dir: str | Path,
+    workers: int = 1,
+    seed: int = 0,
+    resume: bool = False,
+    *,
+    env_config: Mapping | None = None,
+    progress: bool = True,
+    steps_per_batch: int = 200,
+    headroom: int = DEFAULT_HEADROOM,
+) -> TaskStorage:
+    """Collect at least ``frames`` expert frames of ``ability`` into ``<out_dir>/<ability>/``.
+
+    Args:
+        ability: one of :data:`~dell_rl.data.keys.ABILITIES`.
+        frames: frames the task storage holds when done (the last episode may overshoot).
+        out_dir: the dataset directory; the task storage is its ``<ability>`` sub-directory.
+        workers: collector processes; 1 collects in this process.
+        seed: collection seed in ``[0, 64)``: selects the block of training routes.
+        resume: continue an existing storage (same env config) instead of refusing it.
+        env_config: env config dict (the storage records it and its hash).
+        progress: show a progress bar with frames/s.
+        steps_per_batch: env steps per worker between two commits.
+        headroom: storage room past ``frames`` for the episode that crosses it.
+
+    Returns:
+        the opened :class:`~dell_rl.data.storage.TaskStorage`.
+    """
+    keys.task_id(ability)
+    for name, value, low in (("frames", frames, 1), ("workers", workers, 1),
+                             ("steps_per_batch", steps_per_batch, 1), ("headroom", headroom, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if not 0 <= seed < 64:
+        raise ValueError(f"seed must lie in [0, 64), got {seed}")
+    env_config = dict(env_config or {})
+    chash = config_hash(env_config)
+    root = Path(out_dir) / ability
+    st = _open_or_create(root, ability, frames, headroom, env_config, chash, seed, resume)
+    if len(st) >= frames:
+        logger.info("%s already holds %d >= %d frames", root, len(st), frames)
+        if not st.meta["complete"]:
+            st.update_meta(complete=True)
+        return st
+
+    round_id = len(st.meta["rounds"])
+    first_route = st.meta["next_route"]
+    factories = [EnvFactory(ability, env_config, first_route + w, workers) for w in range(workers)]
+    rounds = st.meta["rounds"] + [{
+        "round": round_id, "source": "expert", "workers": workers, "seed": seed,
+        "first_route": first_route, "frames_before": len(st), "started": time.time(),
+        "finished": None,
+    }]
+    st.update_meta(rounds=rounds, target_frames=frames, complete=False)
+
+    bar = tqdm(total=frames, initial=len(st), desc=f"collect {ability}", unit="frame",
+               disable=not progress, dynamic_ncols=True)
+    assembler = _EpisodeAssembler()
+    t0, frames0, env_steps = time.perf_counter(), len(st), 0
+    collector = _make_collector(factories, expert_policy(), steps_per_batch, seed)
+    try:
+        for batch in collector:
+            batch = batch.reshape(-1)  # [workers, T] -> [workers * T], each worker's run contiguous
+            env_steps += batch.shape[0]
+            finished = assembler.add(batch.select(*STORED_KEYS, strict=True))
+            if not finished:
+                continue
+            chunk, eps = [], []
+            for ep, ep_frames in finished:
+                if len(st) + sum(len(c) for c in chunk) >= frames:
+                    break
+                if len(st) + sum(len(c) for c in chunk) + len(ep_frames) > st.meta["capacity"]:
+                    logger.warning("episode %d (%d frames) does not fit the storage; stopping", ep, len(ep_frames))
+                    frames = len(st)  # done: no room left
+                    break
+                n = len(ep_frames)
+                ep_frames[keys.SOURCE] = torch.full((n,), SOURCE_EXPERT, dtype=torch.int64)
+                ep_frames[keys.ROUND] = torch.full((n,), round_id, dtype=torch.int64)
+                chunk.append(ep_frames)
+                eps.append((ep, train_seeds(ability, 1, start=ep)[0], n))
+            if chunk:
+                before = len(st)
+                st.append(torch.cat(chunk), eps)
+                bar.update(len(st) - before)
+                bar.set_postfix(episodes=st.meta["episodes"], refresh=False)
+            if len(st) >= frames:
+                break
+    finally:
+        collector.shutdown()
+        bar.close()
+    wall = time.perf_counter() - t0
+    rounds = st.meta["rounds"]
+    rounds[-1].update(finished=time.time(), wall_time=wall, frames=len(st) - frames0,
+                      env_steps=env_steps, frames_per_s=(len(st) - frames0) / max(wall, 1e-9))
+    st.update_meta(rounds=rounds, complete=len(st) >= frames)
+    return st
+
+
+def _open_or_create(root: Path, ability: str, frames: int, headroom: int, env_config: dict,
+                    chash: str, seed: int, resume: bool) -> TaskStorage:
+    if (root / "meta.json").exists():
+        if not resume:
+            try:
+                committed = read_meta(root)["frames"]
+            except StorageError:
+                committed = None
+            if committed != 0:
+                raise StorageError(
+                    f"{root} already holds a task storage; pass resume=True (--resume) to continue "
+                    "it, or delete it / choose another output directory"
+                )
+        else:
+            st = TaskStorage.open(root)
+            if st.meta["ability"] != ability:
+                raise StorageError(f"{root} holds {st.meta['ability']}, not {ability}")
+            if st.meta["config_hash"] != chash:
+                raise StorageError(
+                    f"{root} was collected with another env config (hash {st.meta['config_hash']}, "
+                    f"now {chash}); resume with the same config or collect into a new directory"
+                )
+            if frames > st.meta["capacity"]:
+                raise StorageError(
+                    f"{root} has room for {st.meta['capacity']} frames, {frames} requested; "
+                    "collect the larger task into a new directory"
+                )
+            if st.meta["frames"] > 0 or st.meta["rounds"]:
+                return st
+    st = TaskStorage.create(root, ability, frames + headroom, env_config=env_config,
+                            config_hash=chash, target_frames=frames, overwrite=resume)
+    st.update_meta(next_route=seed * ROUTES_PER_SEED)
+    return st
+
+
+def collect_all(
+    out_dir: str | Path,
+    scale: float = 1.0,
+    workers: int = 1,
+    seed: int = 0,
+    resume: bool = False,
+    abilities: Sequence[str] | None = None,
+    **kwargs,
+) -> dict[str, TaskStorage]:
+    """:func:`collect_task` for every ability (lifelong order) at ``scale`` × the paper's sizes."""
+    out = {}
+    for ability in abilities or ABILITIES:
+        out[ability] = collect_task(ability, task_frames(ability, scale), out_dir, workers, seed,
+                                    resume, **kwargs)
+    return out
+

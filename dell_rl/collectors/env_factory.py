@@ -1,0 +1,152 @@
+"""TorchRL envs of the five abilities for collection: ``GymEnv`` over the registered dell env.
+
+:class:`EnvFactory` is a picklable callable (no lambdas, ``import dell_rl`` inside the call),
+so it can be handed to the ``spawn`` workers of a multi-process collector. The env it builds:
+
+- drives **training routes only**: every ``reset`` draws the next route of a fixed schedule,
+  route index ``route_start, route_start + route_stride, ...`` and reset seed
+  ``train_seeds(ability, 1, start=index)`` (the gymnasium wrapper :class:`TrainingRoutes`);
+  workers of one collection get disjoint schedules (``route_start = first + worker``,
+  ``route_stride = workers``), so no route is driven twice;
+- carries the provenance keys of the contract: ``"task"`` (ability index), ``"episode"`` (the
+  route index: unique within a task storage and across collection rounds) and ``"step"``
+  (step within the episode), all int64 of shape ``[]``;
+- gives every contract key its contract shape: gymnasium's scalar ``Box`` entries (e.g.
+  ``expert/target_speed``) arrive through ``GymWrapper`` with shape ``[1]``; a
+  ``SqueezeTransform`` brings them back to ``[]``.
+
+Example:
+    >>> from dell_rl.collectors.env_factory import EnvFactory
+    >>> make = EnvFactory("Merge", {"observation": {"bev_size": 16, "max_objects": 4}})
+    >>> env = make()
+    >>> td = env.reset()
+    >>> env.observation_spec["expert", "target_speed"].shape
+    torch.Size([])
+    >>> td["expert", "target_speed"].shape, int(td["task"]), int(td["episode"]), int(td["step"])
+    (torch.Size([]), 2, 0, 0)
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from dell_rl.data import keys
+
+__all__ = ["EnvFactory", "TrainingRoutes", "config_hash", "SCALAR_KEYS"]
+
+#: keys whose per-frame shape is ``[]`` (squeezed from GymWrapper's ``[1]``)
+SCALAR_KEYS = (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP)
+
+
+def config_hash(env_config: Mapping | None) -> str:
+    """A short stable hash of an env config (key order does not matter).
+
+    Example:
+        >>> config_hash({"a": 1, "b": [1, 2]}) == config_hash({"b": [1, 2], "a": 1})
+        True
+    """
+    text = json.dumps(dict(env_config or {}), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class TrainingRoutes(gym.Wrapper):
+    """Resets on a fixed schedule of training routes and adds the provenance entries.
+
+    Route ``k`` of the schedule has index ``route_start + k * route_stride`` and reset seed
+    ``train_seeds(ability, 1, start=index)[0]`` — never an evaluation seed. A seed passed to
+    ``reset`` is ignored (the schedule decides), so TorchRL's ``set_seed`` cannot leak
+    evaluation routes in.
+
+    Example:
+        >>> import dell_rl, gymnasium as gym
+        >>> from dell_rl.envs import env_id
+        >>> env = TrainingRoutes(gym.make(env_id("Merge")), "Merge", route_start=3, route_stride=2)
+        >>> obs, info = env.reset()
+        >>> int(obs["episode"]), int(obs["step"]), info["route_seed"] - 2 * (1 << 26)
+        (3, 0, 3)
+        >>> int(env.reset()[0]["episode"])
+        5
+    """
+
+    def __init__(self, env: gym.Env, ability: str, route_start: int = 0, route_stride: int = 1):
+        super().__init__(env)
+        if route_start < 0 or route_stride < 1:
+            raise ValueError(f"route_start must be >= 0 and route_stride >= 1; got {route_start}, {route_stride}")
+        self.ability = ability
+        self.task = keys.task_id(ability)
+        self.next_route = route_start
+        self.route_stride = route_stride
+        self.episode = -1
+        self.t = 0
+        scalar = spaces.Box(0, np.iinfo(np.int64).max, shape=(), dtype=np.int64)
+        self.observation_space = spaces.Dict(
+            {**env.observation_space.spaces, keys.TASK: scalar, keys.EPISODE: scalar, keys.STEP: scalar}
+        )
+
+    def _provenance(self, obs: dict) -> dict:
+        return {
+            **obs,
+            keys.TASK: np.asarray(self.task, dtype=np.int64),
+            keys.EPISODE: np.asarray(self.episode, dtype=np.int64),
+            keys.STEP: np.asarray(self.t, dtype=np.int64),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        from dell_rl.envs.seeds import train_seeds
+
+        self.episode = self.next_route
+        self.next_route += self.route_stride
+        self.t = 0
+        route_seed = train_seeds(self.ability, 1, start=self.episode)[0]
+        obs, info = self.env.reset(seed=route_seed, options=options)
+        return self._provenance(obs), {**info, "route_seed": route_seed}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        return self._provenance(obs), reward, terminated, truncated, info
+
+
+class EnvFactory:
+    """Picklable factory of the TorchRL collection env of one ability.
+
+    Args:
+        ability: one of :data:`~dell_rl.data.keys.ABILITIES`.
+        env_config: the env's config dict (unknown keys raise when the env is built).
+        route_start: index of the first training route this env drives.
+        route_stride: step between its route indices (the number of workers).
+
+    Calling it returns a ``TransformedEnv(GymEnv(env_id(ability), config=...), SqueezeTransform)``.
+    """
+
+    def __init__(self, ability: str, env_config: Mapping | None = None, route_start: int = 0,
+                 route_stride: int = 1):
+        keys.task_id(ability)  # clear error for an unknown ability, before any worker starts
+        self.ability = ability
+        self.env_config = dict(env_config or {})
+        self.route_start = int(route_start)
+        self.route_stride = int(route_stride)
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({self.ability!r}, route_start={self.route_start}, "
+                f"route_stride={self.route_stride})")
+
+    def __call__(self):
+        from torchrl.envs import GymWrapper, SqueezeTransform, TransformedEnv
+
+        import dell_rl  # noqa: F401  (registers the envs inside spawned workers)
+        from dell_rl.envs import env_id
+
+        base = gym.make(env_id(self.ability), config=self.env_config)
+        wrapped = TrainingRoutes(base, self.ability, self.route_start, self.route_stride)
+        env = GymWrapper(wrapped)
+        return TransformedEnv(
+            env, SqueezeTransform(dim=-1, in_keys=list(SCALAR_KEYS), out_keys=list(SCALAR_KEYS))
+        )

@@ -1,0 +1,424 @@
+"""Task storages: one ability's frames on disk, a ``LazyMemmapStorage`` plus ``meta.json``.
+
+Layout of a task storage directory (``<out>/<ability>/``)::
+
+    meta.json      ability, seeds, frames, episodes, config hash, versions, contract version
+    storage/       the LazyMemmapStorage scratch directory (TensorDict memmap files)
+
+Frames are 1-D (one row per env step, batch ``[T]``), keys of the contract
+(:mod:`dell_rl.data.keys`) plus ``action``, ``source``, ``round`` and ``next/{reward, done,
+terminated, truncated}``; the next observation is not stored (row ``t + 1`` holds it).
+
+**Commit protocol.** ``meta.json`` is the commit record: :meth:`TaskStorage.append` writes the
+rows of whole episodes into the memmap files first, then rewrites ``meta.json`` atomically
+(temporary file + ``os.replace``). Rows past ``meta["frames"]`` are never read, so a process
+killed at any point leaves a storage that opens with the episodes of its last commit, and a
+resumed collection overwrites the partial rows.
+
+Opening checks ``meta.json`` (present, valid JSON, this key-contract version, the fields it
+needs), the memmap files (present, of the size their shape needs) and that the episode ids in
+the rows agree with ``meta.json``; any failure raises :class:`StorageError` naming the file and
+what to do.
+
+Example:
+    >>> import tempfile, torch
+    >>> from tensordict import TensorDict
+    >>> from dell_rl.data.storage import TaskStorage
+    >>> root = tempfile.mkdtemp() + "/Merge"
+    >>> st = TaskStorage.create(root, "Merge", capacity=100)
+    >>> ep = TensorDict({"obs": {"ego": torch.zeros(5, 12)}, "episode": torch.full((5,), 7),
+    ...                  "step": torch.arange(5)}, [5])
+    >>> st.append(ep, episodes=[(7, 123, 5)])
+    >>> st = TaskStorage.open(root)
+    >>> len(st), st.meta["episodes"], st.episode_ids
+    (5, 1, [7])
+    >>> st[:]["step"].tolist()
+    [0, 1, 2, 3, 4]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+from dell_rl.data import keys
+from dell_rl.data.keys import CONTRACT_VERSION
+
+__all__ = ["TaskStorage", "StorageError", "read_meta", "write_json_atomic", "disk_usage", "frames_schema",
+           "FORMAT", "META_FILE", "STORAGE_DIR"]
+
+FORMAT = "dell-rl task storage"
+META_FILE = "meta.json"
+STORAGE_DIR = "storage"
+_TORCHRL_META = "storage_metadata.json"  # torchrl's own checkpoint record (its "len")
+_REQUIRED = ("format", "contract_version", "ability", "task", "capacity", "frames", "episodes",
+             "episode_ids", "episode_lengths", "seeds", "next_route", "rounds")
+
+
+class StorageError(RuntimeError):
+    """A task storage that cannot be used: missing, truncated, corrupted or of another contract."""
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``.
+
+    A reader sees the old file or the new one, never a partial one.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with _suppress():
+            os.unlink(tmp)
+        raise
+
+
+class _suppress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return exc[0] is not None and issubclass(exc[0], OSError)
+
+
+def _key_name(key) -> str:
+    return key if isinstance(key, str) else "/".join(key)
+
+
+def _schema(td: TensorDictBase) -> dict[str, dict]:
+    """``{"obs/bev": {"shape": [...], "dtype": "float32"}, ...}`` of a 1-D TensorDict's leaves."""
+    out = {}
+    for key, value in td.items(include_nested=True, leaves_only=True):
+        out[_key_name(key)] = {"shape": list(value.shape[1:]), "dtype": str(value.dtype).replace("torch.", "")}
+    return dict(sorted(out.items()))
+
+
+def _package_version() -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version("dell-rl")
+    except metadata.PackageNotFoundError:
+        return None
+
+
+class TaskStorage:
+    """The frames of one ability on disk; use :meth:`create` or :meth:`open`, not the constructor.
+
+    Attributes:
+        root: the task storage directory.
+        meta: the contents of ``meta.json`` (the last commit).
+        storage: the ``LazyMemmapStorage`` (``len(storage) == meta["frames"]``).
+    """
+
+    def __init__(self, root: Path, meta: dict, storage: LazyMemmapStorage):
+        self.root = root
+        self.meta = meta
+        self.storage = storage
+
+    # --- construction ------------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls,
+        root: str | os.PathLike,
+        ability: str,
+        capacity: int,
+        *,
+        env_config: Mapping | None = None,
+        config_hash: str | None = None,
+        target_frames: int | None = None,
+        overwrite: bool = False,
+    ) -> TaskStorage:
+        """A new, empty task storage of ``ability`` with room for ``capacity`` frames.
+
+        An existing storage with committed frames is refused unless ``overwrite``; leftovers of
+        a creation that never committed a frame are replaced.
+        """
+        root = Path(root)
+        task = keys.task_id(ability)
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if (root / META_FILE).exists() and not overwrite:
+            try:
+                frames = json.loads((root / META_FILE).read_text()).get("frames", 0)
+            except (json.JSONDecodeError, OSError, AttributeError):
+                frames = None
+            if frames != 0:
+                raise StorageError(
+                    f"{root} already holds a task storage ({root / META_FILE}); resume it, "
+                    "or delete the directory (or choose another --out) to collect anew"
+                )
+        if root.exists():
+            shutil.rmtree(root / STORAGE_DIR, ignore_errors=True)
+            for name in (META_FILE,):
+                with _suppress():
+                    (root / name).unlink()
+        (root / STORAGE_DIR).mkdir(parents=True, exist_ok=True)
+        now = time.time()
+        meta = {
+            "format": FORMAT,
+            "contract_version": CONTRACT_VERSION,
+            "package_version": _package_version(),
+            "torchrl_version": _dist_version("torchrl"),
+            "ability": ability,
+            "task": task,
+            "capacity": int(capacity),
+            "target_frames": None if target_frames is None else int(target_frames),
+            "frames": 0,
+            "episodes": 0,
+            "episode_ids": [],
+            "episode_lengths": [],
+            "seeds": [],
+            "next_route": 0,
+            "rounds": [],
+            "complete": False,
+            "env_config": dict(env_config or {}),
+            "config_hash": config_hash,
+            "keys": {},
+            "created": now,
+            "updated": now,
+        }
+        write_json_atomic(root / META_FILE, meta)
+        storage = LazyMemmapStorage(capacity, scratch_dir=root / STORAGE_DIR, existsok=True)
+        return cls(root, meta, storage)
+
+    @classmethod
+    def open(cls, root: str | os.PathLike) -> TaskStorage:
+        """Open a task storage, checking it (see the module doc); :meth:`append` continues it."""
+        root = Path(root)
+        meta = read_meta(root)
+        storage = LazyMemmapStorage(meta["capacity"], scratch_dir=root / STORAGE_DIR, existsok=True)
+        if meta["frames"] > 0:
+            sdir = root / STORAGE_DIR
+            _check_files(sdir, meta)
+            record = sdir / _TORCHRL_META
+            want = {"metadata": {}, "is_pytree": False, "len": meta["frames"]}
+            try:
+                have = json.loads(record.read_text())
+            except (OSError, json.JSONDecodeError):
+                have = None
+            if have != want:
+                if not os.access(sdir, os.W_OK):
+                    raise StorageError(f"{record} disagrees with {root / META_FILE} and the directory is read-only")
+                write_json_atomic(record, want)  # repair: meta.json is the commit record
+            try:
+                storage.loads(sdir)
+            except Exception as err:
+                raise StorageError(
+                    f"cannot load the memmap storage {sdir} ({type(err).__name__}: {err}); it is "
+                    "corrupted: delete the task directory and collect it again"
+                ) from err
+            ids = storage.get(slice(0, meta["frames"])).get(keys.EPISODE, None)
+            if ids is None:
+                raise StorageError(f"{sdir} has no '{keys.EPISODE}' column; collect the task again")
+            ids = ids.numpy()
+            bounds = np.flatnonzero(np.diff(ids)) + 1
+            runs = np.split(ids, bounds)
+            got = [(int(r[0]), len(r)) for r in runs]
+            want_eps = list(zip(meta["episode_ids"], meta["episode_lengths"], strict=True))
+            if got != want_eps:
+                raise StorageError(
+                    f"the episodes stored in {sdir} disagree with {root / META_FILE} "
+                    f"({len(got)} runs stored, {len(want_eps)} committed); the storage is "
+                    "corrupted: delete the task directory and collect it again"
+                )
+        return cls(root, meta, storage)
+
+    # --- reading -----------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.meta["frames"])
+
+    def __getitem__(self, index) -> TensorDictBase:
+        if isinstance(index, slice):
+            index = range(len(self))[index]
+            index = slice(index.start, index.stop, index.step)
+        return self.storage.get(index)
+
+    @property
+    def ability(self) -> str:
+        return self.meta["ability"]
+
+    @property
+    def episode_ids(self) -> list[int]:
+        return list(self.meta["episode_ids"])
+
+    def replay_buffer(self, batch_size: int | None = None, sampler=None, **kwargs) -> TensorDictReplayBuffer:
+        """A ``TensorDictReplayBuffer`` sampling this storage's frames (read it, don't extend it).
+
+        Example:
+            >>> st = TaskStorage.open(root)  # doctest: +SKIP
+            >>> st.replay_buffer(batch_size=32).sample()["obs", "bev"].shape  # doctest: +SKIP
+            torch.Size([32, 7, 64, 64])
+        """
+        if len(self) == 0:
+            raise StorageError(f"{self.root} holds no frames; collect the task first")
+        return TensorDictReplayBuffer(storage=self.storage, batch_size=batch_size, sampler=sampler, **kwargs)
+
+    def info(self) -> dict:
+        """Summary for ``dell data info``: ability, frames, episodes, keys, disk size."""
+        return {
+            "path": str(self.root),
+            "ability": self.ability,
+            "frames": len(self),
+            "episodes": self.meta["episodes"],
+            "capacity": self.meta["capacity"],
+            "target_frames": self.meta.get("target_frames"),
+            "complete": self.meta.get("complete", False),
+            "rounds": len(self.meta["rounds"]),
+            "contract_version": self.meta["contract_version"],
+            "package_version": self.meta.get("package_version"),
+            "config_hash": self.meta.get("config_hash"),
+            "keys": self.meta["keys"],
+            "disk_bytes": disk_usage(self.root),
+        }
+
+    # --- writing -----------------------------------------------------------------------------
+    def append(self, frames: TensorDictBase, episodes: Iterable[tuple[int, int, int]],
+               next_route: int | None = None) -> None:
+        """Write whole episodes and commit them.
+
+        Args:
+            frames: 1-D TensorDict of the episodes' frames, episode after episode.
+            episodes: ``(episode_id, route_seed, length)`` of each episode in ``frames``.
+            next_route: the first route index a later collection round may use.
+        """
+        episodes = [(int(e), int(s), int(n)) for e, s, n in episodes]
+        n = frames.shape[0] if frames.batch_dims else 0
+        if frames.batch_dims != 1 or sum(e[2] for e in episodes) != n:
+            raise ValueError(
+                f"frames must be 1-D and hold the listed episodes; got batch {tuple(frames.shape)} "
+                f"for {sum(e[2] for e in episodes)} listed frames"
+            )
+        known = set(self.meta["episode_ids"])
+        dup = [e for e, _, _ in episodes if e in known]
+        if dup or len({e for e, _, _ in episodes}) != len(episodes):
+            raise ValueError(f"episode ids already in {self.root}: {dup[:5]}")
+        start = len(self)
+        if start + n > self.meta["capacity"]:
+            raise StorageError(
+                f"{self.root} has room for {self.meta['capacity']} frames; {start} stored + {n} new "
+                "do not fit"
+            )
+        schema = _schema(frames)
+        if self.meta["keys"] and schema != self.meta["keys"]:
+            diff = [k for k in set(schema) | set(self.meta["keys"])
+                    if schema.get(k) != self.meta["keys"].get(k)]
+            raise ValueError(f"frames do not match the keys of {self.root} (differ: {sorted(diff)})")
+        if n:
+            self.storage.set(torch.arange(start, start + n), frames)
+            write_json_atomic(self.root / STORAGE_DIR / _TORCHRL_META,
+                              {"metadata": {}, "is_pytree": False, "len": start + n})
+        meta = dict(self.meta)
+        meta["keys"] = schema
+        meta["frames"] = start + n
+        meta["episode_ids"] = self.meta["episode_ids"] + [e for e, _, _ in episodes]
+        meta["episode_lengths"] = self.meta["episode_lengths"] + [k for _, _, k in episodes]
+        meta["seeds"] = self.meta["seeds"] + [s for _, s, _ in episodes]
+        meta["episodes"] = len(meta["episode_ids"])
+        if next_route is not None:
+            meta["next_route"] = max(int(next_route), self.meta["next_route"])
+        meta["next_route"] = max([meta["next_route"], *(e + 1 for e, _, _ in episodes)])
+        meta["updated"] = time.time()
+        write_json_atomic(self.root / META_FILE, meta)
+        self.meta = meta
+
+    def update_meta(self, **fields) -> None:
+        """Set top-level ``meta.json`` fields (not the frame bookkeeping) and commit."""
+        bad = set(fields) & {"frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys",
+                             "capacity", "contract_version", "format"}
+        if bad:
+            raise ValueError(f"fields managed by append(): {sorted(bad)}")
+        meta = {**self.meta, **fields, "updated": time.time()}
+        write_json_atomic(self.root / META_FILE, meta)
+        self.meta = meta
+
+
+def _dist_version(dist: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def read_meta(root: str | os.PathLike) -> dict:
+    """``meta.json`` of a task storage, checked; raises :class:`StorageError` with the fix."""
+    root = Path(root)
+    path = root / META_FILE
+    if not root.is_dir():
+        raise StorageError(f"no task storage at {root} (not a directory); collect one with `dell collect`")
+    if not path.is_file():
+        raise StorageError(
+            f"no task storage at {root}: {path} is missing; collect it with `dell collect` "
+            "(a directory of tasks holds one sub-directory per ability)"
+        )
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise StorageError(
+            f"{path} is truncated or corrupted ({err}); delete {root} and collect the task again"
+        ) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise StorageError(f"{path} is not a dell-rl task storage record; delete {root} and collect again")
+    version = meta.get("contract_version")
+    if version != CONTRACT_VERSION:
+        raise StorageError(
+            f"{path} was written under key-contract version {version}; this dell-rl reads version "
+            f"{CONTRACT_VERSION}: collect the task again (`dell collect --out ...`), or read it with "
+            f"the dell-rl version that wrote it ({meta.get('package_version')})"
+        )
+    missing = [k for k in _REQUIRED if k not in meta]
+    if missing:
+        raise StorageError(f"{path} lacks fields {missing}; it is corrupted: delete {root} and collect again")
+    if len(meta["episode_ids"]) != meta["episodes"] or sum(meta["episode_lengths"]) != meta["frames"]:
+        raise StorageError(f"{path} is inconsistent (episodes/frames do not add up); delete {root} and collect again")
+    return meta
+
+
+def _check_files(sdir: Path, meta: dict) -> None:
+    """Every memmap file of ``meta["keys"]`` exists with the size its shape needs."""
+    if not (sdir / "meta.json").is_file():
+        raise StorageError(f"{sdir / 'meta.json'} is missing; the storage is corrupted: collect the task again")
+    for name, spec in meta["keys"].items():
+        path = sdir.joinpath(*name.split("/")).with_name(name.split("/")[-1] + ".memmap")
+        itemsize = torch.empty((), dtype=getattr(torch, spec["dtype"])).element_size()
+        want = meta["capacity"] * int(np.prod(spec["shape"], dtype=np.int64)) * itemsize
+        if not path.is_file():
+            raise StorageError(f"{path} is missing; the storage is corrupted: delete {sdir.parent} and collect again")
+        size = path.stat().st_size
+        if size < want:
+            raise StorageError(
+                f"{path} is truncated ({size} of {want} bytes); delete {sdir.parent} and collect the task again"
+            )
+
+
+def disk_usage(path: str | os.PathLike) -> int:
+    """Bytes actually allocated on disk under ``path`` (memmap files are sparse until written)."""
+    total = 0
+    for p in Path(path).rglob("*"):
+        if p.is_file():
+            st = p.stat()
+            total += getattr(st, "st_blocks", 0) * 512 or st.st_size
+    return total
+
+
+def frames_schema(td: TensorDictBase) -> dict[str, dict]:
+    """Public alias of the per-key ``{"shape", "dtype"}`` summary of a 1-D TensorDict."""
+    return _schema(td)
+
