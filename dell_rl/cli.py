@@ -5,7 +5,9 @@ Every subcommand is one function decorated with :func:`command`: it receives its
 (``run(args) -> exit code``). Adding a subcommand is adding one such function.
 
 Commands:
-    dell eval   closed-loop evaluation of a policy on the seeded evaluation routes
+    dell eval      closed-loop evaluation of a policy on the seeded evaluation routes
+    dell collect   expert rollouts into per-task storages (one ability, or all five)
+    dell data      inspect task storages (``dell data info DIR``)
 
 Example:
     >>> from dell_rl.cli import build_parser
@@ -206,6 +208,110 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
         return 0
 
     return run
+
+
+# --- dell collect ----------------------------------------------------------------------------
+@command("collect", "Expert rollouts on training routes into per-task storages (DIR/<ability>/).")
+def _collect_command(p: argparse.ArgumentParser) -> Runner:
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--ability", choices=ABILITIES, help="collect this ability")
+    which.add_argument("--all", action="store_true",
+                       help="collect every ability, in lifelong order, at --scale x the paper's sizes")
+    p.add_argument("--frames", type=_positive_int, default=None, metavar="N",
+                   help="frames of --ability (default: its paper size x --scale)")
+    p.add_argument("--scale", type=float, default=0.05, metavar="F",
+                   help="fraction of the paper's task sizes (184K/146K/92K/78K/11K frames; default 0.05)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset directory")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
+                   help="collector processes; 1 collects in this process (default 1)")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="collection seed in [0, 64): selects the block of training routes (default 0)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue existing storages from their last complete episode")
+    p.add_argument("--env-config", default=None, metavar="JSON|FILE",
+                   help="env config: a JSON object or a .json/.yaml file")
+    p.add_argument("--steps-per-batch", type=_positive_int, default=200, metavar="T",
+                   help="env steps per worker between two commits (default 200)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.collectors import collect_task, task_frames
+        from dell_rl.data.storage import StorageError
+
+        if args.all and args.frames is not None:
+            raise _CommandError("--frames applies to --ability; use --scale with --all")
+        if not args.scale > 0:
+            raise _CommandError(f"--scale must be > 0, got {args.scale}")
+        abilities = list(ABILITIES) if args.all else [args.ability]
+        env_config = _env_config(args.env_config)
+        for ability in abilities:
+            frames = args.frames if args.frames is not None else task_frames(ability, args.scale)
+            try:
+                st = collect_task(ability, frames, args.out, workers=args.workers, seed=args.seed,
+                                  resume=args.resume, env_config=env_config,
+                                  progress=not args.no_progress, steps_per_batch=args.steps_per_batch)
+            except StorageError as err:
+                raise _CommandError(str(err)) from None
+            last = st.meta["rounds"][-1] if st.meta["rounds"] else {}
+            rate = last.get("frames_per_s")
+            print(f"{ability}: {len(st)} frames, {st.meta['episodes']} episodes"
+                  + (f", {rate:.1f} frames/s" if rate else "") + f" -> {st.root}")
+        return 0
+
+    return run
+
+
+# --- dell data -------------------------------------------------------------------------------
+@command("data", "Inspect task storages.")
+def _data_command(p: argparse.ArgumentParser) -> Runner:
+    sub = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
+    info = sub.add_parser("info", help="frames, episodes, keys (shapes, dtypes), ability, disk size",
+                          description="Summarise a task storage or a dataset directory of them.")
+    info.add_argument("path", type=Path, metavar="DIR", help="a task storage or a dataset directory")
+    info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
+
+        path = args.path
+        if not path.is_dir():
+            raise _CommandError(f"{path} is not a directory")
+        roots = [path] if (path / META_FILE).exists() else sorted(
+            (d for d in path.iterdir() if (d / META_FILE).exists()),
+            key=lambda d: (ABILITIES.index(d.name) if d.name in ABILITIES else len(ABILITIES), d.name),
+        )
+        if not roots:
+            raise _CommandError(f"no task storage in {path} (no {META_FILE} in it or its sub-directories)")
+        try:
+            infos = [TaskStorage.open(r).info() for r in roots]
+        except StorageError as err:
+            raise _CommandError(str(err)) from None
+        if args.json:
+            print(json.dumps(infos if len(infos) > 1 else infos[0], indent=1))
+            return 0
+        for i, inf in enumerate(infos):
+            if i:
+                print()
+            state = "complete" if inf["complete"] else f"incomplete (target {inf['target_frames']})"
+            print(f"{inf['ability']}: {inf['frames']} frames, {inf['episodes']} episodes, "
+                  f"{inf['rounds']} round(s), {state}, {_size(inf['disk_bytes'])} on disk  [{inf['path']}]")
+            width = max((len(k) for k in inf["keys"]), default=0)
+            for k, spec in inf["keys"].items():
+                print(f"  {k:<{width}}  {spec['dtype']:<8} {list(spec['shape'])}")
+        total = sum(inf["disk_bytes"] for inf in infos)
+        if len(infos) > 1:
+            print(f"\n{len(infos)} tasks, {sum(inf['frames'] for inf in infos)} frames, {_size(total)} on disk")
+        return 0
+
+    return run
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{n} B"
+        n /= 1024
+    return f"{n:.1f} TiB"
 
 
 if __name__ == "__main__":
