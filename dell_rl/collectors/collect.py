@@ -113,6 +113,7 @@ def expert_policy() -> TensorDictModule:
 
 def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int):
     from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.weight_update import SharedMemWeightSyncScheme
 
     common = dict(total_frames=-1, auto_register_policy_transforms=False)
     if len(factories) == 1:
@@ -121,7 +122,8 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
         with _single_threaded_children():
             collector = MultiSyncCollector(
                 list(factories), policy, frames_per_batch=steps_per_worker * len(factories),
-                num_sub_threads=1, cat_results="stack", **common,
+                num_sub_threads=1, cat_results="stack",
+                weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **common,
             )
     # no collector.set_seed: the route schedule of each env fixes every reset seed
     torch.manual_seed(seed)

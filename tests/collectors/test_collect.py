@@ -1,0 +1,171 @@
+"""Collection: the TorchRL env factory, collect_task into task storages, resume, a killed run."""
+
+import doctest
+import importlib
+import json
+import os
+import pickle
+import signal
+import time
+
+import pytest
+import torch
+from collect_helpers import SMALL, SMALL_JSON, dell, dell_popen
+from torchrl.envs.utils import check_env_specs
+
+from dell_rl.cli import main
+from dell_rl.collectors import EnvFactory, collect_task, task_frames
+from dell_rl.collectors.collect import PAPER_FRAMES, ROUTES_PER_SEED
+from dell_rl.data import keys
+from dell_rl.data.storage import META_FILE, TaskStorage, read_meta
+from dell_rl.envs.seeds import is_eval_seed, train_seeds
+
+
+def _assert_consistent(root):
+    """Counts of the storage agree with meta.json; episodes are whole and unique."""
+    meta = read_meta(root)
+    st = TaskStorage.open(root)
+    frames = st[:]
+    assert len(st) == meta["frames"] == frames.shape[0] == sum(meta["episode_lengths"])
+    assert len(set(meta["episode_ids"])) == meta["episodes"] == len(meta["episode_ids"])
+    ep = frames[keys.EPISODE]
+    for e, n in zip(meta["episode_ids"], meta["episode_lengths"], strict=True):
+        sel = frames[ep == e]
+        assert sel.shape[0] == n
+        assert torch.equal(sel[keys.STEP], torch.arange(n))
+        assert bool(sel["next", "done"][-1]) and not sel["next", "done"][:-1].any()
+    assert all(not is_eval_seed(s) for s in meta["seeds"])
+    assert meta["seeds"] == [train_seeds(meta["ability"], 1, start=e)[0] for e in meta["episode_ids"]]
+    return st
+
+
+class TestEnvFactory:
+    def test_check_env_specs_and_contract_shapes(self):
+        env = EnvFactory("TSign", SMALL)()
+        check_env_specs(env)
+        td = env.rollout(3)
+        for key in (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP):
+            assert td[key].shape == (3,) and td[key].dtype == torch.int64, key
+        assert td[keys.STEP].tolist() == [0, 1, 2] and int(td[keys.TASK][0]) == keys.task_id("TSign")
+        assert td[keys.OBS_BEV].shape == (3, 7, 16, 16)
+        env.close()
+
+    def test_picklable_and_route_schedule(self):
+        make = pickle.loads(pickle.dumps(EnvFactory("Merge", SMALL, route_start=5, route_stride=3)))
+        env = make()
+        assert [int(env.reset()[keys.EPISODE]) for _ in range(3)] == [5, 8, 11]
+        env.close()
+
+    def test_unknown_ability(self):
+        with pytest.raises(ValueError, match="unknown ability"):
+            EnvFactory("Parking")
+
+
+def test_task_frames_follow_paper_proportions():
+    assert list(PAPER_FRAMES) == list(keys.ABILITIES)
+    assert [task_frames(a, 0.001) for a in keys.ABILITIES] == [184, 146, 92, 78, 11]
+
+
+class TestCollectTask:
+    def test_one_worker_storage_and_resume(self, tmp_path):
+        st = collect_task("Merge", 150, tmp_path, workers=1, seed=1, progress=False,
+                          env_config=SMALL, steps_per_batch=64)
+        st = _assert_consistent(tmp_path / "Merge")
+        assert len(st) >= 150 and st.meta["complete"]
+        assert st.meta["episode_ids"][0] == ROUTES_PER_SEED  # seed 1's block of routes
+        frames = st[:]
+        assert torch.equal(frames[keys.ACTION], frames[keys.EXPERT_ACTION])  # the expert drove
+        assert (frames[keys.SOURCE] == 0).all() and (frames[keys.ROUND] == 0).all()
+        assert frames[keys.EXPERT_TARGET_SPEED].shape == (len(st),)
+        first = st.meta["episode_ids"]
+        # a second round continues on new routes: no episode twice
+        st = collect_task("Merge", len(st) + 100, tmp_path, workers=1, seed=1, resume=True,
+                          progress=False, env_config=SMALL, steps_per_batch=64)
+        st = _assert_consistent(tmp_path / "Merge")
+        assert st.meta["episode_ids"][: len(first)] == first and len(st.meta["rounds"]) == 2
+        assert set(st[:][keys.ROUND].tolist()) == {0, 1}
+
+    def test_refuses_existing_and_other_config(self, tmp_path):
+        collect_task("Merge", 10, tmp_path, progress=False, env_config=SMALL)
+        with pytest.raises(Exception, match="already holds a task storage"):
+            collect_task("Merge", 10, tmp_path, progress=False, env_config=SMALL)
+        with pytest.raises(Exception, match="another env config"):
+            collect_task("Merge", 500, tmp_path, resume=True, progress=False, env_config={})
+
+    def test_two_workers(self, tmp_path):
+        st = collect_task("Merge", 300, tmp_path, workers=2, progress=False, env_config=SMALL,
+                          steps_per_batch=64)
+        st = _assert_consistent(tmp_path / "Merge")
+        assert len(st) >= 300 and st.meta["rounds"][0]["workers"] == 2
+
+
+def test_kill_then_resume(tmp_path):
+    """SIGKILL mid-collection: the storage opens, agrees with meta.json, --resume completes it."""
+    args = ["collect", "--ability", "Merge", "--frames", "5000", "--out", str(tmp_path),
+            "--env-config", SMALL_JSON, "--steps-per-batch", "32", "--no-progress"]
+    proc = dell_popen(*args)
+    meta = tmp_path / "Merge" / META_FILE
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline:
+            if meta.exists() and read_meta(tmp_path / "Merge")["episodes"] >= 2:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.05)
+        else:
+            pytest.fail("no episode was committed within 120 s")
+        time.sleep(0.3)  # land somewhere inside the next batch / commit
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    st = _assert_consistent(tmp_path / "Merge")
+    killed = st.meta["episode_ids"]
+    assert not st.meta["complete"] and len(st) < 5000
+    target = len(st) + 150
+    args[args.index("--frames") + 1] = str(target)
+    out = dell(*args, "--resume")
+    assert out.returncode == 0, out.stderr
+    st = _assert_consistent(tmp_path / "Merge")
+    assert len(st) >= target and st.meta["complete"]
+    assert st.meta["episode_ids"][: len(killed)] == killed
+
+
+class TestCli:
+    def test_collect_and_info(self, tmp_path, capsys):
+        assert main(["collect", "--ability", "GiveWay", "--frames", "20", "--out", str(tmp_path),
+                     "--env-config", SMALL_JSON, "--no-progress"]) == 0
+        out = capsys.readouterr().out
+        assert "GiveWay:" in out and "frames/s" in out
+        assert main(["data", "info", str(tmp_path)]) == 0
+        out = capsys.readouterr().out
+        assert "GiveWay:" in out and "expert/target_speed  int64    []" in out and "on disk" in out
+        assert main(["data", "info", str(tmp_path / "GiveWay"), "--json"]) == 0
+        data = json.loads(capsys.readouterr().out)
+        assert data["ability"] == "GiveWay" and data["frames"] >= 20
+        assert data["keys"]["obs/bev"] == {"shape": [7, 16, 16], "dtype": "float32"}
+        # an existing storage without --resume: a clear error, exit code 2
+        assert main(["collect", "--ability", "GiveWay", "--frames", "20", "--out", str(tmp_path),
+                     "--env-config", SMALL_JSON, "--no-progress"]) == 2
+        assert "--resume" in capsys.readouterr().err
+
+    def test_info_errors(self, tmp_path, capsys):
+        assert main(["data", "info", str(tmp_path)]) == 2
+        assert "no task storage" in capsys.readouterr().err
+        (tmp_path / "Merge").mkdir()
+        (tmp_path / "Merge" / META_FILE).write_text("{")
+        assert main(["data", "info", str(tmp_path)]) == 2
+        assert "truncated or corrupted" in capsys.readouterr().err
+
+    def test_parser(self):
+        from dell_rl.cli import build_parser
+
+        a = build_parser().parse_args(["collect", "--all", "--scale", "0.1", "--out", "d"])
+        assert a.all and a.scale == 0.1 and a.workers == 1 and not a.resume
+
+
+@pytest.mark.parametrize("name", ["dell_rl.collectors.env_factory", "dell_rl.collectors.collect",
+                                  "dell_rl.data.storage"])
+def test_doctests(name):
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0
