@@ -141,6 +141,7 @@ class ExpertPlanner:
     def __post_init__(self) -> None:
         if self.controller is None:
             self.controller = WaypointController()
+        self._route_stop_cache = None
 
     # --- entry point -------------------------------------------------------------------------
     def plan(self, world: World) -> ExpertPlan:
@@ -190,9 +191,24 @@ class ExpertPlanner:
         """Virtual stopped obstacles on ``lane``: (arc length the ego's front must stay behind,
         stopping-law onset). The end of an on-ramp is braked for late: merging should happen
         well before it."""
+        to_lane = lane.s_ego - world.route_s  # route s → lane s (parallel lanes)
+        stops = [(s + to_lane, onset) for s, onset in self._route_stops(world)]
+        if lane.spec.end_s is not None:
+            stops.append((lane.spec.end_s, self.ramp_end_onset))
+        return stops
+
+    def _route_stops(self, world: World) -> list[tuple[float, float]]:
+        """Stops on the route from lights, stop signs and give-way lines (route arc length).
+
+        The same for every lane, so computed once per state (a cache holding the world it was
+        computed for and its time, so the planner stays a pure function of the world).
+        """
+        key = (world.time, world.route_s, world.ego.speed)
+        cache = self._route_stop_cache
+        if cache is not None and cache[0] is world and cache[1] == key:
+            return cache[2]
         ego = world.ego
         front_route = world.route_s + ego.LENGTH / 2.0
-        to_lane = lane.s_ego - world.route_s  # route s → lane s (parallel lanes)
         stops = []
         for line in world.stop_lines:
             if line.path is not world.route or line.s < front_route - 0.5:
@@ -201,12 +217,12 @@ class ExpertPlanner:
                 continue
             gap = line.s - front_route
             if line.kind != STOP_SIGN and line.state(world.time) == YELLOW and ego.speed**2 / (2 * 4.0) > gap - 0.5:
-                continue
-            stops.append((line.s + to_lane, self.stop_onset))
+                continue  # too close to stop for a yellow: go through
+            stops.append((line.s, self.stop_onset))
         for gw in world.give_ways:
             if front_route < gw.s_line + 0.5:
                 if not self._clear_to_go(world, gw):
-                    stops.append((gw.s_line + to_lane, self.stop_onset))
+                    stops.append((gw.s_line, self.stop_onset))
                 continue
             # past the line: if the conflicts ahead stopped being free, wait before the next one
             # when there is still room to stop comfortably
@@ -217,9 +233,8 @@ class ExpertPlanner:
             if can_wait and not self._clear_to_go(world, gw, ahead):
                 room = ahead[0].s_in - 0.5 - front_route
                 if ego.speed**2 / (2.0 * room) < self.idm.b_comf + 1.0:
-                    stops.append((ahead[0].s_in - 0.5 + to_lane, 0.0))
-        if lane.spec.end_s is not None:
-            stops.append((lane.spec.end_s, self.ramp_end_onset))
+                    stops.append((ahead[0].s_in - 0.5, 0.0))
+        self._route_stop_cache = (world, key, stops)
         return stops
 
     def _acceleration(self, world: World, lane: _Lane, lanes: list[_Lane], leaving: bool = False) -> float:
