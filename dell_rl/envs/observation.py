@@ -49,7 +49,7 @@ class StaticRaster:
         self.shape = (int(size[0]), int(size[1]))
         self.layers = np.zeros((len(self.LAYERS),) + self.shape, dtype=np.float32)
         for lane in lanes:
-            self._strip(lane, 0, lane.width, lambda s, p=lane: 1.0)
+            self._strip(lane, 0, lane.width, lambda s: 1.0)
             self._strip(lane, 3, lane.width, lambda s, p=lane: p.speed_limit(s) / _SPEED_SCALE)
             for side, kind in zip((1.0, -1.0), lane.lines, strict=True):
                 if kind != NONE:

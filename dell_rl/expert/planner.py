@@ -187,7 +187,7 @@ class ExpertPlanner:
         allowed = np.sqrt(v_next**2 + 2.0 * 2.0 * max(0.0, d_next - 2.0))
         return float(min(world.cruise_speed, limit, allowed))
 
-    def _stops(self, world: World, lane: _Lane, lanes: list[_Lane]) -> list[tuple[float, float]]:
+    def _stops(self, world: World, lane: _Lane) -> list[tuple[float, float]]:
         """Virtual stopped obstacles on ``lane``: (arc length the ego's front must stay behind,
         stopping-law onset). The end of an on-ramp is braked for late: merging should happen
         well before it."""
@@ -253,7 +253,7 @@ class ExpertPlanner:
                 acc = min(acc, self._stop_at(v, gap - (0.0 if leaving else self.obstacle_gap)))
             else:
                 acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
-        for s_stop, onset in self._stops(world, lane, lanes):
+        for s_stop, onset in self._stops(world, lane):
             acc = min(acc, self._stop_at(v, s_stop - lane.s_ego - world.ego.LENGTH / 2.0, onset))
         return float(np.clip(acc, *ACCELERATION_RANGE))
 
@@ -523,7 +523,7 @@ class ExpertPlanner:
                 stops.append((ld[0] - (0.0 if lane is current and lane is not target else self.obstacle_gap), self.stop_onset))
             else:
                 leaders.append((ld[0], ld[1]))
-        stops += [(s - target.s_ego - ego.LENGTH / 2.0, onset) for s, onset in self._stops(world, target, lanes)]
+        stops += [(s - target.s_ego - ego.LENGTH / 2.0, onset) for s, onset in self._stops(world, target)]
         s, v = 0.0, ego.speed
         dt = WAYPOINT_DT
         s_out = np.empty(NUM_WAYPOINTS)

@@ -131,7 +131,7 @@ class GiveWayEnv(DrivingEnv):
         def ring_point(phase: float):
             return radius * np.array([np.cos(phase), np.sin(phase)]), phase + np.pi / 2.0
 
-        def connector(a, ha, b, hb, name) -> PolyLaneFixedWidth:
+        def connector(a, ha, b, hb) -> PolyLaneFixedWidth:
             d = np.linalg.norm(np.asarray(b) - np.asarray(a)) / 3.0
             c1 = np.asarray(a) + d * np.array([np.cos(ha), np.sin(ha)])
             c2 = np.asarray(b) - d * np.array([np.cos(hb), np.sin(hb)])
@@ -154,13 +154,13 @@ class GiveWayEnv(DrivingEnv):
         def entry(name):
             angle, _, _, i_in, inbound = arms[name]
             p, h = ring_point(angle + 0.55)
-            lane = connector(inbound.position(inbound.length, 0.0), angle + np.pi, p, h, name)
+            lane = connector(inbound.position(inbound.length, 0.0), angle + np.pi, p, h)
             return lane, rb.add(name, "ring_in", lane), angle + 0.55
 
         def exit_(name):
             angle, i_out, outbound, _, _ = arms[name]
             p, h = ring_point(angle - 0.55)
-            lane = connector(p, h, outbound.position(0.0, 0.0), angle, name)
+            lane = connector(p, h, outbound.position(0.0, 0.0), angle)
             return lane, rb.add("ring_out", name, lane), angle - 0.55
 
         def ring_arc(phase_from: float, phase_to: float):
