@@ -8,7 +8,13 @@ import torch
 from storage_frames import episodes
 
 from dell_rl.data import keys
-from dell_rl.data.storage import META_FILE, STORAGE_DIR, StorageError, TaskStorage, write_json_atomic
+from dell_rl.data.storage import (
+    META_FILE,
+    STORAGE_DIR,
+    StorageError,
+    TaskStorage,
+    write_json_atomic,
+)
 
 
 @pytest.fixture

@@ -1,0 +1,97 @@
+"""The lifelong task stream: the task storages of a dataset directory, in the paper's order.
+
+A dataset directory holds one task storage per ability (``<dir>/<ability>/``, see
+:mod:`dell_rl.data.storage`). :class:`TaskStream` opens those present in the lifelong order of
+:data:`~dell_rl.data.keys.ABILITIES`, gives a replay buffer over one task, and a
+``ReplayBufferEnsemble`` over several (experience replay, joint training): each sampled batch is
+split into ``num_buffer_sampled`` equal chunks, each chunk drawn from one task picked with
+probabilities ``p`` (default: proportional to the tasks' frames).
+
+Example:
+    >>> from dell_rl.data.stream import TaskStream
+    >>> stream = TaskStream("data/default")  # doctest: +SKIP
+    >>> stream.abilities  # doctest: +SKIP
+    ['EmgBrake', 'TSign', 'Merge', 'Overtake', 'GiveWay']
+    >>> stream.buffer("Merge", batch_size=32).sample()["obs", "bev"].shape  # doctest: +SKIP
+    torch.Size([32, 7, 64, 64])
+    >>> stream.sample(64, abilities=["EmgBrake", "TSign"]).shape  # doctest: +SKIP
+    torch.Size([64])
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from tensordict import TensorDictBase
+from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
+
+from dell_rl.data.keys import ABILITIES, task_id
+from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
+
+__all__ = ["TaskStream"]
+
+
+class TaskStream:
+    """Task storages of ``root`` in lifelong order.
+
+    Args:
+        root: the dataset directory.
+        abilities: the abilities to open (each must be present); default every ability present.
+    """
+
+    def __init__(self, root: str | os.PathLike, abilities: Sequence[str] | None = None):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise StorageError(f"dataset directory {self.root} does not exist; collect it with `dell collect --all`")
+        if abilities is None:
+            abilities = [a for a in ABILITIES if (self.root / a / META_FILE).exists()]
+            if not abilities:
+                raise StorageError(f"no task storage in {self.root}; collect one with `dell collect`")
+        else:
+            abilities = sorted(abilities, key=task_id)
+        self.tasks: dict[str, TaskStorage] = {a: TaskStorage.open(self.root / a) for a in abilities}
+
+    @property
+    def abilities(self) -> list[str]:
+        return list(self.tasks)
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def __iter__(self):
+        return iter(self.tasks.items())
+
+    def __getitem__(self, ability: str | int) -> TaskStorage:
+        if isinstance(ability, int):
+            return list(self.tasks.values())[ability]
+        if ability not in self.tasks:
+            raise KeyError(f"{ability!r} is not in the stream {self.root} (has {', '.join(self.tasks)})")
+        return self.tasks[ability]
+
+    def buffer(self, ability: str | int, batch_size: int | None = None, **kwargs) -> TensorDictReplayBuffer:
+        """A replay buffer sampling one task's frames."""
+        return self[ability].replay_buffer(batch_size=batch_size, **kwargs)
+
+    def mixture(self, batch_size: int, abilities: Sequence[str] | None = None,
+                p: Sequence[float] | None = None, num_buffer_sampled: int | None = None) -> ReplayBufferEnsemble:
+        """A ``ReplayBufferEnsemble`` over ``abilities`` (default all); ``p`` defaults to the
+        tasks' frame shares; ``batch_size`` must divide by ``num_buffer_sampled`` (default the
+        number of tasks). Its samples have shape ``[num_buffer_sampled, batch_size / that]``."""
+        abilities = list(abilities or self.tasks)
+        k = num_buffer_sampled or len(abilities)
+        if batch_size % k:
+            raise ValueError(f"batch_size {batch_size} must divide by num_buffer_sampled {k}")
+        if p is None:
+            total = sum(len(self[a]) for a in abilities)
+            p = [len(self[a]) / total for a in abilities]
+        if len(p) != len(abilities):
+            raise ValueError(f"p has {len(p)} entries for {len(abilities)} tasks")
+        return ReplayBufferEnsemble(*(self.buffer(a) for a in abilities), p=list(p),
+                                    batch_size=batch_size, num_buffer_sampled=k)
+
+    def sample(self, batch_size: int, abilities: Sequence[str] | None = None,
+               p: Sequence[float] | None = None) -> TensorDictBase:
+        """One 1-D batch of ``batch_size`` frames from a mixture of tasks (see :meth:`mixture`)."""
+        return self.mixture(batch_size, abilities, p).sample().reshape(-1)
