@@ -7,7 +7,7 @@ Every subcommand is one function decorated with :func:`command`: it receives its
 Commands:
     dell eval      closed-loop evaluation of a policy on the seeded evaluation routes
     dell collect   expert rollouts into per-task storages (one ability, or all five)
-    dell data      inspect task storages (``dell data info DIR``)
+    dell data      inspect task storages (``dell data info DIR``), MCAP export / import
 
 Example:
     >>> from dell_rl.cli import build_parser
@@ -262,48 +262,76 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
 
 
 # --- dell data -------------------------------------------------------------------------------
-@command("data", "Inspect task storages.")
+@command("data", "Inspect task storages; convert them to and from MCAP.")
 def _data_command(p: argparse.ArgumentParser) -> Runner:
     sub = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
     info = sub.add_parser("info", help="frames, episodes, keys (shapes, dtypes), ability, disk size",
                           description="Summarise a task storage or a dataset directory of them.")
     info.add_argument("path", type=Path, metavar="DIR", help="a task storage or a dataset directory")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    exp = sub.add_parser("export-mcap", help="write a task storage as MCAP logs (Foxglove-viewable)",
+                         description="Write a task storage as MCAP files: one per episode (default) or per task.")
+    exp.add_argument("storage", type=Path, metavar="STORAGE_DIR")
+    exp.add_argument("out", type=Path, metavar="OUT_DIR")
+    exp.add_argument("--per", choices=("episode", "task"), default="episode", help="one file per episode or per task")
+    imp = sub.add_parser("import-mcap", help="rebuild a task storage from MCAP logs",
+                         description="Rebuild a task storage (exactly) from MCAP files written by export-mcap.")
+    imp.add_argument("src", type=Path, metavar="MCAP_DIR_OR_FILE")
+    imp.add_argument("storage", type=Path, metavar="STORAGE_DIR")
 
     def run(args: argparse.Namespace) -> int:
-        from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
+        if args.data_command == "info":
+            return _data_info(args)
+        from dell_rl.data.mcap_io import export_mcap, import_mcap
+        from dell_rl.data.storage import StorageError
 
-        path = args.path
-        if not path.is_dir():
-            raise _CommandError(f"{path} is not a directory")
-        roots = [path] if (path / META_FILE).exists() else sorted(
-            (d for d in path.iterdir() if (d / META_FILE).exists()),
-            key=lambda d: (ABILITIES.index(d.name) if d.name in ABILITIES else len(ABILITIES), d.name),
-        )
-        if not roots:
-            raise _CommandError(f"no task storage in {path} (no {META_FILE} in it or its sub-directories)")
         try:
-            infos = [TaskStorage.open(r).info() for r in roots]
-        except StorageError as err:
+            if args.data_command == "export-mcap":
+                files = export_mcap(args.storage, args.out, per=args.per)
+                print(f"wrote {len(files)} MCAP file(s) to {args.out}")
+            else:
+                st = import_mcap(args.src, args.storage)
+                print(f"{st.ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")
+        except (StorageError, FileNotFoundError) as err:
             raise _CommandError(str(err)) from None
-        if args.json:
-            print(json.dumps(infos if len(infos) > 1 else infos[0], indent=1))
-            return 0
-        for i, inf in enumerate(infos):
-            if i:
-                print()
-            state = "complete" if inf["complete"] else f"incomplete (target {inf['target_frames']})"
-            print(f"{inf['ability']}: {inf['frames']} frames, {inf['episodes']} episodes, "
-                  f"{inf['rounds']} round(s), {state}, {_size(inf['disk_bytes'])} on disk  [{inf['path']}]")
-            width = max((len(k) for k in inf["keys"]), default=0)
-            for k, spec in inf["keys"].items():
-                print(f"  {k:<{width}}  {spec['dtype']:<8} {list(spec['shape'])}")
-        total = sum(inf["disk_bytes"] for inf in infos)
-        if len(infos) > 1:
-            print(f"\n{len(infos)} tasks, {sum(inf['frames'] for inf in infos)} frames, {_size(total)} on disk")
         return 0
 
     return run
+
+
+def _data_info(args: argparse.Namespace) -> int:
+    """``dell data info``: summarise a task storage or a dataset directory of them."""
+    from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
+
+    path = args.path
+    if not path.is_dir():
+        raise _CommandError(f"{path} is not a directory")
+    roots = [path] if (path / META_FILE).exists() else sorted(
+        (d for d in path.iterdir() if (d / META_FILE).exists()),
+        key=lambda d: (ABILITIES.index(d.name) if d.name in ABILITIES else len(ABILITIES), d.name),
+    )
+    if not roots:
+        raise _CommandError(f"no task storage in {path} (no {META_FILE} in it or its sub-directories)")
+    try:
+        infos = [TaskStorage.open(r).info() for r in roots]
+    except StorageError as err:
+        raise _CommandError(str(err)) from None
+    if args.json:
+        print(json.dumps(infos if len(infos) > 1 else infos[0], indent=1))
+        return 0
+    for i, inf in enumerate(infos):
+        if i:
+            print()
+        state = "complete" if inf["complete"] else f"incomplete (target {inf['target_frames']})"
+        print(f"{inf['ability']}: {inf['frames']} frames, {inf['episodes']} episodes, "
+              f"{inf['rounds']} round(s), {state}, {_size(inf['disk_bytes'])} on disk  [{inf['path']}]")
+        width = max((len(k) for k in inf["keys"]), default=0)
+        for k, spec in inf["keys"].items():
+            print(f"  {k:<{width}}  {spec['dtype']:<8} {list(spec['shape'])}")
+    total = sum(inf["disk_bytes"] for inf in infos)
+    if len(infos) > 1:
+        print(f"\n{len(infos)} tasks, {sum(inf['frames'] for inf in infos)} frames, {_size(total)} on disk")
+    return 0
 
 
 def _size(n: int) -> str:

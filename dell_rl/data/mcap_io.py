@@ -1,0 +1,219 @@
+"""Task storage ⇄ MCAP: logs a user opens in Foxglove, and that rebuild the storage exactly.
+
+:func:`export_mcap` writes one MCAP file per episode (or one per task) with these channels:
+
+============================  ======================  =============================================
+topic                         schema                  content
+============================  ======================  =============================================
+``/dell/frame``               ``dell.Frame``          the whole frame as ``.npz`` bytes (exact)
+``/ego``                      ``dell.EgoState``       ego features by name (JSON), for plots
+``/objects``                  ``foxglove.SceneUpdate``  agent boxes as cubes in the ``ego`` frame
+``/expert/plan``              ``foxglove.PosesInFrame``  the expert's 10 waypoints
+``/model/plan``               ``foxglove.PosesInFrame``  the model's waypoints, when frames have them
+``/infractions``              ``dell.Infractions``    infraction names, when frames have them
+============================  ======================  =============================================
+
+Log time is ``10 Hz × step`` from the episode's start (episodes follow each other in a task
+file). The storage's ``meta.json`` travels as the MCAP metadata record ``dell.meta``.
+:func:`import_mcap` reads ``/dell/frame`` (and ``dell.meta``) back into a task storage, identical
+in keys, shapes, dtypes and values.
+
+Example:
+    >>> import tempfile, torch
+    >>> from tensordict import TensorDict
+    >>> from dell_rl.data.storage import TaskStorage
+    >>> from dell_rl.data.mcap_io import export_mcap, import_mcap
+    >>> tmp = tempfile.mkdtemp()
+    >>> st = TaskStorage.create(tmp + "/Merge", "Merge", capacity=10)
+    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, 12)}, "episode": torch.full((4,), 3),
+    ...                       "step": torch.arange(4)}, [4]), episodes=[(3, 99, 4)])
+    >>> files = export_mcap(tmp + "/Merge", tmp + "/mcap")
+    >>> back = import_mcap(tmp + "/mcap", tmp + "/again/Merge")
+    >>> bool((back[:]["obs", "ego"] == st[:]["obs", "ego"]).all()), back.episode_ids
+    (True, [3])
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from dell_rl.data import keys
+from dell_rl.data.storage import StorageError, TaskStorage
+
+FRAME_TOPIC = "/dell/frame"
+META_NAME = "dell.meta"
+_SEP = "/"
+_STEP_NS = 100_000_000  # 10 Hz
+_POSES = {"title": "foxglove.PosesInFrame", "type": "object"}
+_SCENE = {"title": "foxglove.SceneUpdate", "type": "object"}
+
+
+def _schema_bytes(obj: dict) -> bytes:
+    return json.dumps(obj).encode()
+
+
+def _frame_bytes(row: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **row)
+    return buf.getvalue()
+
+
+def _quaternion(yaw: float) -> dict:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)}
+
+
+def _poses(waypoints: np.ndarray, stamp: dict) -> bytes:
+    poses = [{"position": {"x": float(x), "y": float(y), "z": 0.0}, "orientation": _quaternion(0.0)} for x, y in waypoints]
+    return json.dumps({"timestamp": stamp, "frame_id": "ego", "poses": poses}).encode()
+
+
+def _scene(boxes: np.ndarray, mask: np.ndarray, stamp: dict) -> bytes:
+    cubes = [
+        {
+            "pose": {"position": {"x": float(b[0]), "y": float(b[1]), "z": 0.75}, "orientation": _quaternion(float(b[4]))},
+            "size": {"x": float(b[2]), "y": float(b[3]), "z": 1.5},
+            "color": {"r": 0.9, "g": 0.6 if b[6] else 0.2, "b": 0.2, "a": 0.8},
+        }
+        for b, m in zip(boxes, mask, strict=True)
+        if m
+    ]
+    entity = {"timestamp": stamp, "frame_id": "ego", "id": "agents", "lifetime": {"sec": 0, "nsec": 0},
+              "frame_locked": True, "cubes": cubes}
+    return json.dumps({"deletions": [], "entities": [entity]}).encode()
+
+
+def export_mcap(storage_dir: str | os.PathLike, out_dir: str | os.PathLike, per: str = "episode") -> list[Path]:
+    """Write a task storage as MCAP files (``per="episode"`` or ``"task"``) into ``out_dir``.
+
+    Returns the written paths; each file is written to a temporary name and renamed.
+    """
+    from mcap.writer import Writer
+
+    if per not in ("episode", "task"):
+        raise ValueError(f"per must be 'episode' or 'task', got {per!r}")
+    st = TaskStorage.open(storage_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = st[:] if len(st) else None
+    bounds = np.cumsum([0, *st.meta["episode_lengths"]])
+    episodes = list(zip(st.meta["episode_ids"], bounds[:-1], bounds[1:], strict=True))
+    groups = [[e] for e in episodes] if per == "episode" else [episodes]
+    meta = {k: json.dumps(v) for k, v in st.meta.items()}
+    written = []
+    for group in groups:
+        name = f"{st.ability}_episode{group[0][0]:08d}.mcap" if per == "episode" else f"{st.ability}.mcap"
+        path = out / name
+        fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                w = Writer(f)
+                w.start(profile="", library="dell-rl")
+                key_names = [] if frames is None else sorted(frames.flatten_keys(_SEP).keys())
+                frame_schema = w.register_schema("dell.Frame", "jsonschema", _schema_bytes(
+                    {"title": "dell.Frame", "description": "npz of one frame; keys joined by '/'",
+                     "type": "object", "keys": key_names, "contract_version": keys.CONTRACT_VERSION}))
+                channels = {
+                    FRAME_TOPIC: w.register_channel(FRAME_TOPIC, "dell-npz", frame_schema),
+                    "/ego": w.register_channel("/ego", "json", w.register_schema("dell.EgoState", "jsonschema", _schema_bytes({"title": "dell.EgoState", "type": "object"}))),
+                    "/objects": w.register_channel("/objects", "json", w.register_schema("foxglove.SceneUpdate", "jsonschema", _schema_bytes(_SCENE))),
+                    "/expert/plan": w.register_channel("/expert/plan", "json", w.register_schema("foxglove.PosesInFrame", "jsonschema", _schema_bytes(_POSES))),
+                }
+                if frames is not None and keys.MODEL_WAYPOINTS in frames.keys(True):
+                    channels["/model/plan"] = w.register_channel("/model/plan", "json", w.register_schema("foxglove.PosesInFrame", "jsonschema", _schema_bytes(_POSES)))
+                w.add_metadata(META_NAME, meta)
+                t0 = 0
+                for _, start, end in group:
+                    _write_episode(w, channels, frames[int(start):int(end)], t0)
+                    t0 += int(end - start) * _STEP_NS
+                w.finish()
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        written.append(path)
+    return written
+
+
+def _write_episode(w, channels: dict, frames: TensorDict, t0: int) -> None:
+    flat = frames.flatten_keys(_SEP)
+    arrays = {k: v.numpy() for k, v in flat.items()}
+    has = set(arrays)
+    for i in range(frames.shape[0]):
+        t = t0 + i * _STEP_NS
+        stamp = {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+        row = {k: v[i] for k, v in arrays.items()}
+        w.add_message(channels[FRAME_TOPIC], log_time=t, publish_time=t, data=_frame_bytes(row), sequence=i)
+        ego = _SEP.join(keys.OBS_EGO)
+        if ego in has:
+            w.add_message(channels["/ego"], log_time=t, publish_time=t,
+                          data=json.dumps(dict(zip(keys.EGO_FEATURES, map(float, row[ego]), strict=True))).encode())
+        boxes, mask = _SEP.join(keys.AUX_BOXES), _SEP.join(keys.AUX_BOXES_MASK)
+        if boxes in has and mask in has:
+            w.add_message(channels["/objects"], log_time=t, publish_time=t, data=_scene(row[boxes], row[mask], stamp))
+        plan = _SEP.join(keys.EXPERT_WAYPOINTS)
+        if plan in has:
+            w.add_message(channels["/expert/plan"], log_time=t, publish_time=t, data=_poses(row[plan], stamp))
+        model = _SEP.join(keys.MODEL_WAYPOINTS)
+        if model in has:
+            w.add_message(channels["/model/plan"], log_time=t, publish_time=t, data=_poses(row[model], stamp))
+
+
+def _mcap_files(src: str | os.PathLike) -> list[Path]:
+    src = Path(src)
+    files = sorted(src.glob("*.mcap")) if src.is_dir() else [src]
+    if not files or not all(f.is_file() for f in files):
+        raise FileNotFoundError(f"no .mcap file at {src}; pass an MCAP file or a directory of them")
+    return files
+
+
+def import_mcap(src: str | os.PathLike, storage_dir: str | os.PathLike) -> TaskStorage:
+    """Rebuild a task storage from MCAP files written by :func:`export_mcap` (a file or a directory)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    episodes: dict[int, list[dict[str, np.ndarray]]] = {}
+    meta: dict | None = None
+    for path in _mcap_files(src):
+        try:
+            with open(path, "rb") as f:
+                reader = make_reader(f)
+                for record in reader.iter_metadata():
+                    if record.name == META_NAME:
+                        meta = {k: json.loads(v) for k, v in record.metadata.items()}
+                for _, channel, message in reader.iter_messages(topics=[FRAME_TOPIC]):
+                    if channel.message_encoding != "dell-npz":
+                        raise StorageError(f"{path}: {FRAME_TOPIC} has encoding {channel.message_encoding!r}, expected 'dell-npz'")
+                    with np.load(io.BytesIO(message.data)) as z:
+                        row = {k: z[k] for k in z.files}
+                    episodes.setdefault(int(row[keys.EPISODE]), []).append(row)
+        except (McapError, ValueError, OSError, KeyError) as err:
+            raise StorageError(f"{path} is not a readable dell-rl MCAP log ({err}); export it with `dell data export-mcap`") from None
+    if meta is None:
+        raise StorageError(f"no '{META_NAME}' metadata in {src}: not written by `dell data export-mcap`")
+    if meta.get("contract_version") != keys.CONTRACT_VERSION:
+        raise StorageError(f"{src} was written under key contract v{meta.get('contract_version')}, this is v{keys.CONTRACT_VERSION}")
+    order = [e for e in meta["episode_ids"] if e in episodes]
+    missing = [e for e in meta["episode_ids"] if e not in episodes]
+    seeds = dict(zip(meta["episode_ids"], meta["seeds"], strict=True)) if meta.get("seeds") else {}
+    st = TaskStorage.create(storage_dir, meta["ability"], capacity=max(1, sum(len(episodes[e]) for e in order)),
+                            env_config=meta.get("env_config"), config_hash=meta.get("config_hash"),
+                            target_frames=meta.get("target_frames"))
+    if order:
+        rows = [r for e in order for r in sorted(episodes[e], key=lambda r: int(r[keys.STEP]))]
+        flat = {k: torch.from_numpy(np.stack([r[k] for r in rows])) for k in rows[0]}
+        frames = TensorDict(flat, batch_size=[len(rows)]).unflatten_keys(_SEP)
+        st.append(frames, [(e, int(seeds.get(e, -1)), len(episodes[e])) for e in order])
+    st.update_meta(next_route=meta.get("next_route", 0), rounds=meta.get("rounds", []),
+                   complete=bool(meta.get("complete")) and not missing,
+                   imported_from=str(src), missing_episodes=missing)
+    return st
