@@ -8,6 +8,11 @@ Memos (see :mod:`dell_rl.dpmm.stats`):
 * ``task``: the current task's statistics from the last :meth:`DPMM.fit`. Each call of ``fit``
   treats its ``x`` as the whole data of the current task and rebuilds this memo, one memo
   batch at a time, lap after lap (Hughes & Sudderth 2013).
+
+The feature map (standardisation, rotation) is fitted on the first data. With
+``refit_features`` the frozen memo also keeps full second moments, and the first ``fit`` of
+each later task refits the map on all data seen so far and carries the memo exactly into the
+new space (:meth:`FeatureMap.refit`, :meth:`Stats.affine`); within a fit the map never moves.
 """
 
 from __future__ import annotations
@@ -75,6 +80,15 @@ def _sum(memos: list[Stats]) -> Stats:
     return out
 
 
+def _raises(new: float, cur: float) -> bool:
+    """A move is accepted only when it raises the ELBO by more than float64 rounding.
+
+    The ELBO is a sum of terms up to ~1e9 while rounding is ~1e-16 of it per term: without the
+    margin a proposal that changes nothing (an empty child) could pass with a gain of 0.
+    """
+    return new > cur + 1e-10 * abs(cur) + 1e-9
+
+
 def _row_update(b: _Batch, rows: Tensor, r_rows: Tensor, n_new: int) -> Stats:
     """Batch statistics after replacing the responsibilities of ``rows`` by ``r_rows``.
 
@@ -118,7 +132,15 @@ class DPMM:
         decorrelate: rotate the standardised space onto its principal axes (a lossless PCA
             fitted on the first data) so diagonal components fit correlated features better;
             ``None`` means "when ``dim <= 256`` and there is no projection".
-        standardize: per-dimension standardisation fixed by the first data.
+        standardize: per-dimension standardisation fitted on the first data (and refitted at
+            each later task with ``refit_features``).
+        refit_features: at the first :meth:`fit` of every later task, refit the
+            standardisation and the rotation on all data seen so far (the new task's rows
+            and the frozen memo's moments), and carry the frozen memo exactly into the new
+            space. Frozen memos then keep full second moments (``K x D x D``). A rotation
+            fixed by a first task that shows only a few families leaves later families
+            elongated across the axes, where diagonal components shatter them. ``None``
+            means "when decorrelating and ``dim <= 64``".
         batch_size: rows per memo batch in :meth:`fit`.
         tol: relative ELBO change per lap below which a lap without moves ends the fit.
         device: where the statistics live (``"cpu"``, ``"cuda"``...).
@@ -152,6 +174,7 @@ class DPMM:
         projection_dim: int | None = None,
         decorrelate: bool | None = None,
         standardize: bool = True,
+        refit_features: bool | None = None,
         batch_size: int = 2048,
         tol: float = 1e-7,
         device: str | torch.device = "cpu",
@@ -188,6 +211,10 @@ class DPMM:
             decorrelate = self.dim <= 256 and self.projection_dim is None
         self.decorrelate = bool(decorrelate)
         self.standardize = bool(standardize)
+        if refit_features is None:
+            refit_features = self.decorrelate and self.dim <= 64
+        self.refit_features = bool(refit_features) and (
+            self.projection_dim is None or self.projection_dim == self.dim)
         self.batch_size = int(batch_size)
         self.tol = float(tol)
         self.device = torch.device(device)
@@ -203,6 +230,7 @@ class DPMM:
         self._trace: list[tuple[int, float]] = []
         self._lap = 0
         self._task_index = 0
+        self._map_task = 0  # the task whose first fit last (re)fitted the feature map
         # transient, only during a fit
         self._fixed_names: list[str] = []
         self._batches: list[_Batch] = []
@@ -291,6 +319,24 @@ class DPMM:
             nu0 = float(min(max(0.01 * x.shape[0], 3.0), 200.0)) if self.dim <= 256 else 22.0
         self._prior = NormalGammaPrior.from_variance(var, kappa=self.kappa0, nu=nu0)
 
+    def _maybe_refit_features(self, x: Tensor) -> None:
+        """At a new task's first fit: refit the feature map on all data seen (see ``__init__``)."""
+        fr = self._frozen
+        if (not self.refit_features or fr is None or fr.F is None or self._task is not None
+                or self._task_index <= self._map_task or not self.is_fitted):
+            return
+        self._map_task = self._task_index
+        z, _ = self._z(x)
+        n = float(fr.N.sum()) + z.shape[0]
+        if n < 2:
+            return
+        fmap, a, b = self._fmap.refit(n, fr.Sx.sum(0) + z.sum(0), fr.F.sum(0) + z.T @ z,
+                                      standardize=self.standardize)
+        new = fr.affine(a, b)
+        if new.has_nan() or not bool(torch.isfinite(a).all() & torch.isfinite(b).all()):
+            return
+        self._fmap, self._frozen = fmap, new
+
     def _require_fitted(self) -> None:
         if not self.is_fitted:
             raise RuntimeError("this DPMM has no components yet: call fit() or partial_fit() first")
@@ -370,7 +416,7 @@ class DPMM:
             r_all.scatter_(1, lab[:, None], 1.0)
             self._ids = self._new_ids(k0)
             d = self._fmap.out_dim
-            self._frozen = Stats.zeros(k0, d, self.device, with_c=True)
+            self._frozen = Stats.zeros(k0, d, self.device, with_c=True, with_f=self.refit_features)
             self._task = None
             rs = None
         else:
@@ -415,9 +461,11 @@ class DPMM:
                 ):
                     break
                 last = cur
-            out = Stats.zeros(self.n_components, self._fmap.out_dim, self.device, with_c=True)
+            full = self.refit_features
+            out = Stats.zeros(self.n_components, self._fmap.out_dim, self.device, with_c=True,
+                              with_f=full)
             for b in self._batches:
-                out = out + Stats.from_resp(b.z, b.z2, b.r, with_c=True)
+                out = out + Stats.from_resp(b.z, b.z2, b.r, with_c=True, with_f=full)
             return out
         finally:
             self._batches = []
@@ -483,7 +531,7 @@ class DPMM:
             b.r, b.stats = r, s
         self._set_fixed(lambda m: m.append(n_new))
         new, perm = self._elbo_best_order(self._total())
-        if new > cur:
+        if _raises(new, cur):
             return new, perm, n_new
         for b, r, s in zip(self._batches, old[0], old[1], strict=True):
             b.r, b.stats = r, s
@@ -573,7 +621,7 @@ class DPMM:
                 batch_new.append((r, st))
             prop = _sum(fixed_new + [s for _, s in batch_new])
             new, perm = self._elbo_best_order(prop)
-            if new > cur:
+            if _raises(new, cur):
                 names = [n for n in self._fixed_names if getattr(self, n) is not None]
                 for n, m in zip(names, fixed_new, strict=True):
                     setattr(self, n, m)
@@ -625,7 +673,7 @@ class DPMM:
                 batch_new.append((r[:, keep], st.select(keep)))
             fixed_new = [m.select(keep) for m in self._fixed()]
             new, perm = self._elbo_best_order(_sum(fixed_new + [s for _, s in batch_new]))
-            if new > cur:
+            if _raises(new, cur):
                 names = [n for n in self._fixed_names if getattr(self, n) is not None]
                 for n, m in zip(names, fixed_new, strict=True):
                     setattr(self, n, m)
@@ -652,6 +700,7 @@ class DPMM:
         if int(n_laps) < 1:
             raise ValueError(f"n_laps must be >= 1, got {n_laps}")
         self._setup(x)
+        self._maybe_refit_features(x)
         z, z2 = self._z(x)
         warm = self._stored()
         self._fixed_names = ["_frozen"]
@@ -782,7 +831,8 @@ class DPMM:
             birth_children=self.birth_children, births_per_lap=self.births_per_lap,
             min_birth_size=self.min_birth_size, projection_dim=self.projection_dim,
             decorrelate=self.decorrelate,
-            standardize=self.standardize, batch_size=self.batch_size, tol=self.tol,
+            standardize=self.standardize, refit_features=self.refit_features,
+            batch_size=self.batch_size, tol=self.tol,
             device=str(self.device), seed=self.seed,
         )
 
@@ -803,6 +853,7 @@ class DPMM:
             "trace": [[float(a), float(b)] for a, b in self._trace],
             "lap": self._lap,
             "task_index": self._task_index,
+            "map_task": self._map_task,
             "rng": self._gen.get_state().clone(),
         }
 
@@ -832,6 +883,7 @@ class DPMM:
         self._trace = [(int(a), float(b)) for a, b in state["trace"]]
         self._lap = int(state["lap"])
         self._task_index = int(state["task_index"])
+        self._map_task = int(state.get("map_task", self._task_index))
         self._gen.set_state(state["rng"])
         return self
 

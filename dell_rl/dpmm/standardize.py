@@ -1,7 +1,9 @@
-"""Feature scaling fixed by the first task, and an optional PCA projection, kept in the state.
+"""Feature scaling and an optional PCA projection, fitted on the first data, kept in the state.
 
-Re-standardising on a later task would silently move every frozen summary of the past, so the
-map is fitted once (on the first data the model sees) and never changes afterwards.
+Re-standardising on a later task moves every frozen summary of the past, so the map changes
+only through :meth:`FeatureMap.refit`, which returns the exact affine change of model space
+that the memos must follow (:meth:`dell_rl.dpmm.stats.Stats.affine`, which needs their full
+second moments). Without full moments the map stays as the first data fixed it.
 """
 
 from __future__ import annotations
@@ -57,6 +59,53 @@ class FeatureMap:
                 q, _ = torch.linalg.qr(extra)
                 proj = torch.cat([proj, q], 1)
         return cls(shift, scale, proj)
+
+    def refit(self, n: float, s1: Tensor, s2: Tensor, standardize: bool = True,
+              ) -> tuple[FeatureMap, Tensor, Tensor]:
+        """Refit on data known only by its model-space moments; returns ``(map, a, b)``.
+
+        ``n`` rows with ``s1 = sum z`` and ``s2 = sum z z^T`` (``z`` in this map's space). The
+        new map standardises those data (when ``standardize``) and, if this map has a full
+        rotation, rotates onto their principal axes (exact covariance, largest first). Any
+        point then maps as ``z_new = z @ a + b``. Needs no projection or a square one.
+
+        >>> import torch
+        >>> x = torch.randn(50, 3, dtype=torch.float64) * torch.tensor([1.0, 5.0, 0.2]) + 3
+        >>> fm = FeatureMap.fit(x[:10], 3, torch.Generator().manual_seed(0))
+        >>> z = fm.transform(x)
+        >>> new, a, b = fm.refit(50.0, z.sum(0), z.T @ z)
+        >>> bool(torch.allclose(z @ a + b, new.transform(x)))
+        True
+        """
+        d = self.shift.shape[0]
+        if self.projection is not None and self.projection.shape != (d, d):
+            raise ValueError("refit needs no projection or a full (square) rotation")
+        eye = torch.eye(d, dtype=self.shift.dtype, device=self.shift.device)
+        p = eye if self.projection is None else self.projection
+        mean_z = s1 / n
+        cov_z = s2 / n - torch.outer(mean_z, mean_z)
+        mean_x = (mean_z @ p.T) * self.scale + self.shift
+        cov_x = (p @ cov_z @ p.T) * torch.outer(self.scale, self.scale)
+        cov_x = 0.5 * (cov_x + cov_x.T)
+        if standardize:
+            std = torch.diagonal(cov_x).clamp_min(0.0).sqrt()
+            ok = torch.isfinite(std) & (std > 1e-12 * mean_x.abs().clamp_min(1e-300))
+            shift, scale = mean_x, torch.where(ok, std, torch.ones_like(std))
+        else:
+            shift, scale = self.shift.clone(), self.scale.clone()
+        proj = None
+        if self.projection is not None:
+            cov_u = cov_x / torch.outer(scale, scale)
+            evals, evecs = torch.linalg.eigh(0.5 * (cov_u + cov_u.T))
+            proj = evecs.flip(1)
+            # a deterministic sign: each axis' largest entry positive
+            big = proj.abs().argmax(0)
+            sign = torch.sign(proj[big, torch.arange(d, device=proj.device)])
+            proj = (proj * torch.where(sign == 0, torch.ones_like(sign), sign)).contiguous()
+        p_new = eye if proj is None else proj
+        a = (p.T * (self.scale / scale)) @ p_new
+        b = ((self.shift - shift) / scale) @ p_new
+        return FeatureMap(shift, scale, proj), a, b
 
     @property
     def out_dim(self) -> int:

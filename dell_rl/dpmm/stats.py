@@ -4,7 +4,10 @@ A memo holds, per component ``k``: the soft count ``N_k``, ``Sx_k = sum_n r_nk x
 ``Sxx_k = sum_n r_nk x_n**2`` (elementwise), the assignment entropy ``H_k = -sum_n r_nk log r_nk``
 and, for memos whose data is gone, ``C_jk``: an upper bound on how much entropy is lost when
 ``j`` and ``k`` merge (``H_j + H_k - H_{j+k}``), so merges stay judged by a lower bound on the
-merged entropy without the data.
+merged entropy without the data. Memos that outlive their data may also keep
+``F_k = sum_n r_nk x_n x_n^T`` (full second moments): with them the memo can be carried
+exactly through any later affine change of the feature space (:meth:`Stats.affine`), so the
+standardisation and rotation can follow the data of later tasks.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Stats", "entropy_correction"]
+__all__ = ["Stats", "entropy_correction", "full_moments"]
 
 LOG2 = math.log(2.0)
 
@@ -54,9 +57,23 @@ def entropy_correction(r: Tensor, top: int = 8) -> Tensor:
     return out.clamp_min_(0.0)
 
 
+def full_moments(x: Tensor, r: Tensor) -> Tensor:
+    """``F_k = sum_n r_nk x_n x_n^T``, ``[K, D, D]``; only rows with ``r_nk > 0`` are touched."""
+    k, d = r.shape[1], x.shape[1]
+    out = torch.zeros(k, d, d, dtype=x.dtype, device=x.device)
+    for j in range(k):
+        rows = (r[:, j] > 0).nonzero().squeeze(1)
+        if rows.numel():
+            xr = x[rows]
+            out[j] = (xr * r[rows, j, None]).T @ xr
+    return 0.5 * (out + out.transpose(1, 2))
+
+
 @dataclass
 class Stats:
     """Sufficient statistics of one memo, float64. ``C`` is ``None`` for memos with data.
+
+    ``F`` (``[K, D, D]``, optional) holds full second moments; its diagonal equals ``Sxx``.
 
     >>> import torch
     >>> x = torch.randn(5, 3, dtype=torch.float64)
@@ -71,21 +88,25 @@ class Stats:
     Sxx: Tensor
     H: Tensor
     C: Tensor | None = None
+    F: Tensor | None = None
 
     @classmethod
-    def zeros(cls, k: int, d: int, device, with_c: bool = False) -> Stats:
+    def zeros(cls, k: int, d: int, device, with_c: bool = False, with_f: bool = False) -> Stats:
         z = dict(dtype=torch.float64, device=device)
         return cls(
             torch.zeros(k, **z), torch.zeros(k, d, **z), torch.zeros(k, d, **z), torch.zeros(k, **z),
             torch.zeros(k, k, **z) if with_c else None,
+            torch.zeros(k, d, d, **z) if with_f else None,
         )
 
     @classmethod
-    def from_resp(cls, x: Tensor, x2: Tensor, r: Tensor, with_c: bool = False) -> Stats:
+    def from_resp(cls, x: Tensor, x2: Tensor, r: Tensor, with_c: bool = False,
+                  with_f: bool = False) -> Stats:
         """Statistics of rows ``x`` (with ``x2 = x**2``) under responsibilities ``r [n, K]``."""
         return cls(
             r.sum(0), r.T @ x, r.T @ x2, -_xlogx(r).sum(0),
             entropy_correction(r) if with_c else None,
+            full_moments(x, r) if with_f else None,
         )
 
     @property
@@ -98,27 +119,58 @@ class Stats:
             c = self.C + other.C
         elif self.C is not None or other.C is not None:
             c = self.C if self.C is not None else other.C
-        return Stats(self.N + other.N, self.Sx + other.Sx, self.Sxx + other.Sxx, self.H + other.H, c)
+        # full moments survive only if both sides have them (else they would be wrong)
+        f = self.F + other.F if self.F is not None and other.F is not None else None
+        return Stats(self.N + other.N, self.Sx + other.Sx, self.Sxx + other.Sxx, self.H + other.H,
+                     c, f)
 
     def clone(self) -> Stats:
         return Stats(self.N.clone(), self.Sx.clone(), self.Sxx.clone(), self.H.clone(),
-                     None if self.C is None else self.C.clone())
+                     None if self.C is None else self.C.clone(),
+                     None if self.F is None else self.F.clone())
 
     def select(self, idx: Tensor) -> Stats:
         """Rows ``idx`` in that order (a permutation, or a subset for deletes)."""
         c = None if self.C is None else self.C[idx][:, idx]
-        return Stats(self.N[idx], self.Sx[idx], self.Sxx[idx], self.H[idx], c)
+        f = None if self.F is None else self.F[idx]
+        return Stats(self.N[idx], self.Sx[idx], self.Sxx[idx], self.H[idx], c, f)
 
     def append(self, n: int) -> Stats:
         """``n`` empty components appended at the end."""
-        z = Stats.zeros(n, self.Sx.shape[1], self.N.device, with_c=False)
+        z = Stats.zeros(n, self.Sx.shape[1], self.N.device, with_c=False, with_f=self.F is not None)
         c = None
         if self.C is not None:
             k = self.K
             c = torch.zeros(k + n, k + n, dtype=torch.float64, device=self.N.device)
             c[:k, :k] = self.C
+        f = None if self.F is None else torch.cat([self.F, z.F])
         return Stats(torch.cat([self.N, z.N]), torch.cat([self.Sx, z.Sx]),
-                     torch.cat([self.Sxx, z.Sxx]), torch.cat([self.H, z.H]), c)
+                     torch.cat([self.Sxx, z.Sxx]), torch.cat([self.H, z.H]), c, f)
+
+    def affine(self, a: Tensor, b: Tensor) -> Stats:
+        """The statistics of the same ``q(z)`` after the feature change ``x -> x @ a + b``.
+
+        Exact; needs the full moments ``F``. ``H`` and ``C`` depend on ``q(z)`` only.
+
+        >>> import torch
+        >>> x = torch.randn(6, 2, dtype=torch.float64)
+        >>> r = torch.rand(6, 3, dtype=torch.float64)
+        >>> a, b = torch.randn(2, 2, dtype=torch.float64), torch.randn(2, dtype=torch.float64)
+        >>> y = x @ a + b
+        >>> s, t = Stats.from_resp(x, x * x, r, with_f=True).affine(a, b), Stats.from_resp(y, y * y, r)
+        >>> bool(torch.allclose(s.Sx, t.Sx) and torch.allclose(s.Sxx, t.Sxx))
+        True
+        """
+        if self.F is None:
+            raise ValueError("an affine change of features needs the full second moments F")
+        sx = self.Sx @ a
+        cross = (self.Sx @ a)[:, :, None] * b[None, None, :]
+        f = a.T @ self.F @ a + cross + cross.transpose(1, 2) + self.N[:, None, None] * torch.outer(b, b)
+        f = 0.5 * (f + f.transpose(1, 2))
+        sx = sx + self.N[:, None] * b
+        sxx = torch.diagonal(f, dim1=1, dim2=2).clamp_min(0.0).clone()
+        return Stats(self.N.clone(), sx, sxx, self.H.clone(),
+                     None if self.C is None else self.C.clone(), f)
 
     def merged(self, j: int, k: int) -> Stats:
         """Components ``j`` and ``k`` merged into ``j`` (``k`` removed).
@@ -129,9 +181,12 @@ class Stats:
         """
         n, sx, sxx, h = self.N.clone(), self.Sx.clone(), self.Sxx.clone(), self.H.clone()
         c = None if self.C is None else self.C.clone()
+        f = None if self.F is None else self.F.clone()
         n[j] += n[k]
         sx[j] += sx[k]
         sxx[j] += sxx[k]
+        if f is not None:
+            f[j] += f[k]
         if c is not None:
             h[j] = (h[j] + h[k] - c[j, k]).clamp_min(0.0)
             row = torch.minimum(c[j] + c[k], LOG2 * (n[j] + n))
@@ -140,19 +195,21 @@ class Stats:
         else:
             h[j] = h[j] + h[k]
         keep = torch.tensor([i for i in range(self.K) if i != k], device=self.N.device)
-        return Stats(n, sx, sxx, h, c).select(keep)
+        return Stats(n, sx, sxx, h, c, f).select(keep)
 
     def has_nan(self) -> bool:
-        ts = [self.N, self.Sx, self.Sxx, self.H] + ([self.C] if self.C is not None else [])
+        ts = [self.N, self.Sx, self.Sxx, self.H] + [t for t in (self.C, self.F) if t is not None]
         return any(not bool(torch.isfinite(t).all()) for t in ts)
 
     def state(self) -> dict[str, Tensor]:
         d = {"N": self.N, "Sx": self.Sx, "Sxx": self.Sxx, "H": self.H}
         if self.C is not None:
             d["C"] = self.C
+        if self.F is not None:
+            d["F"] = self.F
         return {k: v.detach().cpu().clone() for k, v in d.items()}
 
     @classmethod
     def from_state(cls, d: dict[str, Tensor], device) -> Stats:
         g = {k: v.to(device=device, dtype=torch.float64) for k, v in d.items()}
-        return cls(g["N"], g["Sx"], g["Sxx"], g["H"], g.get("C"))
+        return cls(g["N"], g["Sx"], g["Sxx"], g["H"], g.get("C"), g.get("F"))

@@ -12,7 +12,7 @@ import pytest
 import torch
 from sklearn.metrics import adjusted_rand_score
 
-from dell_rl.dpmm import DPMM, Components, Move
+from dell_rl.dpmm import DPMM, Components, FeatureMap, Move, Stats
 from dell_rl.dpmm.stats import entropy_correction
 from dell_rl.dpmm.synthetic import (
     TASK_FAMILIES,
@@ -254,9 +254,21 @@ class TestLifelong:
         surv = family_survival(y, m.predict(x))
         assert len(surv) == 10
         assert sum(v >= 0.8 for v in surv.values()) >= 9, surv
+        assert m.history and all(h.gain > 0.0 for h in m.history)
+        assert m.n_components <= 30  # families are not shattered (2-3 per family at most)
 
-    @pytest.mark.xfail(strict=True, reason="measured ARI 0.54 < 0.6: families split into ~4 "
-                       "components each once the scaling/rotation is fixed by task 1 (issue 4)")
+    def test_lifelong_elbo_monotone_without_moves(self):
+        # the feature map is refitted between tasks, never during a fit
+        m = DPMM(dim=20, init_components=4, births=False, merges=False, deletes=False)
+        for i, fams in enumerate(TASK_FAMILIES[:3]):
+            x, _ = trajectory_families(2000, fams, seed=100 + i)
+            n0 = len(m.elbo_trace)
+            m.fit(x, n_laps=10).end_task()
+            tr = [e for _, e in m.elbo_trace[n0:]]
+            assert len(tr) >= 2
+            for a, b in zip(tr, tr[1:], strict=False):
+                assert b >= a - 1e-9 * abs(a)
+
     def test_five_tasks_ari(self):
         m, x, y = self._five_tasks()
         assert ari(y, m.predict(x)) >= 0.6
@@ -277,6 +289,51 @@ class TestLifelong:
             # only the model is carried: no data passes from one task to the next
         self._cache["run"] = (m, torch.cat(xs), torch.cat(ys))
         return self._cache["run"]
+
+    def test_feature_refit_carries_memo_exactly(self):
+        # a refit map plus the affine change of a memo == the memo recomputed in the new space
+        g = torch.Generator().manual_seed(0)
+        x1, _ = trajectory_families(500, TASK_FAMILIES[0], seed=1)
+        x2, _ = trajectory_families(500, TASK_FAMILIES[1], seed=2)
+        x1, x2 = x1.double(), x2.double()
+        fm = FeatureMap.fit(x1, 20, g)
+        z1, z2 = fm.transform(x1), fm.transform(x2)
+        r = torch.softmax(torch.randn(500, 4, generator=g, dtype=torch.float64) * 3, 1)
+        memo = Stats.from_resp(z1, z1 * z1, r, with_c=True, with_f=True)
+        zs = torch.cat([z1, z2])
+        new, a, b = fm.refit(1000.0, zs.sum(0), zs.T @ zs)
+        moved = memo.affine(a, b)
+        y = new.transform(x1)
+        ref = Stats.from_resp(y, y * y, r, with_f=True)
+        for u, v in ((moved.Sx, ref.Sx), (moved.Sxx, ref.Sxx), (moved.F, ref.F)):
+            assert torch.allclose(u, v, rtol=1e-9, atol=1e-8)
+        assert torch.equal(moved.H, memo.H) and torch.equal(moved.C, memo.C)
+        # the new map standardises and decorrelates all the data seen
+        ya = new.transform(torch.cat([x1, x2]))
+        cov = torch.cov(ya.T, correction=0)
+        assert torch.allclose(ya.mean(0), torch.zeros(20, dtype=torch.float64), atol=1e-9)
+        assert float((cov - torch.diag(torch.diagonal(cov))).abs().max()) < 1e-9
+
+    def test_feature_refit_keeps_past_components(self, tmp_path):
+        x1, _ = trajectory_families(1000, TASK_FAMILIES[0], seed=5)
+        x2, _ = trajectory_families(1000, TASK_FAMILIES[1], seed=6)
+        m = DPMM(dim=20).fit(x1).end_task()
+        assert m.refit_features
+        before = m.components()
+        m2 = DPMM.load(m.save(tmp_path / "m.pt"))
+        m._maybe_refit_features(m._rows(x2))
+        after = m.components()
+        assert not torch.equal(m._fmap.scale, m2._fmap.scale)
+        big = before.counts > 10
+        assert torch.allclose(after.means[big], before.means[big], rtol=1e-4, atol=1e-3)
+        assert torch.allclose(after.counts, before.counts)
+        # the refit happens once per task, and save/load continues identically across it
+        m.fit(x2)
+        m2.fit(x2)
+        assert torch.equal(m.predict_proba(x2), m2.predict_proba(x2))
+        scale = m._fmap.scale.clone()
+        m.fit(x2)
+        assert torch.equal(m._fmap.scale, scale)
 
     def test_past_components_persist(self):
         x1, _ = _blobs(600, k=2)
