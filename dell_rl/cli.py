@@ -278,6 +278,12 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
                          description="Rebuild a task storage (exactly) from MCAP files written by export-mcap.")
     imp.add_argument("src", type=Path, metavar="MCAP_DIR_OR_FILE")
     imp.add_argument("storage", type=Path, metavar="STORAGE_DIR")
+    npz = sub.add_parser("import-npz", help="a directory of episode .npz files -> a task storage",
+                         description="Convert one .npz per episode (arrays named like 'obs/bev', time first; "
+                                     "see dell_rl.data.npz_io) into a task storage.")
+    npz.add_argument("src", type=Path, metavar="NPZ_DIR")
+    npz.add_argument("storage", type=Path, metavar="STORAGE_DIR")
+    npz.add_argument("--ability", required=True, choices=ABILITIES)
 
     def run(args: argparse.Namespace) -> int:
         if args.data_command == "info":
@@ -289,6 +295,11 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
             if args.data_command == "export-mcap":
                 files = export_mcap(args.storage, args.out, per=args.per)
                 print(f"wrote {len(files)} MCAP file(s) to {args.out}")
+                return 0
+            if args.data_command == "import-npz":
+                from dell_rl.data.npz_io import import_npz
+
+                st = import_npz(args.src, args.storage, args.ability)
             else:
                 st = import_mcap(args.src, args.storage)
                 print(f"{st.ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")

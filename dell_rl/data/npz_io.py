@@ -1,0 +1,111 @@
+"""A plain episode layout ⇄ task storages, so a user's own driving logs can enter the pipeline.
+
+The layout is one ``.npz`` file per episode in a directory. Each array is named after its key in
+the contract (:mod:`dell_rl.data.keys`) with ``/`` between levels and has the episode length as
+its first dimension::
+
+    episode_0000.npz
+        obs/bev              float32 [T, 7, 64, 64]
+        obs/objects          float32 [T, 16, 10]
+        obs/ego              float32 [T, 12]
+        expert/waypoints     float32 [T, 10, 2]
+        expert/target_speed  int64   [T]
+        expert/action        float32 [T, 2]          (optional, like every aux/* key)
+        action               float32 [T, 2]          (optional: what was executed)
+
+The ``obs/*`` keys and ``expert/waypoints`` / ``expert/target_speed`` are required; shapes
+must be the same in every file. ``task``, ``episode`` (file order), ``step`` and ``source``
+(0 = expert drove) are filled in. :func:`export_npz` writes a storage in this layout.
+
+Example:
+    >>> import tempfile, numpy as np
+    >>> from dell_rl.data.npz_io import import_npz
+    >>> d = tempfile.mkdtemp()
+    >>> T = 5
+    >>> np.savez(d + "/ep0.npz", **{"obs/bev": np.zeros((T, 7, 64, 64), np.float32),
+    ...     "obs/objects": np.zeros((T, 16, 10), np.float32), "obs/ego": np.zeros((T, 12), np.float32),
+    ...     "expert/waypoints": np.zeros((T, 10, 2), np.float32),
+    ...     "expert/target_speed": np.zeros(T, np.int64)})
+    >>> st = import_npz(d, d + "/storage/Merge", "Merge")
+    >>> len(st), st.episode_ids
+    (5, [0])
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from dell_rl.data import keys
+from dell_rl.data.storage import StorageError, TaskStorage
+
+_SEP = "/"
+REQUIRED = (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.EXPERT_TARGET_SPEED)
+OPTIONAL = (keys.EXPERT_ACTION, keys.AUX_BEV_SEMANTIC, keys.AUX_BOXES, keys.AUX_BOXES_MASK, keys.ACTION)
+_NAMES = {_SEP.join(k) if isinstance(k, tuple) else k: k for k in REQUIRED + OPTIONAL}
+_DTYPES = {**{k: np.float32 for k in _NAMES}, "expert/target_speed": np.int64, "aux/bev_semantic": np.int64,
+           "aux/boxes_mask": np.bool_}
+
+
+def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, ability: str) -> TaskStorage:
+    """A new task storage of ``ability`` from a directory of episode ``.npz`` files (sorted by name)."""
+    keys.task_id(ability)
+    files = sorted(Path(src_dir).glob("*.npz"))
+    if not files:
+        raise FileNotFoundError(f"no .npz episode files in {src_dir}")
+    episodes, shapes = [], None
+    for i, path in enumerate(files):
+        with np.load(path) as z:
+            arrays = {name: z[name] for name in z.files}
+        unknown = sorted(set(arrays) - set(_NAMES))
+        missing = [n for n in (_SEP.join(k) for k in REQUIRED) if n not in arrays]
+        if unknown or missing:
+            raise StorageError(
+                f"{path}: " + (f"unknown arrays {unknown} " if unknown else "") + (f"missing {missing} " if missing else "")
+                + f"(valid names: {', '.join(_NAMES)})"
+            )
+        lengths = {name: a.shape[0] if a.ndim else None for name, a in arrays.items()}
+        if len(set(lengths.values())) != 1 or None in lengths.values():
+            raise StorageError(f"{path}: arrays must share their first (time) dimension; got {lengths}")
+        ep_shapes = {name: a.shape[1:] for name, a in arrays.items()}
+        if shapes is not None and ep_shapes != shapes:
+            raise StorageError(f"{path}: shapes {ep_shapes} differ from the first file's {shapes}")
+        shapes = ep_shapes
+        n = next(iter(lengths.values()))
+        fields = {_NAMES[name]: torch.from_numpy(np.ascontiguousarray(a, dtype=_DTYPES[name])) for name, a in arrays.items()}
+        fields[keys.TASK] = torch.full((n,), keys.task_id(ability), dtype=torch.int64)
+        fields[keys.EPISODE] = torch.full((n,), i, dtype=torch.int64)
+        fields[keys.STEP] = torch.arange(n, dtype=torch.int64)
+        fields[keys.SOURCE] = torch.zeros(n, dtype=torch.int64)
+        td = TensorDict({}, batch_size=[n])
+        for key, value in fields.items():
+            td.set(key, value)
+        episodes.append(td)
+    total = sum(e.shape[0] for e in episodes)
+    st = TaskStorage.create(storage_dir, ability, capacity=max(total, 1), target_frames=total)
+    st.append(torch.cat(episodes), [(i, -1, e.shape[0]) for i, e in enumerate(episodes)])
+    st.update_meta(complete=True, imported_from=str(src_dir))
+    return st
+
+
+def export_npz(storage_dir: str | os.PathLike, out_dir: str | os.PathLike) -> list[Path]:
+    """Write a task storage as one ``.npz`` per episode (the layout :func:`import_npz` reads)."""
+    st = TaskStorage.open(storage_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = st[:]
+    bounds = np.cumsum([0, *st.meta["episode_lengths"]])
+    written = []
+    for episode, start, end in zip(st.meta["episode_ids"], bounds[:-1], bounds[1:], strict=True):
+        ep = frames[int(start):int(end)]
+        arrays = {name: ep.get(key).numpy() for name, key in _NAMES.items() if key in ep.keys(True)}
+        path = out / f"episode_{episode:08d}.npz"
+        tmp = out / f".{path.name}.tmp.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+        written.append(path)
+    return written

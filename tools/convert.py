@@ -1,0 +1,16 @@
+"""Offline dataset conversion: task storage ⇄ MCAP, NPZ episodes → task storage.
+
+A thin program over :mod:`dell_rl.data.mcap_io` and :mod:`dell_rl.data.npz_io`, the same
+functions as ``dell data export-mcap / import-mcap / import-npz``::
+
+    python tools/convert.py export-mcap data/highway/Merge logs/Merge
+    python tools/convert.py import-mcap logs/Merge data/copy/Merge
+    python tools/convert.py import-npz my_logs/ data/mine/Merge --ability Merge
+"""
+
+import sys
+
+from dell_rl.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["data", *sys.argv[1:]]))
