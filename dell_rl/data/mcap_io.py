@@ -39,7 +39,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +46,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
+from dell_rl.data.atomic import atomic_write
 from dell_rl.data.storage import StorageError, TaskStorage
 
 FRAME_TOPIC = "/dell/frame"
@@ -96,8 +96,6 @@ def export_mcap(storage_dir: str | os.PathLike, out_dir: str | os.PathLike, per:
 
     Returns the written paths; each file is written to a temporary name and renamed.
     """
-    from mcap.writer import Writer
-
     if per not in ("episode", "task"):
         raise ValueError(f"per must be 'episode' or 'task', got {per!r}")
     st = TaskStorage.open(storage_dir)
@@ -112,36 +110,38 @@ def export_mcap(storage_dir: str | os.PathLike, out_dir: str | os.PathLike, per:
     for group in groups:
         name = f"{st.ability}_episode{group[0][0]:08d}.mcap" if per == "episode" else f"{st.ability}.mcap"
         path = out / name
-        fd, tmp = tempfile.mkstemp(dir=out, prefix=f".{name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                w = Writer(f)
-                w.start(profile="", library="dell-rl")
-                key_names = [] if frames is None else sorted(frames.flatten_keys(_SEP).keys())
-                frame_schema = w.register_schema("dell.Frame", "jsonschema", _schema_bytes(
-                    {"title": "dell.Frame", "description": "npz of one frame; keys joined by '/'",
-                     "type": "object", "keys": key_names, "contract_version": keys.CONTRACT_VERSION}))
-                channels = {
-                    FRAME_TOPIC: w.register_channel(FRAME_TOPIC, "dell-npz", frame_schema),
-                    "/ego": w.register_channel("/ego", "json", w.register_schema("dell.EgoState", "jsonschema", _schema_bytes({"title": "dell.EgoState", "type": "object"}))),
-                    "/objects": w.register_channel("/objects", "json", w.register_schema("foxglove.SceneUpdate", "jsonschema", _schema_bytes(_SCENE))),
-                    "/expert/plan": w.register_channel("/expert/plan", "json", w.register_schema("foxglove.PosesInFrame", "jsonschema", _schema_bytes(_POSES))),
-                }
-                if frames is not None and keys.MODEL_WAYPOINTS in frames.keys(True):
-                    channels["/model/plan"] = w.register_channel("/model/plan", "json", w.register_schema("foxglove.PosesInFrame", "jsonschema", _schema_bytes(_POSES)))
-                w.add_metadata(META_NAME, meta)
-                t0 = 0
-                for _, start, end in group:
-                    _write_episode(w, channels, frames[int(start):int(end)], t0)
-                    t0 += int(end - start) * _STEP_NS
-                w.finish()
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write(path, lambda f, group=group: _write_file(f, frames, group, meta))
         written.append(path)
     return written
+
+
+def _write_file(f, frames, group, meta: dict) -> None:
+    from mcap.writer import Writer
+
+    w = Writer(f)
+    w.start(profile="", library="dell-rl")
+    key_names = [] if frames is None else sorted(frames.flatten_keys(_SEP).keys())
+    frame_schema = w.register_schema("dell.Frame", "jsonschema", _schema_bytes(
+        {"title": "dell.Frame", "description": "npz of one frame; keys joined by '/'",
+         "type": "object", "keys": key_names, "contract_version": keys.CONTRACT_VERSION}))
+
+    def json_channel(topic: str, schema: str, body: dict):
+        return w.register_channel(topic, "json", w.register_schema(schema, "jsonschema", _schema_bytes(body)))
+
+    channels = {
+        FRAME_TOPIC: w.register_channel(FRAME_TOPIC, "dell-npz", frame_schema),
+        "/ego": json_channel("/ego", "dell.EgoState", {"title": "dell.EgoState", "type": "object"}),
+        "/objects": json_channel("/objects", "foxglove.SceneUpdate", _SCENE),
+        "/expert/plan": json_channel("/expert/plan", "foxglove.PosesInFrame", _POSES),
+    }
+    if frames is not None and keys.MODEL_WAYPOINTS in frames.keys(True):
+        channels["/model/plan"] = json_channel("/model/plan", "foxglove.PosesInFrame", _POSES)
+    w.add_metadata(META_NAME, meta)
+    t0 = 0
+    for _, start, end in group:
+        _write_episode(w, channels, frames[int(start):int(end)], t0)
+        t0 += int(end - start) * _STEP_NS
+    w.finish()
 
 
 def _write_episode(w, channels: dict, frames: TensorDict, t0: int) -> None:

@@ -41,6 +41,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
+from dell_rl.data.atomic import atomic_write
 from dell_rl.data.storage import StorageError, TaskStorage
 
 _SEP = "/"
@@ -104,8 +105,6 @@ def export_npz(storage_dir: str | os.PathLike, out_dir: str | os.PathLike) -> li
         ep = frames[int(start):int(end)]
         arrays = {name: ep.get(key).numpy() for name, key in _NAMES.items() if key in ep.keys(True)}
         path = out / f"episode_{episode:08d}.npz"
-        tmp = out / f".{path.name}.tmp.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        atomic_write(path, lambda f, arrays=arrays: np.savez(f, **arrays))
         written.append(path)
     return written

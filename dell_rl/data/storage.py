@@ -41,7 +41,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -52,6 +51,7 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from dell_rl.data import keys
+from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import CONTRACT_VERSION
 
 __all__ = ["TaskStorage", "StorageError", "read_meta", "write_json_atomic", "disk_usage", "frames_schema",
@@ -67,33 +67,6 @@ _REQUIRED = ("format", "contract_version", "ability", "task", "capacity", "frame
 
 class StorageError(RuntimeError):
     """A task storage that cannot be used: missing, truncated, corrupted or of another contract."""
-
-
-def write_json_atomic(path: str | os.PathLike, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``.
-
-    A reader sees the old file or the new one, never a partial one.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with _suppress():
-            os.unlink(tmp)
-        raise
-
-
-class _suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return exc[0] is not None and issubclass(exc[0], OSError)
 
 
 def _key_name(key) -> str:
@@ -165,9 +138,7 @@ class TaskStorage:
                 )
         if root.exists():
             shutil.rmtree(root / STORAGE_DIR, ignore_errors=True)
-            for name in (META_FILE,):
-                with _suppress():
-                    (root / name).unlink()
+            (root / META_FILE).unlink(missing_ok=True)
         (root / STORAGE_DIR).mkdir(parents=True, exist_ok=True)
         now = time.time()
         meta = {

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from dell_rl.data.atomic import atomic_write
 from dell_rl.dpmm.kmeans import kmeans_pp, sq_distances
 from dell_rl.dpmm.moves import Move, merge_pair_gains, restricted_split
 from dell_rl.dpmm.posterior import (
@@ -889,19 +889,8 @@ class DPMM:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the state to ``path`` atomically (temporary file in the same folder, rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(self.state_dict(), f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        state = self.state_dict()
+        path = atomic_write(path, lambda f: torch.save(state, f))
         return path
 
     @classmethod

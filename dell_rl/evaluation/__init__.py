@@ -6,8 +6,8 @@ Example:
     100.0
 """
 
+from dell_rl.data.atomic import write_json_atomic
 from dell_rl.evaluation.evaluate import EvaluationResult, evaluate, route_jobs
-from dell_rl.evaluation.io import write_json_atomic
 from dell_rl.evaluation.policies import (
     MODEL_TARGET_SPEED,
     ExpertPlanPolicy,

@@ -36,8 +36,13 @@ from dell_rl.modules.heads import WAYPOINT_SCALE_M
 
 __all__ = ["OFFSET_SCALE_M", "AnchorEmbedding", "EvolutionaryTrajectoryDecoder", "PlanningLayer"]
 
-#: offsets are ``OFFSET_SCALE_M ×`` the linear readout, in metres
-OFFSET_SCALE_M = 2.0
+#: offsets are ``OFFSET_SCALE_M ×`` the linear readout, in metres. The same scale as the
+#: baseline's waypoint head (:data:`~dell_rl.modules.heads.WAYPOINT_SCALE_M`): DPMM trajectory
+#: clusters are broad (on the 256 synthetic frames of ``tests/objectives`` the fit gives 2
+#: components of per-coordinate std 5.6 and 6.4 m, up to 16 m at the last waypoint), and the
+#: offsets must span a cluster, not just refine its mean. With 2 m, the best candidate's ADE
+#: after 100 Adam steps there was 3.1 m; with 10 m, 1.6 m.
+OFFSET_SCALE_M = WAYPOINT_SCALE_M
 _TRAJ = keys.NUM_WAYPOINTS * 2
 
 

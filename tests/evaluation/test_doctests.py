@@ -11,7 +11,7 @@ MODULES = [
     "dell_rl.evaluation.records",
     "dell_rl.evaluation.rollout",
     "dell_rl.evaluation.evaluate",
-    "dell_rl.evaluation.io",
+    "dell_rl.data.atomic",
     "dell_rl.cli",
 ]
 

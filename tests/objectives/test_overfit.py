@@ -1,15 +1,17 @@
 """Learning check: each model overfits 256 synthetic-but-structured frames on CPU.
 
-Stated thresholds (waypoint ADE in metres on the 256 training frames, eval mode), to reach
+Stated threshold (waypoint ADE in metres on the 256 training frames, eval mode), to reach
 within ``MAX_STEPS`` Adam steps of batch 16 on the ``tiny`` size (cosine learning rate
-2e-3 → 1e-4). For scale: predicting the mean expert trajectory gives an ADE of about 7.6 m and
-the untrained models about 13–15 m.
+2e-3 → 1e-4): ADE < 2.0 m for both models. For scale: predicting the mean expert trajectory
+gives an ADE of about 7.6 m and the untrained models about 13–15 m.
 
-* baseline (L1 waypoints): ADE < 2.0 m;
-* DeLL (anchor selection + offsets, eq. 7–9, 16 trajectory anchors taken from the frames'
-  own expert trajectories, so that the check does not depend on the DPMM's clustering):
-  ADE < 4.0 m. Top-1 routing among a few anchors is harder to fit than direct regression in
-  this many steps: a wrongly routed frame costs metres.
+* baseline (L1 waypoints);
+* DeLL (anchor selection + offsets, eq. 7–9) with real DPMM fits of both knowledge spaces:
+  the trajectory space on the frames' expert waypoints, the feature space on the untrained
+  model's fused features (FFEM is on in ``tiny``). On these frames the trajectory DPMM keeps
+  2 broad components (252 and 4 points), so the offsets carry most of the plan.
+
+Recorded (2 shared cores, torch 1 thread): baseline 1.60 m at step 150, DeLL 1.79 m at 225.
 """
 
 import pytest
@@ -19,10 +21,11 @@ from synthetic_frames import make_frames
 from dell_rl.data import keys
 from dell_rl.modules import ModelConfig, make_model
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
+from dell_rl.objectives.trajectory import average_displacement_error
 
 MAX_STEPS = 300
 EVAL_EVERY = 25
-THRESHOLD_M = {"baseline": 2.0, "dell": 4.0}
+THRESHOLD_M = {"baseline": 2.0, "dell": 2.0}
 
 
 @pytest.fixture(scope="module")
@@ -39,12 +42,37 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+def fit_knowledge_spaces(model, frames):
+    """Real DPMM fits, as in training: trajectory space on the expert waypoints, feature space
+    on the (untrained) model's fused features of the same frames."""
+    assert model.trajectory_space.refit(frames[keys.EXPERT_WAYPOINTS]) >= 1
+    if model.cfg.ffem:
+        model.eval()
+        model.compute_aux = False
+        with torch.no_grad():
+            fused = model(frames.select(*model.in_keys).clone())[keys.MODEL_FUSED]
+        model.compute_aux = True
+        model.train()
+        assert model.feature_space.refit(fused) >= 1
+
+
+def eval_ade(model, frames):
+    """Waypoint ADE (m) over all frames, eval mode, without the auxiliary heads."""
+    model.eval()
+    model.compute_aux = False
+    with torch.no_grad():
+        pred = model(frames.select(*model.in_keys).clone())[keys.MODEL_WAYPOINTS]
+    model.compute_aux = True
+    model.train()
+    return float(average_displacement_error(pred, frames[keys.EXPERT_WAYPOINTS]))
+
+
 @pytest.mark.parametrize("arch", ["baseline", "dell"])
 def test_overfits_256_frames(arch, frames):
     torch.manual_seed(0)
     model = make_model(ModelConfig.from_size("tiny", architecture=arch))
     if arch == "dell":
-        model.trajectory_space.set_anchors(frames[keys.EXPERT_WAYPOINTS][::16])
+        fit_knowledge_spaces(model, frames)
         loss = DeLLLoss(model)
     else:
         loss = BaselineLoss(model)
@@ -60,12 +88,9 @@ def test_overfits_256_frames(arch, frames):
         opt.step()
         sched.step()
         if step % EVAL_EVERY == 0:
-            model.eval()
-            with torch.no_grad():
-                ade = float(loss(frames)["ade"])
-            model.train()
+            ade = eval_ade(model, frames)
             history.append((step, round(ade, 2)))
             if ade < THRESHOLD_M[arch]:
                 break
-    print(arch, history)
+    print(arch, history, getattr(model, "trajectory_space", None), getattr(model, "feature_space", None))
     assert history[-1][1] < THRESHOLD_M[arch], f"{arch} ADE history {history}"

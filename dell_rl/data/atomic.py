@@ -1,0 +1,67 @@
+"""Atomic file output: a file is either complete or absent, never half-written.
+
+Every writer of results, checkpoints, storages' records and logs goes through
+:func:`atomic_write` (a temporary file in the same folder, fsync, ``os.replace``).
+
+Example:
+    >>> import json, os, tempfile
+    >>> from dell_rl.data.atomic import write_json_atomic
+    >>> path = os.path.join(tempfile.mkdtemp(), "sub", "result.json")
+    >>> write_json_atomic(path, {"summary": {"success_rate": 100.0}})
+    >>> json.load(open(path))["summary"]["success_rate"]
+    100.0
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import BinaryIO
+
+__all__ = ["atomic_write", "write_json_atomic"]
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object], mode: int = 0o644) -> Path:
+    """Call ``write(f)`` on a temporary binary file next to ``path``, then rename it to ``path``.
+
+    Parent folders are created. On any error the target is left as it was and the temporary
+    file is removed.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _finite(obj):
+    """Refuse NaN / inf: JSON has no spelling for them and a reader would choke or lie."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        raise ValueError(f"refusing to write a non-finite number ({obj}) to JSON")
+    if isinstance(obj, dict):
+        for v in obj.values():
+            _finite(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            _finite(v)
+
+
+def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically; NaN / inf are refused."""
+    _finite(obj)
+    text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
+    atomic_write(path, lambda f: f.write(text.encode()))
