@@ -92,5 +92,8 @@ def test_overfits_256_frames(arch, frames):
             history.append((step, round(ade, 2)))
             if ade < THRESHOLD_M[arch]:
                 break
-    print(arch, history, getattr(model, "trajectory_space", None), getattr(model, "feature_space", None))
+    if arch == "dell":
+        print(arch, "anchors (traj, feat):", model.trajectory_space.num_active,
+              model.feature_space.num_active, end=" ")
+    print(arch, history)
     assert history[-1][1] < THRESHOLD_M[arch], f"{arch} ADE history {history}"
