@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -58,6 +59,13 @@ class Path:
         self.seg_heading = np.arctan2(seg[:, 1], seg[:, 0])
         self._limit_s = np.array([z[0] for z in self.speed_limits])
         self._limit_v = np.array([z[1] for z in self.speed_limits])
+        # plain-Python copies for the scalar fast paths (NPC stepping calls them per frame)
+        self._s_list = self.s.tolist()
+        self._pt_list = self.points.tolist()
+        self._dir_list = self.seg_dir.tolist()
+        self._heading_list = self.seg_heading.tolist()
+        self._limit_s_list = self._limit_s.tolist()
+        self._limit_v_list = self._limit_v.tolist()
 
     # --- construction ------------------------------------------------------------------------
     @classmethod
@@ -100,11 +108,19 @@ class Path:
         i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.seg_len) - 1)
         return i, s - self.s[i]
 
+    def _segment(self, s: float) -> int:
+        return min(max(bisect_right(self._s_list, s) - 1, 0), len(self._dir_list) - 1)
+
     def position(self, s, lat=0.0) -> np.ndarray:
         """World position at arc length ``s`` and signed lateral offset ``lat`` (left > 0).
 
         Beyond the ends the path is extended along its end segments.
         """
+        if isinstance(s, (float, int)) and isinstance(lat, (float, int)):
+            i = self._segment(s)
+            (px, py), (dx, dy) = self._pt_list[i], self._dir_list[i]
+            ds = s - self._s_list[i]
+            return np.array([px + dx * ds - dy * lat, py + dy * ds + dx * lat])
         s_arr = np.asarray(s, dtype=np.float64)
         i = np.clip(np.searchsorted(self.s, s_arr, side="right") - 1, 0, len(self.seg_len) - 1)
         ds = s_arr - self.s[i]
@@ -114,10 +130,14 @@ class Path:
         return self.points[i] + d * ds[..., None] + normal * lat[..., None]
 
     def heading(self, s) -> np.ndarray:
+        if isinstance(s, (float, int)):
+            return self._heading_list[self._segment(min(max(s, 0.0), self.length))]
         i, _ = self._locate(s)
         return self.seg_heading[i]
 
     def speed_limit(self, s) -> np.ndarray:
+        if isinstance(s, (float, int)):
+            return self._limit_v_list[max(bisect_right(self._limit_s_list, s) - 1, 0)]
         j = np.clip(np.searchsorted(self._limit_s, np.asarray(s), side="right") - 1, 0, None)
         return self._limit_v[j]
 
