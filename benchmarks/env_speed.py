@@ -34,10 +34,10 @@ import gymnasium as gym
 import numpy as np
 
 import dell_rl  # noqa: F401  (registers the envs)
+from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import ABILITIES, EXPERT_ACTION, task_id
 from dell_rl.envs import env_id
 from dell_rl.envs.seeds import eval_seeds
-from dell_rl.evaluation.io import write_json_atomic
 
 MIN_STEPS_PER_S = 150.0
 MIN_RATIO = 2.0
