@@ -1,4 +1,4 @@
-"""TorchRL collection: expert rollouts into per-task storages (see :mod:`.collect`)."""
+"""TorchRL collection: expert and DAgger rollouts into per-task storages (:mod:`.collect`, :mod:`.dagger`)."""
 
 from dell_rl.collectors.collect import (
     PAPER_FRAMES,
@@ -8,14 +8,17 @@ from dell_rl.collectors.collect import (
     expert_policy,
     task_frames,
 )
+from dell_rl.collectors.dagger import BetaMixture, collect_dagger
 from dell_rl.collectors.env_factory import EnvFactory, TrainingRoutes, config_hash
 
 __all__ = [
+    "BetaMixture",
     "EnvFactory",
     "ExpertPolicy",
     "PAPER_FRAMES",
     "TrainingRoutes",
     "collect_all",
+    "collect_dagger",
     "collect_task",
     "config_hash",
     "expert_policy",

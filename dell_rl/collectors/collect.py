@@ -205,26 +205,38 @@ def collect_task(
             st.update_meta(complete=True)
         return st
 
+    return _run_round(st, ability, frames, expert_policy(), "expert", workers, seed, env_config,
+                      progress, steps_per_batch)
+
+
+def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, workers: int,
+               seed: int, env_config: dict, progress: bool, steps_per_batch: int) -> TaskStorage:
+    """One collection round into ``st`` until it holds ``frames`` frames.
+
+    The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
+    learner); whole episodes are committed, tagged with the round number.
+    """
     round_id = len(st.meta["rounds"])
     first_route = st.meta["next_route"]
     factories = [EnvFactory(ability, env_config, first_route + w, workers) for w in range(workers)]
     rounds = st.meta["rounds"] + [{
-        "round": round_id, "source": "expert", "workers": workers, "seed": seed,
+        "round": round_id, "source": source, "workers": workers, "seed": seed,
         "first_route": first_route, "frames_before": len(st), "started": time.time(),
         "finished": None,
     }]
     st.update_meta(rounds=rounds, target_frames=frames, complete=False)
 
-    bar = tqdm(total=frames, initial=len(st), desc=f"collect {ability}", unit="frame",
+    bar = tqdm(total=frames, initial=len(st), desc=f"collect {ability} ({source})", unit="frame",
                disable=not progress, dynamic_ncols=True)
     assembler = _EpisodeAssembler()
     t0, frames0, env_steps = time.perf_counter(), len(st), 0
-    collector = _make_collector(factories, expert_policy(), steps_per_batch, seed)
+    collector = _make_collector(factories, policy, steps_per_batch, seed)
     try:
         for batch in collector:
             batch = batch.reshape(-1)  # [workers, T] -> [workers * T], each worker's run contiguous
             env_steps += batch.shape[0]
-            finished = assembler.add(batch.select(*STORED_KEYS, strict=True))
+            stored = STORED_KEYS + ((keys.SOURCE,) if keys.SOURCE in batch.keys() else ())
+            finished = assembler.add(batch.select(*stored, strict=True))
             if not finished:
                 continue
             chunk, eps = [], []
@@ -236,7 +248,8 @@ def collect_task(
                     frames = len(st)  # done: no room left
                     break
                 n = len(ep_frames)
-                ep_frames[keys.SOURCE] = torch.full((n,), SOURCE_EXPERT, dtype=torch.int64)
+                if keys.SOURCE not in ep_frames.keys():
+                    ep_frames[keys.SOURCE] = torch.full((n,), SOURCE_EXPERT, dtype=torch.int64)
                 ep_frames[keys.ROUND] = torch.full((n,), round_id, dtype=torch.int64)
                 chunk.append(ep_frames)
                 eps.append((ep, train_seeds(ability, 1, start=ep)[0], n))

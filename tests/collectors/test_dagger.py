@@ -1,0 +1,65 @@
+"""DAgger rounds: the learner drives part of the time, the expert labels every visited state."""
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from dell_rl.collectors import collect_task
+from dell_rl.collectors.dagger import BetaMixture, ConstantAction, collect_dagger
+from dell_rl.data import keys
+from dell_rl.data.storage import StorageError, TaskStorage
+
+SMALL = {"observation": {"bev_size": 32, "max_objects": 8}}
+LEARNER_ACTION = [1.5, 0.05]  # accelerate and drift left: not what the expert does
+
+
+def learner():
+    return TensorDictModule(ConstantAction(LEARNER_ACTION), in_keys=[keys.OBS_EGO], out_keys=[keys.ACTION])
+
+
+@pytest.fixture
+def storage(tmp_path):
+    collect_task("Merge", 60, tmp_path, progress=False, env_config=SMALL, headroom=2000)
+    return tmp_path
+
+
+def test_round_labels_learner_states_with_the_expert(storage):
+    before = TaskStorage.open(storage / "Merge")
+    n0 = len(before)
+    st = collect_dagger(learner(), "Merge", 150, storage, beta=0.5, env_config=SMALL, progress=False)
+    assert len(st) >= n0 + 150
+    new = st[n0:len(st)]
+    source, action, expert = new[keys.SOURCE], new[keys.ACTION], new[keys.EXPERT_ACTION]
+    assert set(source.unique().tolist()) == {0, 1}
+    learner_rows = source == 1
+    # where the learner drove, its action was executed; the label is still the expert's
+    assert torch.allclose(action[learner_rows], torch.tensor(LEARNER_ACTION).expand(int(learner_rows.sum()), 2))
+    assert not torch.allclose(expert[learner_rows], action[learner_rows])
+    assert torch.equal(action[~learner_rows], expert[~learner_rows])
+    assert (new[keys.ROUND] == 1).all() and (st[:n0][keys.ROUND] == 0).all()
+    assert len(set(st.episode_ids)) == st.meta["episodes"]  # no episode id reused across rounds
+    assert st.meta["rounds"][-1]["beta"] == 0.5
+
+
+def test_per_episode_mixing_keeps_one_driver_per_episode(storage):
+    n0 = len(TaskStorage.open(storage / "Merge"))
+    st = collect_dagger(learner(), "Merge", 200, storage, beta=0.5, per="episode", env_config=SMALL, progress=False)
+    new = st[n0:len(st)]
+    for ep in new[keys.EPISODE].unique():
+        assert new[keys.SOURCE][new[keys.EPISODE] == ep].unique().numel() == 1
+
+
+def test_mixture_is_deterministic_and_bounded():
+    mix = BetaMixture(learner(), beta=0.3, seed=7)
+    e, s = torch.arange(200), torch.arange(200)
+    a, b = mix._expert_drives(e, s), mix._expert_drives(e, s)
+    assert torch.equal(a, b) and 0.15 < a.float().mean() < 0.45
+    with pytest.raises(ValueError, match="beta"):
+        BetaMixture(learner(), beta=1.5)
+
+
+def test_room_and_config_are_checked(storage):
+    with pytest.raises(StorageError, match="headroom"):
+        collect_dagger(learner(), "Merge", 10**6, storage, beta=0.5, env_config=SMALL, progress=False)
+    with pytest.raises(StorageError, match="another env config"):
+        collect_dagger(learner(), "Merge", 10, storage, beta=0.5, env_config={}, progress=False)
