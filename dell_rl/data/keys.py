@@ -178,8 +178,3 @@ class ObservationSpec:
         out[AUX_BEV_SEMANTIC] = np.dtype(np.int64)
         out[AUX_BOXES_MASK] = np.dtype(bool)
         return out
-
-
-def flat(key: tuple[str, ...] | str) -> str:
-    """The gymnasium Dict-space name of a nested key: ``("obs", "bev") -> "obs_bev"``."""
-    return key if isinstance(key, str) else "_".join(key)

@@ -102,8 +102,7 @@ def export_mcap(storage_dir: str | os.PathLike, out_dir: str | os.PathLike, per:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     frames = st[:] if len(st) else None
-    bounds = np.cumsum([0, *st.meta["episode_lengths"]])
-    episodes = list(zip(st.meta["episode_ids"], bounds[:-1], bounds[1:], strict=True))
+    episodes = st.episode_spans()
     groups = [[e] for e in episodes] if per == "episode" else [episodes]
     meta = {k: json.dumps(v) for k, v in st.meta.items()}
     written = []
@@ -139,7 +138,7 @@ def _write_file(f, frames, group, meta: dict) -> None:
     w.add_metadata(META_NAME, meta)
     t0 = 0
     for _, start, end in group:
-        _write_episode(w, channels, frames[int(start):int(end)], t0)
+        _write_episode(w, channels, frames[start:end], t0)
         t0 += int(end - start) * _STEP_NS
     w.finish()
 

@@ -99,10 +99,9 @@ def export_npz(storage_dir: str | os.PathLike, out_dir: str | os.PathLike) -> li
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     frames = st[:]
-    bounds = np.cumsum([0, *st.meta["episode_lengths"]])
     written = []
-    for episode, start, end in zip(st.meta["episode_ids"], bounds[:-1], bounds[1:], strict=True):
-        ep = frames[int(start):int(end)]
+    for episode, start, end in st.episode_spans():
+        ep = frames[start:end]
         arrays = {name: ep.get(key).numpy() for name, key in _NAMES.items() if key in ep.keys(True)}
         path = out / f"episode_{episode:08d}.npz"
         atomic_write(path, lambda f, arrays=arrays: np.savez(f, **arrays))

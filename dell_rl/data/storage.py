@@ -228,6 +228,14 @@ class TaskStorage:
     def episode_ids(self) -> list[int]:
         return list(self.meta["episode_ids"])
 
+    def episode_spans(self) -> list[tuple[int, int, int]]:
+        """``(episode_id, first_row, end_row)`` of every stored episode, in storage order."""
+        spans, start = [], 0
+        for episode, length in zip(self.meta["episode_ids"], self.meta["episode_lengths"], strict=True):
+            spans.append((int(episode), start, start + int(length)))
+            start += int(length)
+        return spans
+
     def replay_buffer(self, batch_size: int | None = None, sampler=None, **kwargs) -> TensorDictReplayBuffer:
         """A ``TensorDictReplayBuffer`` sampling this storage's frames (read it, don't extend it).
 

@@ -622,21 +622,26 @@ class DPMM:
             prop = _sum(fixed_new + [s for _, s in batch_new])
             new, perm = self._elbo_best_order(prop)
             if _raises(new, cur):
-                names = [n for n in self._fixed_names if getattr(self, n) is not None]
-                for n, m in zip(names, fixed_new, strict=True):
-                    setattr(self, n, m)
-                for b, (r, st) in zip(self._batches, batch_new, strict=True):
-                    b.r, b.stats = r, st
                 kept_id, gone_id = self._ids[keep], self._ids[gone]
-                del self._ids[gone]
-                if perm is not None:
-                    self._permute(perm)
-                new = self._elbo_of(self._total())
+                new = self._adopt(fixed_new, batch_new, gone, perm)
                 self._record("merge", new - cur, new, [kept_id, gone_id])
                 cur = new
                 used.update((a_id, b_id))
                 accepted += 1
         return accepted
+
+    def _adopt(self, fixed_new, batch_new, removed: int, perm) -> float:
+        """Take an accepted merge/delete proposal: new memos and batch assignments, component
+        ``removed`` gone, the best order applied; returns the new ELBO."""
+        names = [n for n in self._fixed_names if getattr(self, n) is not None]
+        for n, m in zip(names, fixed_new, strict=True):
+            setattr(self, n, m)
+        for b, (r, st) in zip(self._batches, batch_new, strict=True):
+            b.r, b.stats = r, st
+        del self._ids[removed]
+        if perm is not None:
+            self._permute(perm)
+        return self._elbo_of(self._total())
 
     # ------------------------------------------------------------------ deletes
     def _do_deletes(self) -> int:
@@ -674,15 +679,7 @@ class DPMM:
             fixed_new = [m.select(keep) for m in self._fixed()]
             new, perm = self._elbo_best_order(_sum(fixed_new + [s for _, s in batch_new]))
             if _raises(new, cur):
-                names = [n for n in self._fixed_names if getattr(self, n) is not None]
-                for n, m in zip(names, fixed_new, strict=True):
-                    setattr(self, n, m)
-                for b, (r, st) in zip(self._batches, batch_new, strict=True):
-                    b.r, b.stats = r, st
-                del self._ids[k]
-                if perm is not None:
-                    self._permute(perm)
-                new = self._elbo_of(self._total())
+                new = self._adopt(fixed_new, batch_new, k, perm)
                 self._record("delete", new - cur, new, [cid])
                 cur = new
                 accepted += 1

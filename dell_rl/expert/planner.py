@@ -73,8 +73,8 @@ class _Lane:
     length: np.ndarray
     v_ego: float = 0.0
 
-    def ahead(self, margin: float = 0.0) -> np.ndarray:
-        return (np.abs(self.lat) < LANE_CAPTURE) & (self.s > self.s_ego - margin)
+    def ahead(self) -> np.ndarray:
+        return (np.abs(self.lat) < LANE_CAPTURE) & (self.s > self.s_ego)
 
     def leader(self):
         """(gap, speed, agent index) of the nearest agent ahead in this lane, or None.

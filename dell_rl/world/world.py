@@ -158,10 +158,6 @@ class World:
         )
 
     # --- queries -----------------------------------------------------------------------------
-    @property
-    def ego_route_s(self) -> float:
-        return self.route_s
-
     def served(self, line: StopLine) -> bool:
         return line.index in self.served_stops
 
