@@ -1,1 +1,41 @@
-"""dell_rl.lifelong"""
+"""dell_rl.lifelong: lifelong strategies behind one interface, and the paper's metrics.
+
+Strategies (:func:`make_strategy`): ``finetune`` (the TF++ baseline), ``er`` (reservoir
+replay), ``packnet``, ``ewc``, ``lwf``, ``dell`` and its ablations ``dell-no-ffem``,
+``dell-no-tfem``, ``dell-no-etd``, and ``joint`` (all data at once, the upper bound).
+"""
+
+from dell_rl.lifelong.dell import ABLATIONS, DeLL
+from dell_rl.lifelong.joint import Joint
+from dell_rl.lifelong.strategy import (
+    Stage,
+    Strategy,
+    StrategyConfig,
+    TaskContext,
+    available_strategies,
+    make_strategy,
+    parse_strategies,
+    register_strategy,
+    strategy_config_from_dict,
+)
+
+register_strategy("finetune", Strategy)
+register_strategy("dell", DeLL)
+for _name, _switches in ABLATIONS.items():
+    register_strategy(_name, DeLL, model_overrides=_switches)
+register_strategy("joint", Joint)
+
+__all__ = [
+    "ABLATIONS",
+    "DeLL",
+    "Joint",
+    "Stage",
+    "Strategy",
+    "StrategyConfig",
+    "TaskContext",
+    "available_strategies",
+    "make_strategy",
+    "parse_strategies",
+    "register_strategy",
+    "strategy_config_from_dict",
+]
