@@ -7,6 +7,7 @@ replay), ``packnet``, ``ewc``, ``lwf``, ``dell`` and its ablations ``dell-no-ffe
 
 from dell_rl.lifelong.dell import ABLATIONS, DeLL
 from dell_rl.lifelong.joint import Joint
+from dell_rl.lifelong.metrics import lifelong_metrics, summary
 from dell_rl.lifelong.strategy import (
     Stage,
     Strategy,
@@ -34,8 +35,10 @@ __all__ = [
     "StrategyConfig",
     "TaskContext",
     "available_strategies",
+    "lifelong_metrics",
     "make_strategy",
     "parse_strategies",
     "register_strategy",
     "strategy_config_from_dict",
+    "summary",
 ]
