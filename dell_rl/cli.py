@@ -20,14 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 import sys
 from collections.abc import Callable, Sequence
-from importlib import metadata
 from pathlib import Path
 
 from dell_rl.data.keys import ABILITIES
+from dell_rl.data.provenance import dist_version, versions
 
 __all__ = ["main", "build_parser", "command", "versions"]
 
@@ -78,38 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 # --- helpers ---------------------------------------------------------------------------------
-def _version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _git(*args: str) -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", *args],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout if out.returncode == 0 else None
-
-
-def versions() -> dict:
-    """Versions of Python, the platform, dell-rl and its dependencies; the git commit and
-    whether tracked files differ from it (None outside a git checkout)."""
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for dist in ("dell-rl", "torch", "torchrl", "tensordict", "gymnasium", "highway-env", "numpy"):
-        out[dist] = _version(dist)
-    commit = _git("rev-parse", "HEAD")
-    out["git_commit"] = commit.strip() if commit else None
-    status = _git("status", "--porcelain", "--untracked-files=no")
-    out["git_dirty"] = None if status is None else bool(status.strip())
-    return out
+_version = dist_version
 
 
 def _env_config(text: str | None) -> dict:

@@ -20,17 +20,19 @@ Example:
 
 from __future__ import annotations
 
+import bisect
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
 
-__all__ = ["TaskStream"]
+__all__ = ["ConcatFrames", "TaskStream"]
 
 
 class TaskStream:
@@ -95,3 +97,44 @@ class TaskStream:
                p: Sequence[float] | None = None) -> TensorDictBase:
         """One 1-D batch of ``batch_size`` frames from a mixture of tasks (see :meth:`mixture`)."""
         return self.mixture(batch_size, abilities, p).sample().reshape(-1)
+
+
+class ConcatFrames:
+    """Several frame sources read as one (joint training): ``len`` and ``[index_tensor]``.
+
+    Index ``i`` maps to source ``k`` with ``offsets[k] <= i < offsets[k + 1]``; a batch keeps the
+    order of its indices.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> a = TensorDict({"x": torch.arange(3)}, [3]); b = TensorDict({"x": torch.arange(10, 12)}, [2])
+        >>> both = ConcatFrames([a, b])
+        >>> len(both), both[torch.tensor([4, 0, 3])]["x"].tolist()
+        (5, [11, 0, 10])
+    """
+
+    def __init__(self, sources: Sequence):
+        if not sources:
+            raise ValueError("ConcatFrames needs at least one frame source")
+        self.sources = list(sources)
+        self.offsets = [0]
+        for s in self.sources:
+            self.offsets.append(self.offsets[-1] + len(s))
+
+    def __len__(self) -> int:
+        return self.offsets[-1]
+
+    def __getitem__(self, index) -> TensorDictBase:
+        index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+        if index.numel() and (index.min() < 0 or index.max() >= len(self)):
+            raise IndexError(f"index out of range for {len(self)} frames")
+        which = torch.tensor([bisect.bisect_right(self.offsets, int(i)) - 1 for i in index])
+        parts, positions = [], []
+        for k in which.unique().tolist():
+            sel = (which == k).nonzero().reshape(-1)
+            parts.append(self.sources[k][index[sel] - self.offsets[k]])
+            positions.append(sel)
+        out = torch.cat(parts) if len(parts) > 1 else parts[0]
+        order = torch.cat(positions).argsort()
+        return out[order]

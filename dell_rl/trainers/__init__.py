@@ -1,1 +1,34 @@
-"""dell_rl.trainers"""
+"""dell_rl.trainers: the lifelong trainer, its DPMM refit hook, checkpoints, the ``train:`` config.
+
+Example:
+    >>> from dell_rl.trainers import TrainConfig, protocol_stages
+    >>> [s.name for s in protocol_stages(0, TrainConfig())], [s.name for s in protocol_stages(1, TrainConfig())]
+    (['aux', 'main'], ['main'])
+"""
+
+from dell_rl.trainers.checkpoint import CHECKPOINT_FILE, CheckpointError, load_checkpoint, save_checkpoint
+from dell_rl.trainers.config import RefitConfig, TrainConfig
+from dell_rl.trainers.refit import (
+    KnowledgeSpaceRefit,
+    fused_features,
+    refit_feature_space,
+    refit_trajectory_space,
+)
+from dell_rl.trainers.trainer import LifelongTrainer, make_loss, protocol_stages, resolve_device
+
+__all__ = [
+    "CHECKPOINT_FILE",
+    "CheckpointError",
+    "KnowledgeSpaceRefit",
+    "LifelongTrainer",
+    "RefitConfig",
+    "TrainConfig",
+    "fused_features",
+    "load_checkpoint",
+    "make_loss",
+    "protocol_stages",
+    "refit_feature_space",
+    "refit_trajectory_space",
+    "resolve_device",
+    "save_checkpoint",
+]

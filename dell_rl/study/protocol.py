@@ -1,0 +1,303 @@
+"""One lifelong run (paper §4): train task after task, evaluate all abilities after each.
+
+:func:`run_lifelong` is what ``dell lifelong`` runs::
+
+    open the task storages (data.dir/<ability>/, lifelong order)
+    build the strategy's model (seeded)
+    for task i:  train (LifelongTrainer: stages, DPMM refits, checkpoints every epoch)
+                 evaluate the policy closed-loop on every ability's fixed evaluation routes
+                 → SR[i, :], DS[i, :], the stage summary
+    metrics (FR, PFR, FT, BT, Avg DS / SR / MA-SR) → results.json, the run's artifacts
+
+``joint`` trains once on every task's frames and is evaluated once (one SR row).
+
+Run directory (``RUN_DIR``)::
+
+    results.json              the run's results (schema in the README and dell_rl.study.report)
+    checkpoint.pt             the latest checkpoint (resume with resume=True / --resume)
+    logs/                     torchrl logger output (CSV by default)
+    eval/stage_<i>.json       every route of every evaluation
+    fks_samples.npz           DeLL: fused features of sampled frames per task (for the t-SNE)
+    trajectory_anchors.npz    DeLL: the trajectory anchors after each task
+
+A run killed at any point (mid-epoch, mid-evaluation) and resumed ends with the same
+``results.json``, wall times aside.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dell_rl.collectors.env_factory import config_hash
+from dell_rl.data import keys
+from dell_rl.data.atomic import atomic_write, write_json_atomic
+from dell_rl.data.provenance import versions
+from dell_rl.data.storage import StorageError, TaskStorage
+from dell_rl.data.stream import ConcatFrames
+from dell_rl.evaluation import evaluate
+from dell_rl.lifelong import Strategy, lifelong_metrics, make_strategy, summary
+from dell_rl.modules import BaselineModel, DeLLModel, make_model
+from dell_rl.study.config import StudyConfig, load_config
+from dell_rl.trainers import (
+    CHECKPOINT_FILE,
+    CheckpointError,
+    LifelongTrainer,
+    fused_features,
+    load_checkpoint,
+    protocol_stages,
+    save_checkpoint,
+)
+from dell_rl.trainers.refit import sample_rows
+
+__all__ = ["RESULTS_FILE", "open_tasks", "run_lifelong"]
+
+logger = logging.getLogger(__name__)
+
+RESULTS_FILE = "results.json"
+
+
+def open_tasks(cfg: StudyConfig) -> dict[str, TaskStorage]:
+    """The task storages of the study, checked against its env config and sizes."""
+    root = cfg.data_dir
+    how = f"collect them with `dell collect --config {cfg.name}`"
+    out = {}
+    for ability in cfg.abilities:
+        path = root / ability
+        if not (path / "meta.json").exists():
+            raise StorageError(f"no task storage for {ability} at {path}; {how}")
+        st = TaskStorage.open(path)
+        if st.meta.get("config_hash") != config_hash(cfg.data.env):
+            raise StorageError(
+                f"{path} was collected with another env config than the config's data.env; "
+                f"collect into a new data.dir ({how})"
+            )
+        if len(st) < 2:
+            raise StorageError(f"{path} holds {len(st)} frames; {how}")
+        out[ability] = st
+    return out
+
+
+def _model_for(cfg: StudyConfig, strategy: Strategy, seed: int) -> BaselineModel:
+    model_cfg = cfg.model.replace(architecture=strategy.architecture, **strategy.model_overrides)
+    torch.manual_seed(seed)
+    return make_model(model_cfg, cfg.data.observation)
+
+
+def _memory_bytes(model: BaselineModel) -> int:
+    """Bytes of what DeLL keeps beyond its weights: anchor tables and DPMM memos."""
+    if not isinstance(model, DeLLModel):
+        return 0
+    total = 0
+    for space in (model.feature_space, model.trajectory_space):
+        total += sum(b.numel() * b.element_size() for b in space.buffers())
+        buf = io.BytesIO()
+        torch.save(space.get_extra_state(), buf)
+        total += buf.tell()
+    return total
+
+
+class _Run:
+    """The state of one run and the steps that advance it (kept small and checkpointable)."""
+
+    def __init__(self, cfg: StudyConfig, strategy_name: str, seed: int, out_dir: Path,
+                 progress: bool) -> None:
+        self.cfg, self.seed, self.out, self.progress = cfg, int(seed), Path(out_dir), progress
+        self.strategy_name = strategy_name
+        self.strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
+        self.hash = f"{cfg.hash()}-{strategy_name}-{self.seed}"
+        self.storages = open_tasks(cfg)
+        self.model = _model_for(cfg, self.strategy, self.seed)
+        self.trainer = LifelongTrainer(self.model, self.strategy, cfg.train, seed=self.seed,
+                                       log_dir=self.out / "logs", save_checkpoint=self._save,
+                                       progress=progress)
+        self.state: dict[str, Any] = {"task": 0, "phase": "train", "stages": [], "sr": [], "ds": [],
+                                      "train": [], "fks": [], "anchors": [], "started": time.time()}
+
+    # --- checkpoints ---------------------------------------------------------------------------
+    def _save(self, trainer_payload: dict[str, Any]) -> None:
+        save_checkpoint(self.out / CHECKPOINT_FILE,
+                        {**trainer_payload, "study": self.state, "strategy": self.strategy_name,
+                         "seed": self.seed, "config": self.cfg.to_dict()},
+                        config_hash=self.hash)
+
+    def save(self) -> None:
+        self._save({"trainer": self.trainer.state_dict(), "task_progress": None})
+
+    def restore(self) -> dict | None:
+        ckpt = load_checkpoint(self.out / CHECKPOINT_FILE, config_hash=self.hash)
+        self.trainer.load_state_dict(ckpt["trainer"])
+        self.state = ckpt["study"]
+        return ckpt.get("task_progress")
+
+    # --- the protocol --------------------------------------------------------------------------
+    def tasks(self) -> list[tuple[str, Any]]:
+        if self.strategy.joint:
+            return [("joint", ConcatFrames([self.storages[a] for a in self.cfg.abilities]))]
+        return [(a, self.storages[a]) for a in self.cfg.abilities]
+
+    def run(self, task_progress: dict | None) -> dict:
+        tasks = self.tasks()
+        for i, (ability, data) in enumerate(tasks):
+            if i < self.state["task"]:
+                continue
+            if self.state["phase"] == "train":
+                resume = task_progress if task_progress and task_progress["index"] == i else None
+                history = [a for a, _ in tasks[:i]]
+                stream = {a: d for a, d in tasks[:i + 1]}
+                stats = self.trainer.train_task(i, ability, data, history, stream=stream, resume=resume)
+                self.state["train"].append(stats)
+                self._artifacts(i, ability, data)
+                self.state["phase"] = "eval"
+                self.save()
+            self._evaluate(i, ability)
+            self.state.update(task=i + 1, phase="train")
+            self.save()
+        return self.results()
+
+    def _artifacts(self, i: int, ability: str, data) -> None:
+        if not isinstance(self.model, DeLLModel):
+            return
+        n = self.cfg.train.fks_samples_per_task
+        if n:
+            g = torch.Generator().manual_seed(self.seed * 7919 + i)
+            rows = sample_rows(len(data), n, g)
+            feats = fused_features(self.model, data, rows).flatten(1).numpy().astype(np.float32)
+            tasks = torch.cat([data[rows[j:j + 256]].get(keys.TASK).reshape(-1)
+                               for j in range(0, len(rows), 256)]).numpy()
+            abil = np.array([self.cfg.abilities.index(keys.ABILITIES[t]) if keys.ABILITIES[t] in
+                             self.cfg.abilities else -1 for t in tasks], dtype=np.int64)
+            self.state["fks"].append({"features": feats, "ability": abil,
+                                      "stage": np.full(len(rows), i, dtype=np.int64)})
+        means = self.model.trajectory_space.anchors()["means"]
+        self.state["anchors"].append(means.reshape(-1, keys.NUM_WAYPOINTS, 2).cpu().numpy())
+
+    def _evaluate(self, i: int, ability: str) -> None:
+        ev = self.cfg.eval
+        model = copy.deepcopy(self.model).cpu().eval()
+        policy = self.strategy.eval_policy(model)
+        result = evaluate(policy, list(self.cfg.abilities), ev.routes_per_ability, seed=ev.seed,
+                          workers=ev.workers, env_config=self.cfg.data.env, progress=self.progress)
+        write_json_atomic(self.out / "eval" / f"stage_{i}.json", result.to_dict())
+        s = result.summary
+        train = self.state["train"][i]
+        stage = {
+            "after_task": ability, "index": i,
+            **{k: s[k] for k in ("driving_score", "success_rate", "multi_ability_success_rate",
+                                 "route_completion", "ability_success_rate", "ability_driving_score",
+                                 "num_routes", "infraction_counts")},
+            "knowledge_spaces": train["knowledge_spaces"],
+            "train": {"frames_seen": train["frames_seen"], "wall_time_s": train["wall_time_s"]},
+            "eval_wall_time_s": result.config["wall_time"],
+        }
+        self.state["stages"].append(stage)
+        self.state["sr"].append([s["ability_success_rate"][a] for a in self.cfg.abilities])
+        self.state["ds"].append([s["ability_driving_score"][a] for a in self.cfg.abilities])
+        logger.info("after %s: SR %.1f DS %.1f", ability, s["success_rate"], s["driving_score"])
+
+    # --- results -------------------------------------------------------------------------------
+    def results(self) -> dict:
+        st = self.state
+        metrics: dict[str, Any] = {k: None for k in ("FR", "PFR", "FT", "BT")}
+        if not self.strategy.joint:
+            metrics.update(lifelong_metrics(st["sr"]))
+        metrics.update(summary(st["stages"]))
+        reference = sum(
+            sum(s.epochs for s in protocol_stages(i, self.cfg.train)) * len(self.storages[a])
+            for i, a in enumerate(self.cfg.abilities)
+        )
+        frames_seen = sum(t["frames_seen"] for t in st["train"])
+        train_wall = sum(t["wall_time_s"] for t in st["train"])
+        eval_wall = sum(s["eval_wall_time_s"] for s in st["stages"])
+        extra = self.strategy.cost()
+        cost = {
+            "frames_seen": frames_seen,
+            "task_frames": sum(len(self.storages[a]) for a in self.cfg.abilities),
+            "extra_frames": int(extra.get("extra_frames", 0)),
+            "data_ratio": frames_seen / max(reference, 1),
+            "train_wall_time_s": train_wall,
+            "eval_wall_time_s": eval_wall,
+            "wall_time_s": train_wall + eval_wall,
+            "extra_memory_bytes": int(extra.get("extra_memory_bytes", 0)) + _memory_bytes(self.model),
+            "params": sum(p.numel() for p in self.model.parameters()),
+            "dagger_frames": 0,
+            "strategy": {k: v for k, v in extra.items() if k not in ("extra_frames", "extra_memory_bytes")},
+        }
+        artifacts = {"fks_samples": None, "trajectory_anchors": None}
+        if st["fks"]:
+            arrays = {k: np.concatenate([f[k] for f in st["fks"]]) for k in ("features", "ability", "stage")}
+            _write_npz(self.out / "fks_samples.npz", arrays)
+            artifacts["fks_samples"] = "fks_samples.npz"
+        if st["anchors"]:
+            _write_npz(self.out / "trajectory_anchors.npz",
+                       {f"stage_{i}": a for i, a in enumerate(st["anchors"])})
+            artifacts["trajectory_anchors"] = "trajectory_anchors.npz"
+        return {
+            "strategy": self.strategy_name,
+            "config_name": self.cfg.name,
+            "config": self.cfg.to_dict(),
+            "seed": self.seed,
+            "versions": versions(),
+            "abilities": list(self.cfg.abilities),
+            "sr_matrix": st["sr"],
+            "ds_matrix": st["ds"],
+            "stages": st["stages"],
+            "metrics": metrics,
+            "cost": cost,
+            "artifacts": artifacts,
+        }
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out_dir: str | Path, *,
+                 resume: bool = False, progress: bool = True) -> dict:
+    """Run (or resume) one lifelong study run; returns the results also written to
+    ``out_dir/results.json``.
+
+    Args:
+        config: a :class:`StudyConfig`, a config name (``"tiny"``) or a YAML path.
+        strategy: a registered strategy name (:func:`dell_rl.lifelong.available_strategies`).
+        seed: the run's seed (model init, batch order, refit subsamples, strategy draws).
+        out_dir: the run directory.
+        resume: continue from ``out_dir/checkpoint.pt`` (a finished run returns its results).
+        progress: progress bars.
+
+    Raises:
+        ValueError: unknown strategy, config errors.
+        StorageError: a missing or mismatched task storage (the message says how to collect it).
+        CheckpointError: ``resume`` without a usable checkpoint, a checkpoint of another config,
+            or an existing run directory without ``resume``.
+    """
+    cfg = config if isinstance(config, StudyConfig) else load_config(config)
+    out = Path(out_dir)
+    done = out / RESULTS_FILE
+    ckpt = out / CHECKPOINT_FILE
+    if not resume and (done.exists() or ckpt.exists()):
+        raise CheckpointError(
+            f"{out} already holds a run; pass resume=True (--resume) to continue it, or choose "
+            "another output directory"
+        )
+    run = _Run(cfg, strategy, seed, out, progress)
+    task_progress = None
+    if resume and ckpt.exists():
+        task_progress = run.restore()
+        if done.exists() and run.state["task"] >= len(run.tasks()):
+            import json
+
+            return json.loads(done.read_text())
+    elif resume and done.exists():
+        raise CheckpointError(f"{out} has results but no checkpoint to check them against")
+    out.mkdir(parents=True, exist_ok=True)
+    results = run.run(task_progress)
+    write_json_atomic(done, results)
+    return results

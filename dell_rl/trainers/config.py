@@ -1,0 +1,99 @@
+"""The ``train:`` section of a study config: epochs, batch, learning rate, refits, logging.
+
+Example:
+    >>> from dell_rl.trainers.config import TrainConfig
+    >>> cfg = TrainConfig.from_dict({"epochs": 2, "batch_size": 16})
+    >>> cfg.epochs, cfg.lr, cfg.lr_min
+    (2, 0.0003, 3e-05)
+    >>> TrainConfig.from_dict({"epoch": 2})
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown key(s) in train: epoch; valid keys: ...
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from dell_rl.data.sections import section_from_dict, section_to_dict
+
+__all__ = ["RefitConfig", "TrainConfig"]
+
+
+@dataclass(frozen=True)
+class RefitConfig:
+    """When and on how much data the knowledge spaces' DPMMs are refit (DeLL models only).
+
+    Attributes:
+        max_points: frames per refit (a seeded subsample of the task's frames).
+        every_epoch: refit the feature space after every epoch while the backbone trains (the
+            paper's alternating updates); with a frozen backbone the features do not change,
+            so it is refit once per task.
+        n_laps: memoVB laps per refit (``None``: the model config's ``dpmm_n_laps``).
+        batch_size: frames per forward pass when computing fused features.
+    """
+
+    max_points: int = 4000
+    every_epoch: bool = True
+    n_laps: int | None = None
+    batch_size: int = 64
+
+    def __post_init__(self) -> None:
+        if self.max_points < 2 or self.batch_size < 1:
+            raise ValueError("train.refit.max_points must be >= 2 and batch_size >= 1")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How every task is trained (paper §4.2: two stages on task 1, one frozen-backbone stage after).
+
+    Attributes:
+        batch_size: frames per optimizer step (strategies may add replayed frames).
+        epochs_aux: epochs of task 1's first stage (auxiliary losses only).
+        epochs: epochs of every other stage (task 1's second stage, tasks 2..N).
+        lr / lr_min: the cosine schedule of every stage (paper: 3e-4 → 3e-5).
+        weight_decay: AdamW weight decay.
+        grad_clip: gradient-norm clip (0: off).
+        threads: torch CPU threads while training (0: leave torch's default).
+        device: ``"auto"`` (CUDA when present), ``"cpu"`` or ``"cuda"``.
+        log_every: optimizer steps between two logged loss rows.
+        logger: ``"csv"`` (torchrl ``CSVLogger``), ``"tensorboard"`` or ``"none"``.
+        refit: the DPMM refit schedule (:class:`RefitConfig`).
+        fks_samples_per_task: frames per task whose fused features are kept for the report's t-SNE.
+    """
+
+    batch_size: int = 32
+    epochs_aux: int = 1
+    epochs: int = 2
+    lr: float = 3e-4
+    lr_min: float = 3e-5
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    threads: int = 0
+    device: str = "auto"
+    log_every: int = 20
+    logger: str = "csv"
+    refit: RefitConfig = RefitConfig()
+    fks_samples_per_task: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "epochs", "log_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.epochs_aux < 0 or self.threads < 0 or self.fks_samples_per_task < 0:
+            raise ValueError("train.epochs_aux, train.threads, train.fks_samples_per_task must be >= 0")
+        if not 0 < self.lr_min <= self.lr:
+            raise ValueError(f"train needs 0 < lr_min <= lr, got lr={self.lr}, lr_min={self.lr_min}")
+        if self.logger not in ("csv", "tensorboard", "none"):
+            raise ValueError(f"train.logger must be csv, tensorboard or none, got {self.logger!r}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"train.device must be auto, cpu or cuda, got {self.device!r}")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any] | None) -> TrainConfig:
+        return section_from_dict(cls, values, "train")
+
+    def to_dict(self) -> dict[str, Any]:
+        return section_to_dict(self)

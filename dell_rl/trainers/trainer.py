@@ -1,0 +1,333 @@
+"""The lifelong trainer: one model, one strategy, tasks one after another, resumable at any epoch.
+
+One task, top to bottom (:meth:`LifelongTrainer.train_task`)::
+
+    strategy.before_task; refit.before_task (TKS on the task's expert waypoints)
+    for stage in strategy.plan_task(protocol stages):     task 1: aux, main; later: main (frozen backbone)
+        freeze / unfreeze the backbone; new AdamW + cosine schedule lr → lr_min (optimizer reset)
+        strategy.before_stage; refit.before_stage (FKS on the current fused features)
+        for epoch:
+            for batch in a seeded permutation of the task's frames:
+                batch = strategy.process_batch(batch)
+                losses = loss(batch) + strategy.penalty(batch)
+                backward; strategy.after_backward; clip; step
+            strategy.after_epoch; refit.after_epoch; checkpoint
+    strategy.after_task; refit.after_task (DPMMs freeze the task's summaries)
+
+Why a loop of our own and not ``torchrl.trainers.Trainer``: that trainer iterates a collector
+and checkpoints its modules, but it has no notion of stages with their own optimizer, of a
+frozen backbone, or of a position inside an offline epoch; an exact resume needs all three.
+The loop keeps torchrl's pieces: the :class:`~torchrl.objectives.LossModule` losses, torchrl
+loggers (``CSVLogger`` by default, ``TensorboardLogger``), and hook points named after
+torchrl's (``before_stage`` ≈ ``pre_epoch``, ``after_epoch`` ≈ ``post_epoch``).
+
+Determinism: the batch order of epoch ``e`` of stage ``s`` of task ``i`` is a permutation drawn
+from a generator seeded by ``(seed, i, s, e)``; strategies draw from ``ctx.generator``; the torch
+RNG state is checkpointed. A run killed anywhere resumes from its last epoch checkpoint and
+ends with the same weights as an uninterrupted one (same machine, same thread count).
+
+Tasks 2..N: the backbone (perception, aux heads, scene decoder) is frozen, in eval mode, and
+the auxiliary losses are skipped (with the heads that compute them frozen they have no
+gradient to give).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from dell_rl.data import keys
+from dell_rl.lifelong.strategy import Stage, Strategy, TaskContext
+from dell_rl.modules import BaselineModel, DeLLModel
+from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
+from dell_rl.trainers.config import TrainConfig
+from dell_rl.trainers.refit import KnowledgeSpaceRefit
+
+__all__ = ["LifelongTrainer", "make_loss", "protocol_stages", "resolve_device"]
+
+logger = logging.getLogger(__name__)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` → CUDA when available, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("train.device is 'cuda' but no CUDA device is visible; use 'auto' or 'cpu'")
+    return torch.device(name)
+
+
+def make_loss(model: BaselineModel):
+    """:class:`DeLLLoss` for a DeLL model, :class:`BaselineLoss` otherwise."""
+    return DeLLLoss(model) if isinstance(model, DeLLModel) else BaselineLoss(model)
+
+
+def protocol_stages(index: int, cfg: TrainConfig, joint: bool = False) -> list[Stage]:
+    """The paper's stages: task 1 (or joint training) aux-only then all losses; later tasks one
+    stage with the backbone frozen."""
+    if index == 0 or joint:
+        first = [Stage("aux", cfg.epochs_aux, aux_only=True)] if cfg.epochs_aux else []
+        return first + [Stage("main", cfg.epochs)]
+    return [Stage("main", cfg.epochs, train_backbone=False)]
+
+
+class LifelongTrainer:
+    """Trains ``model`` task after task with ``strategy`` (module docstring).
+
+    Args:
+        model: a :class:`~dell_rl.modules.BaselineModel` or :class:`~dell_rl.modules.DeLLModel`.
+        strategy: the lifelong strategy (its ``setup`` is called here).
+        cfg: the ``train:`` section.
+        seed: the run's seed (batch orders, refit subsamples, strategies' draws).
+        log_dir: where the torchrl logger writes (None: no logger).
+        save_checkpoint: called with the trainer's checkpoint payload after every epoch and at
+            the end of each task; the caller adds its own parts and writes it.
+        progress: show a tqdm bar (loss, samples/s).
+    """
+
+    def __init__(self, model: BaselineModel, strategy: Strategy, cfg: TrainConfig, *, seed: int = 0,
+                 log_dir: str | Path | None = None,
+                 save_checkpoint: Callable[[dict[str, Any]], None] | None = None,
+                 progress: bool = True) -> None:
+        self.cfg = cfg
+        self.device = resolve_device(cfg.device)
+        self.model = model.to(self.device)
+        self.strategy = strategy
+        self.seed = int(seed)
+        self.loss = make_loss(self.model)
+        self._coefs = {n: getattr(self.loss, n) for n in ("sem_coef", "det_coef", "traj_coef", "speed_coef")}
+        r = cfg.refit
+        self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)
+        self.save_checkpoint = save_checkpoint
+        self.progress = progress
+        self.logger = _make_logger(cfg.logger, log_dir)
+        self.global_step = 0
+        strategy.setup(self.model)
+
+    # --- state ---------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "strategy": self.strategy.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "global_step": self.global_step,
+            "refit_events": list(self.refit.events),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.strategy.load_state_dict(state["strategy"])
+        torch.set_rng_state(state["torch_rng"])
+        self.global_step = int(state["global_step"])
+        self.refit.events = [tuple(e) for e in state["refit_events"]]
+
+    # --- one task ------------------------------------------------------------------------------
+    def train_task(self, index: int, ability: str, data, history: list[str], *,
+                   stream: dict[str, Any] | None = None, resume: dict[str, Any] | None = None) -> dict:
+        """Learn one task from ``data`` (``len`` + ``[index_tensor]``); returns its statistics.
+
+        Args:
+            index: the task's position in the stream.
+            ability: its name (``"joint"`` for joint training).
+            data: its frames.
+            history: abilities learned before it.
+            stream: ability → frames of every task seen so far (for rehearsal strategies), put
+                in ``ctx.state["stream"]``.
+            resume: the ``"task_progress"`` entry of a checkpoint written during this task.
+        """
+        if len(data) < 2:
+            raise ValueError(f"task {ability} has {len(data)} frames; a task needs at least 2")
+        ctx = TaskContext(index, ability, data, self.model, self.loss, self.seed, self.device,
+                          list(history), {"stream": dict(stream or {})})
+        threads = torch.get_num_threads()
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        try:
+            return self._train_task(ctx, resume)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _train_task(self, ctx: TaskContext, resume: dict | None) -> dict:
+        joint = self.strategy.joint
+        stages = self.strategy.plan_task(ctx, protocol_stages(ctx.index, self.cfg, joint))
+        if resume is None:
+            self.strategy.before_task(ctx)
+            self.refit.before_task(ctx.index, ctx.data, ctx.generator(0, 0, 1))
+            prog = {"stage": 0, "epoch": 0, "frames_seen": 0, "steps": 0, "wall_time_s": 0.0,
+                    "stage_state": None}
+        else:
+            prog = dict(resume)
+        t_start = time.perf_counter() - prog["wall_time_s"]
+        for s_idx in range(prog["stage"], len(stages)):
+            stage = stages[s_idx]
+            self._configure(stage)
+            params = [p for p in self.model.parameters() if p.requires_grad]
+            opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+            n_batches = _num_batches(len(ctx.data), self.cfg.batch_size)
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+                opt, T_max=max(1, stage.epochs * n_batches), eta_min=self.cfg.lr_min)
+            resuming_stage = resume is not None and s_idx == prog["stage"] and prog["stage_state"]
+            if resuming_stage:
+                opt.load_state_dict(prog["stage_state"]["optimizer"])
+                sched.load_state_dict(prog["stage_state"]["scheduler"])
+                first_epoch = prog["epoch"]
+            else:
+                self.strategy.before_stage(ctx, stage)
+                self.refit.before_stage(ctx.index, stage, ctx.data, ctx.generator(s_idx, 0, 2))
+                first_epoch = 0
+            for epoch in range(first_epoch, stage.epochs):
+                stats = self._epoch(ctx, stage, s_idx, epoch, opt, sched, prog["steps"])
+                prog["steps"] += stats["steps"]
+                prog["frames_seen"] += stats["frames"]
+                self._configure(stage)
+                self.strategy.after_epoch(ctx, stage, epoch)
+                self.refit.after_epoch(ctx.index, stage, ctx.data, ctx.generator(s_idx, epoch, 3))
+                self._log_epoch(ctx, stage, epoch, stats)
+                last = epoch + 1 == stage.epochs
+                prog.update(stage=s_idx + 1 if last else s_idx, epoch=0 if last else epoch + 1,
+                            wall_time_s=time.perf_counter() - t_start,
+                            stage_state=None if last else {"optimizer": opt.state_dict(),
+                                                           "scheduler": sched.state_dict()})
+                if not (last and s_idx + 1 == len(stages)):
+                    self._checkpoint(ctx, prog)
+        self.strategy.after_task(ctx)
+        self.refit.after_task()
+        self._restore_coefs()
+        self.model.eval()
+        return {
+            "frames_seen": int(prog["frames_seen"]),
+            "steps": int(prog["steps"]),
+            "task_frames": len(ctx.data),
+            "epochs": sum(s.epochs for s in stages),
+            "stages": [s.name for s in stages],
+            "wall_time_s": time.perf_counter() - t_start,
+            "knowledge_spaces": self.refit.sizes(),
+        }
+
+    def _checkpoint(self, ctx: TaskContext, prog: dict) -> None:
+        if self.save_checkpoint is not None:
+            self.save_checkpoint({"trainer": self.state_dict(),
+                                  "task_progress": {"index": ctx.index, **prog}})
+
+    # --- one epoch -----------------------------------------------------------------------------
+    def _epoch(self, ctx: TaskContext, stage: Stage, s_idx: int, epoch: int, opt, sched,
+               step0: int) -> dict:
+        n, bs = len(ctx.data), self.cfg.batch_size
+        perm = torch.randperm(n, generator=ctx.generator(s_idx, epoch))
+        n_batches = _num_batches(n, bs)
+        wanted = list(dict.fromkeys([*self.loss.in_keys, keys.TASK]))
+        frames = steps = 0
+        sums: dict[str, float] = {}
+        t0 = time.perf_counter()
+        bar = tqdm(total=n_batches, desc=f"{ctx.ability} {stage.name} {epoch + 1}/{stage.epochs}",
+                   unit="batch", disable=not self.progress, dynamic_ncols=True, leave=False)
+        try:
+            for b in range(n_batches):
+                idx = perm[b * bs:(b + 1) * bs]
+                batch = ctx.data[idx].select(*wanted, strict=False).to(self.device)
+                batch = self.strategy.process_batch(ctx, batch, step0 + steps)
+                losses = self.loss(batch)
+                extra = self.strategy.penalty(ctx, batch, losses)
+                for k, v in extra.items():
+                    losses.set(k, v)
+                total = total_loss(losses)
+                if not torch.isfinite(total):
+                    raise FloatingPointError(
+                        f"non-finite loss at {ctx.ability} {stage.name} epoch {epoch} batch {b}: "
+                        f"{ {k: float(v) for k, v in losses.items()} }; lower train.lr")
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                self.strategy.after_backward(ctx)
+                if self.cfg.grad_clip:
+                    torch.nn.utils.clip_grad_norm_(
+                        [p for g in opt.param_groups for p in g["params"]], self.cfg.grad_clip)
+                opt.step()
+                sched.step()
+                steps += 1
+                frames += batch.numel()
+                self.global_step += 1
+                for k, v in losses.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+                sums["loss"] = sums.get("loss", 0.0) + float(total)
+                if self.logger is not None and self.global_step % self.cfg.log_every == 0:
+                    for k, v in losses.items():
+                        self.logger.log_scalar(f"train/{k}", float(v), step=self.global_step)
+                    self.logger.log_scalar("train/loss", float(total), step=self.global_step)
+                    self.logger.log_scalar("train/lr", sched.get_last_lr()[0], step=self.global_step)
+                rate = frames / max(time.perf_counter() - t0, 1e-9)
+                bar.set_postfix(loss=f"{sums['loss'] / steps:.3f}", samples_s=f"{rate:.0f}", refresh=False)
+                bar.update(1)
+        finally:
+            bar.close()
+        wall = time.perf_counter() - t0
+        return {"steps": steps, "frames": frames, "wall_time_s": wall,
+                "mean": {k: v / max(steps, 1) for k, v in sums.items()}}
+
+    def _log_epoch(self, ctx: TaskContext, stage: Stage, epoch: int, stats: dict) -> None:
+        mean = stats["mean"]
+        logger.info("%s %s epoch %d: loss %.4f ade %.3f (%.0f samples/s)", ctx.ability, stage.name,
+                    epoch, mean.get("loss", math.nan), mean.get("ade", math.nan),
+                    stats["frames"] / max(stats["wall_time_s"], 1e-9))
+        if self.logger is None:
+            return
+        for k, v in mean.items():
+            self.logger.log_scalar(f"epoch/{k}", v, step=self.global_step)
+        self.logger.log_scalar("epoch/samples_per_s", stats["frames"] / max(stats["wall_time_s"], 1e-9),
+                               step=self.global_step)
+        sizes = self.refit.sizes()
+        for name, value in (sizes or {}).items():
+            self.logger.log_scalar(f"knowledge/{name}", value, step=self.global_step)
+
+    # --- modes ---------------------------------------------------------------------------------
+    def _configure(self, stage: Stage) -> None:
+        """Trainable parts, train/eval modes and loss terms of ``stage``."""
+        self.model.train()
+        backbone = {id(p) for p in self.model.backbone_parameters()}
+        for p in self.model.parameters():
+            p.requires_grad_(stage.train_backbone or id(p) not in backbone)
+        if not stage.train_backbone:
+            for m in self.model.backbone_modules():
+                m.eval()
+        self._restore_coefs()
+        if stage.aux_only:
+            self.loss.traj_coef = self.loss.speed_coef = 0.0
+        if not stage.train_backbone:
+            self.loss.sem_coef = self.loss.det_coef = 0.0
+        self.model.compute_aux = bool(self.loss.sem_coef or self.loss.det_coef)
+
+    def _restore_coefs(self) -> None:
+        for name, value in self._coefs.items():
+            setattr(self.loss, name, value)
+        self.model.compute_aux = True
+
+
+def _num_batches(n: int, batch_size: int) -> int:
+    """Batches per epoch; a last batch of one frame is dropped (batch norm needs two)."""
+    full, rest = divmod(n, batch_size)
+    return full + (1 if rest >= 2 else 0)
+
+
+def _make_logger(kind: str, log_dir: str | Path | None):
+    if kind == "none" or log_dir is None:
+        return None
+    log_dir = Path(log_dir)
+    if kind == "csv":
+        from torchrl.record.loggers.csv import CSVLogger
+
+        return CSVLogger(exp_name="train", log_dir=str(log_dir))
+    try:
+        from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+        return TensorboardLogger(exp_name="train", log_dir=str(log_dir))
+    except ImportError as err:  # pragma: no cover - depends on the optional extra
+        raise ImportError(
+            "train.logger: tensorboard needs the tensorboard package: pip install 'dell-rl[tensorboard]'"
+        ) from err
+
