@@ -1,0 +1,707 @@
+"""The study report: the paper's Tables 1–3 and figures from a set of run directories.
+
+A run directory ``runs/<name>/`` holds ``results.json`` (one strategy, one seed; written by
+the protocol runner) and, for DeLL-family runs, ``fks_samples.npz`` and
+``trajectory_anchors.npz``. :func:`write_report` groups the runs by strategy, averages over
+seeds (``mean ± 95% CI``, Student t, :func:`~dell_rl.study.statistics.mean_ci`) and writes
+``report.md`` with PNG plots under ``plots/``:
+
+- Table 1 per strategy: one row per stage (DS, SR, the abilities' SR, multi-ability mean)
+  and its lifelong-metrics row (FR, PFR, FT, BT, Avg DS, Avg SR, Avg Multi-Ab SR);
+- Table 2: one row per strategy with the training cost (data ratio, train time relative to
+  finetune) and the metrics; ``joint`` is the upper-bound row;
+- Table 3: the DeLL ablations;
+- plots: SR-matrix heatmaps, per-stage DS / SR / multi-ability SR (paper Fig. 1), knowledge
+  space sizes K_f / K_t, a t-SNE of the fused knowledge space samples, the trajectory anchors.
+
+The results schema (keys that are read; others are carried along)::
+
+    strategy, config_name, seed, versions, abilities,
+    sr_matrix [stages × abilities] (percent), stages [{after_task, index, driving_score,
+    success_rate, multi_ability_success_rate, knowledge_spaces: {K_f, K_t} | null, ...}],
+    metrics {FR, PFR, FT, BT (null when undefined), avg_driving_score, avg_success_rate,
+    avg_multi_ability_success_rate},
+    cost {data_ratio, train_wall_time_s, ...}, artifacts {fks_samples, trajectory_anchors}
+
+Example:
+    >>> from dell_rl.study.report import comparison_table
+    >>> runs = [{"strategy": "dell", "seed": s, "metrics": {"FR": fr, "PFR": 30.0, "FT": 42.0,
+    ...          "BT": 61.0, "avg_driving_score": 74.0, "avg_success_rate": 50.0,
+    ...          "avg_multi_ability_success_rate": 52.0}} for s, fr in [(0, 33.0), (1, 35.0)]]
+    >>> print(comparison_table(runs))  # doctest: +NORMALIZE_WHITESPACE
+    strategy  seeds  FR            PFR    FT     BT     Avg DS  Avg SR  Avg MA-SR
+    dell      2      34.00 ± 12.71 30.00 ± 0.00 42.00 ± 0.00 61.00 ± 0.00 74.00 ± 0.00 50.00 ± 0.00 52.00 ± 0.00
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dell_rl.data.atomic import atomic_write
+from dell_rl.study.statistics import format_mean_ci, mean_ci
+
+__all__ = [
+    "RESULTS_FILE",
+    "STRATEGY_ORDER",
+    "ABLATION_ORDER",
+    "load_results",
+    "find_runs",
+    "write_report",
+    "comparison_table",
+]
+
+#: the file a run directory holds
+RESULTS_FILE = "results.json"
+#: the order strategies are listed in (others follow, alphabetically)
+STRATEGY_ORDER = ("finetune", "er", "packnet", "ewc", "lwf", "dell", "dell-no-ffem",
+                  "dell-no-tfem", "dell-no-etd", "joint")
+#: Table 3's rows (those present), after the finetune baseline when it is present
+ABLATION_ORDER = ("dell", "dell-no-ffem", "dell-no-tfem", "dell-no-etd")
+#: keys every results.json must hold
+REQUIRED_KEYS = ("strategy", "seed", "abilities", "sr_matrix", "stages", "metrics")
+#: (metrics key, column title) of the lifelong and overall metrics
+METRIC_COLUMNS = (("FR", "FR ↓"), ("PFR", "PFR ↓"), ("FT", "FT ↑"), ("BT", "BT ↑"),
+                  ("avg_driving_score", "Avg DS ↑"), ("avg_success_rate", "Avg SR ↑"),
+                  ("avg_multi_ability_success_rate", "Avg Multi-Ab SR ↑"))
+#: (stage key, plot title) of the per-stage panels
+STAGE_PANELS = (("driving_score", "Driving score (%)"), ("success_rate", "Success rate (%)"),
+                ("multi_ability_success_rate", "Multi-ability SR (%)"))
+
+BT_NOTE = ("the paper's printed BT (52.83 TF++, 79.63 DeLL) does not follow from its own "
+           "Table 1 rows: its BT formula applied to those rows gives 54.24 and 61.99 (FR, PFR "
+           "and FT do match to 0.01); BT here is the formula as written")
+
+
+# --------------------------------------------------------------------------------------- loading
+
+def load_results(path_or_dir: str | os.PathLike) -> dict:
+    """Read and check one run's ``results.json``.
+
+    Args:
+        path_or_dir: the ``results.json`` file or the run directory holding it.
+
+    Returns:
+        The results dict, plus ``"run_dir"``: the directory it was read from (where its
+        artifacts lie).
+
+    Raises:
+        FileNotFoundError: no such file (the message names it).
+        ValueError: not JSON, or a required key is missing (the message names the file).
+
+    Example:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> from dell_rl.study.report import load_results
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "results.json").write_text(json.dumps({"strategy": "joint", "seed": 0,
+        ...     "abilities": ["Merge"], "sr_matrix": [[50.0]], "stages": [{}], "metrics": {}}))
+        >>> load_results(d)["strategy"]
+        'joint'
+        >>> load_results(d / "nowhere")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: no results file .../nowhere/results.json ...
+    """
+    path = Path(path_or_dir)
+    if path.is_dir() or path.suffix != ".json":
+        path = path / RESULTS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no results file {path} (a run directory must hold {RESULTS_FILE}, written by the "
+            "protocol runner at the end of a run)"
+        )
+    try:
+        results = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); rerun the study or delete the file") from e
+    if not isinstance(results, dict):
+        raise ValueError(f"{path} must hold a JSON object, got {type(results).__name__}")
+    _check_results(results, str(path))
+    results["run_dir"] = str(path.parent)
+    return results
+
+
+def find_runs(root: str | os.PathLike) -> list[Path]:
+    """Every ``results.json`` below ``root`` (``root`` itself included), sorted.
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from dell_rl.study.report import find_runs
+        >>> root = Path(tempfile.mkdtemp())
+        >>> (root / "a" / "deep").mkdir(parents=True)
+        >>> _ = (root / "a" / "deep" / "results.json").write_text("{}")
+        >>> [p.relative_to(root).as_posix() for p in find_runs(root)]
+        ['a/deep/results.json']
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"no run folder {root}: pass the directory that holds runs/<name>/")
+    return sorted(root.rglob(RESULTS_FILE))
+
+
+def _check_results(results: Mapping, where: str) -> None:
+    """Raise ValueError (naming ``where``) when ``results`` lacks the keys the report reads."""
+    missing = [k for k in REQUIRED_KEYS if k not in results]
+    if missing:
+        raise ValueError(f"{where}: results lack {missing}; expected at least {list(REQUIRED_KEYS)}")
+    sr, abilities = results["sr_matrix"], results["abilities"]
+    if not sr or any(len(row) != len(abilities) for row in sr):
+        raise ValueError(
+            f"{where}: sr_matrix must have one row per stage and one column per ability "
+            f"({len(abilities)} abilities {list(abilities)})"
+        )
+    if len(results["stages"]) != len(sr):
+        raise ValueError(
+            f"{where}: {len(results['stages'])} stages but {len(sr)} sr_matrix rows; "
+            "there must be one stage summary per row"
+        )
+
+
+def _collect(inputs) -> list[dict]:
+    """Results dicts from a root folder, a run folder or file, a dict, or a list of those."""
+    if isinstance(inputs, (str, os.PathLike, Mapping)):
+        inputs = [inputs]
+    out = []
+    for item in inputs:
+        if isinstance(item, Mapping):
+            _check_results(item, f"results of {item.get('strategy', '?')} seed {item.get('seed', '?')}")
+            out.append(dict(item))
+            continue
+        path = Path(item)
+        if path.is_dir() and not (path / RESULTS_FILE).is_file():
+            found = find_runs(path)
+            if not found:
+                raise FileNotFoundError(f"no {RESULTS_FILE} below {path}")
+            out.extend(load_results(p) for p in found)
+        else:
+            out.append(load_results(path))
+    if not out:
+        raise ValueError("no runs given: pass run directories, results.json files or results dicts")
+    return out
+
+
+# -------------------------------------------------------------------------------------- grouping
+
+@dataclass
+class _Group:
+    """The runs (seeds) of one strategy and config."""
+
+    label: str
+    strategy: str
+    config: str
+    runs: list[dict] = field(default_factory=list)
+
+    @property
+    def abilities(self) -> list[str]:
+        return list(self.runs[0]["abilities"])
+
+    @property
+    def seeds(self) -> list:
+        return [r["seed"] for r in self.runs]
+
+    @property
+    def is_joint(self) -> bool:
+        return self.strategy == "joint" or len(self.runs[0]["sr_matrix"]) != len(self.abilities)
+
+    @property
+    def is_dell_family(self) -> bool:
+        return self.strategy.startswith("dell") or any(
+            s.get("knowledge_spaces") for r in self.runs for s in r["stages"])
+
+    def metric(self, key: str) -> list:
+        """``metrics[key]`` of every seed (``None`` where missing)."""
+        return [(r.get("metrics") or {}).get(key) for r in self.runs]
+
+    def stage_values(self, key: str) -> np.ndarray:
+        """[seeds, stages] array of ``stages[i][key]`` (nan where missing)."""
+        return np.array([[_num(s.get(key)) for s in r["stages"]] for r in self.runs], dtype=float)
+
+
+def _seed_key(results: Mapping) -> tuple:
+    """Sort key of a run's seed: numbers numerically, then anything else as text."""
+    seed = results["seed"]
+    numeric = isinstance(seed, (int, float)) and not isinstance(seed, bool)
+    return (0, seed, "") if numeric else (1, 0, str(seed))
+
+
+def _num(value) -> float:
+    """``value`` as a float, nan for None."""
+    return math.nan if value is None else float(value)
+
+
+def _config(results: Mapping) -> str:
+    return str(results.get("config_name") or "default")
+
+
+def _labeller(results: Sequence[Mapping]):
+    """``results → label``: the strategy, with its config name when several configs are present."""
+    several = len({_config(r) for r in results}) > 1
+
+    def label(r: Mapping) -> str:
+        return f"{r['strategy']} ({_config(r)})" if several else str(r["strategy"])
+
+    return label
+
+
+def _rank(strategy: str, config: str, is_joint: bool) -> tuple:
+    """Sort key: joint last; by config; strategies in :data:`STRATEGY_ORDER`, others by name."""
+    rank = STRATEGY_ORDER.index(strategy) if strategy in STRATEGY_ORDER else len(STRATEGY_ORDER)
+    return (is_joint, config, rank, strategy)
+
+
+def _order_key(group: _Group) -> tuple:
+    return _rank(group.strategy, group.config, group.is_joint)
+
+
+def _group(results: Sequence[dict]) -> list[_Group]:
+    """Runs grouped by strategy (and config), seeds sorted, checked for consistency."""
+    label = _labeller(results)
+    groups: dict[str, _Group] = {}
+    for r in results:
+        groups.setdefault(label(r), _Group(label(r), str(r["strategy"]), _config(r))).runs.append(r)
+    for g in groups.values():
+        g.runs.sort(key=_seed_key)
+        seen = {}
+        for r in g.runs:
+            where = r.get("run_dir", "(in memory)")
+            if r["seed"] in seen:
+                raise ValueError(
+                    f"{g.label} seed {r['seed']} appears twice ({seen[r['seed']]} and {where}); "
+                    "pass each run once"
+                )
+            seen[r["seed"]] = where
+            if list(r["abilities"]) != g.abilities or len(r["sr_matrix"]) != len(g.runs[0]["sr_matrix"]):
+                raise ValueError(
+                    f"{g.label} seed {r['seed']} ({where}) has abilities {r['abilities']} / "
+                    f"{len(r['sr_matrix'])} stages, unlike seed {g.runs[0]['seed']}: runs of one "
+                    "strategy must share the task order"
+                )
+    return sorted(groups.values(), key=_order_key)
+
+
+# ---------------------------------------------------------------------------------------- tables
+
+def _md_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _stage_label(group: _Group, i: int) -> str:
+    if group.is_joint:
+        return "After all tasks (joint)"
+    stage = group.runs[0]["stages"][i]
+    return f"After task {i + 1} ({stage.get('after_task', group.abilities[i])})"
+
+
+def _cells(values: Iterable[float | None]) -> str:
+    return format_mean_ci([None if v is None or (isinstance(v, float) and math.isnan(v)) else v
+                           for v in values])
+
+
+def _table1(group: _Group) -> str:
+    """Table 1 of one strategy: per-stage rows, then its lifelong-metrics row."""
+    abilities = group.abilities
+    sr = np.array([r["sr_matrix"] for r in group.runs], dtype=float)  # [seeds, stages, abilities]
+    ds, srate = group.stage_values("driving_score"), group.stage_values("success_rate")
+    ma = group.stage_values("multi_ability_success_rate")
+    rows = []
+    for i in range(sr.shape[1]):
+        rows.append([_stage_label(group, i), _cells(ds[:, i]), _cells(srate[:, i]),
+                     *(_cells(sr[:, i, j]) for j in range(len(abilities))), _cells(ma[:, i])])
+    stages = _md_table(["After task", "DS", "SR", *abilities, "Multi-Ab Mean"], rows)
+    metrics = _md_table([title for _, title in METRIC_COLUMNS],
+                        [[_cells(group.metric(key)) for key, _ in METRIC_COLUMNS]])
+    return f"{stages}\n\nLifelong metrics:\n\n{metrics}"
+
+
+def _time_ratios(group: _Group, finetune: _Group | None) -> list[float | None]:
+    """Train wall time / finetune's (same seed when it ran, else finetune's mean), per seed."""
+    if finetune is None:
+        return []
+    base = {r["seed"]: (r.get("cost") or {}).get("train_wall_time_s") for r in finetune.runs}
+    present = [v for v in base.values() if v]
+    mean_base = float(np.mean(present)) if present else None
+    out = []
+    for r in group.runs:
+        t = (r.get("cost") or {}).get("train_wall_time_s")
+        b = base.get(r["seed"]) or mean_base
+        out.append(None if t is None or not b else t / b)
+    return out
+
+
+def _table2(groups: Sequence[_Group]) -> str:
+    """Table 2: one row per strategy with cost, lifelong metrics and overall metrics."""
+    finetune = {g.config: g for g in groups if g.strategy == "finetune"}
+    rows = []
+    for g in groups:
+        cost = [r.get("cost") or {} for r in g.runs]
+        name = f"{g.label} (upper bound)" if g.is_joint else g.label
+        rows.append([
+            name,
+            format_mean_ci([c.get("data_ratio") for c in cost], prefix="×"),
+            format_mean_ci(_time_ratios(g, finetune.get(g.config)), prefix="×"),
+            format_mean_ci([c.get("train_wall_time_s") for c in cost], digits=1),
+            *(_cells(g.metric(k)) for k in ("FR", "PFR", "FT", "BT")),
+            *(_cells(g.metric(k)) for k in ("avg_driving_score", "avg_success_rate",
+                                            "avg_multi_ability_success_rate")),
+            str(len(g.runs)),
+        ])
+    return _md_table(["Method", "Data", "Time", "Train time (s)", "FR ↓", "PFR ↓", "FT ↑", "BT ↑",
+                      "DS ↑", "SR ↑", "Multi-Ability ↑", "Seeds"], rows)
+
+
+def _ablation_table(groups: Sequence[_Group]) -> str | None:
+    """Table 3 (DeLL ablations present, after the finetune baseline), or None without ablations."""
+    if not any(g.strategy in ABLATION_ORDER[1:] for g in groups):
+        return None
+    keys = ("avg_driving_score", "avg_success_rate", "avg_multi_ability_success_rate", "FR",
+            "PFR", "BT", "FT")
+    rows = [[g.label, *(_cells(g.metric(k)) for k in keys), str(len(g.runs))]
+            for g in groups if g.strategy in ("finetune", *ABLATION_ORDER) and not g.is_joint]
+    return _md_table(["Method", "Avg DS ↑", "Avg SR ↑", "Avg Multi-Ab SR ↑", "FR ↓", "PFR ↓",
+                      "BT ↑", "FT ↑", "Seeds"], rows)
+
+
+def comparison_table(results_list) -> str:
+    """A compact plain-text comparison (one line per strategy) for printing in a terminal.
+
+    Args:
+        results_list: results dicts (each needs ``strategy``, ``seed`` and ``metrics``), run
+            directories, ``results.json`` paths, or a folder of runs.
+
+    Returns:
+        Aligned columns: strategy, seeds, FR, PFR, FT, BT, Avg DS, Avg SR, Avg MA-SR, each
+        ``mean ± 95% CI`` over seeds (``—`` where undefined).
+    """
+    if isinstance(results_list, (str, os.PathLike, Mapping)):
+        results_list = [results_list]
+    results: list[Mapping] = []
+    for item in results_list:
+        results.extend([item] if isinstance(item, Mapping) else _collect(item))
+    for r in results:
+        if "strategy" not in r or "seed" not in r:
+            raise ValueError("comparison_table needs 'strategy' and 'seed' in every results dict; "
+                             f"got keys {sorted(r)}")
+    label = _labeller(results)
+    groups: dict[str, list[Mapping]] = {}
+    for r in results:
+        groups.setdefault(label(r), []).append(r)
+    strategies = sorted(groups, key=lambda lbl: _rank(str(groups[lbl][0]["strategy"]),
+                                                      _config(groups[lbl][0]),
+                                                      groups[lbl][0]["strategy"] == "joint"))
+    header = ["strategy", "seeds", "FR", "PFR", "FT", "BT", "Avg DS", "Avg SR", "Avg MA-SR"]
+    keys = [k for k, _ in METRIC_COLUMNS]
+    table = [header] + [
+        [s, str(len(groups[s])),
+         *(_cells([(r.get("metrics") or {}).get(k) for r in groups[s]]) for k in keys)]
+        for s in strategies
+    ]
+    widths = [max(len(row[c]) for row in table) for c in range(len(header))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)).rstrip()
+                     for row in table)
+
+
+# ----------------------------------------------------------------------------------------- plots
+
+def _save(fig, path: Path) -> Path:
+    """Write ``fig`` as PNG to ``path`` atomically (temporary file in the folder, then rename)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    atomic_write(path, lambda f: f.write(buf.getvalue()))
+    return path
+
+
+def _figure(width: float, height: float):
+    """A matplotlib Figure on the Agg canvas (no pyplot, no global backend change)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _slug(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label).strip("_") or "run"
+
+
+def _plot_sr_matrix(group: _Group, plots: Path) -> Path:
+    sr = np.array([r["sr_matrix"] for r in group.runs], dtype=float).mean(axis=0)
+    fig = _figure(1.3 * sr.shape[1] + 2.5, 0.7 * sr.shape[0] + 1.8)
+    ax = fig.add_subplot()
+    im = ax.imshow(sr, vmin=0.0, vmax=100.0, cmap="viridis", aspect="auto")
+    for (i, j), v in np.ndenumerate(sr):
+        ax.text(j, i, f"{v:.1f}", ha="center", va="center", color="white" if v < 60 else "black",
+                fontsize=9)
+    ax.set_xticks(range(sr.shape[1]), group.abilities)
+    ax.set_yticks(range(sr.shape[0]), [_stage_label(group, i).replace("After ", "")
+                                       for i in range(sr.shape[0])])
+    ax.set_xlabel("evaluated ability")
+    ax.set_ylabel("after training on")
+    ax.set_title(f"SR (%) {group.label}, mean over {len(group.runs)} seed(s)")
+    fig.colorbar(im, ax=ax, label="SR (%)")
+    return _save(fig, plots / f"sr_matrix_{_slug(group.label)}.png")
+
+
+def _plot_per_stage(groups: Sequence[_Group], plots: Path) -> Path | None:
+    lifelong = [g for g in groups if not g.is_joint]
+    if not lifelong:
+        return None
+    fig = _figure(15, 4.2)
+    axes = fig.subplots(1, len(STAGE_PANELS))
+    ref = lifelong[0]
+    x = np.arange(1, len(ref.abilities) + 1)
+    for ax, (key, title) in zip(axes, STAGE_PANELS, strict=True):
+        for g in groups:
+            v = g.stage_values(key)
+            if g.is_joint:
+                ax.axhline(np.nanmean(v), ls="--", color="grey", label=f"{g.label} (upper bound)")
+                continue
+            mean, gx = np.nanmean(v, axis=0), np.arange(1, v.shape[1] + 1)
+            line, = ax.plot(gx, mean, marker="o", label=g.label)
+            if v.shape[0] > 1:
+                half = np.array([mean_ci(v[:, i])[1] for i in range(v.shape[1])])
+                ax.fill_between(gx, mean - half, mean + half, color=line.get_color(), alpha=0.15)
+        ax.set_xticks(x, [f"{i}\n{a}" for i, a in zip(x, ref.abilities, strict=True)])
+        ax.set_xlabel("after task")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    return _save(fig, plots / "per_stage.png")
+
+
+def _plot_knowledge_spaces(groups: Sequence[_Group], plots: Path) -> Path | None:
+    ks = [g for g in groups if any(s.get("knowledge_spaces") for r in g.runs for s in r["stages"])]
+    if not ks:
+        return None
+    fig = _figure(10, 4)
+    axes = fig.subplots(1, 2)
+    for ax, key in zip(axes, ("K_f", "K_t"), strict=True):
+        for g in ks:
+            v = np.array([[_num((s.get("knowledge_spaces") or {}).get(key)) for s in r["stages"]]
+                          for r in g.runs], dtype=float)
+            x = np.arange(1, v.shape[1] + 1)
+            ax.plot(x, np.nanmean(v, axis=0), marker="o", label=g.label)
+            ax.set_xticks(x, [f"{i + 1}\n{s.get('after_task', '')}"
+                              for i, s in enumerate(g.runs[0]["stages"])])
+        ax.set_title(f"{key} (knowledge-space size) per stage")
+        ax.set_xlabel("after task")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    return _save(fig, plots / "knowledge_spaces.png")
+
+
+def _artifact(group: _Group, key: str) -> tuple[dict | None, Path | None, str]:
+    """The first seed of ``group`` whose artifact ``key`` exists: (run, path, why-not note)."""
+    reasons = []
+    for r in group.runs:
+        name = (r.get("artifacts") or {}).get(key)
+        if not name:
+            continue
+        if "run_dir" not in r:
+            reasons.append(f"seed {r['seed']}: results given in memory, {name} cannot be located")
+            continue
+        path = Path(r["run_dir"]) / name
+        if path.is_file():
+            return r, path, ""
+        reasons.append(f"seed {r['seed']}: {path} missing")
+    return None, None, "; ".join(reasons) or f"no run recorded a {key} artifact"
+
+
+def _plot_tsne(group: _Group, plots: Path, max_points: int, perplexity: float,
+               max_iter: int) -> tuple[Path | None, str]:
+    run, path, why = _artifact(group, "fks_samples")
+    if path is None:
+        return None, why
+    with np.load(path) as z:
+        if "features" not in z or "ability" not in z:
+            return None, f"{path} lacks 'features' / 'ability' arrays"
+        features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"])
+    features = features.reshape(len(features), -1)
+    if len(features) != len(ability):
+        return None, f"{path}: {len(features)} features but {len(ability)} ability labels"
+    if len(features) < 5:
+        return None, f"{path}: only {len(features)} samples, too few for t-SNE"
+    rng = np.random.default_rng(0)
+    if len(features) > max_points:
+        keep = np.sort(rng.choice(len(features), size=max_points, replace=False))
+        features, ability = features[keep], ability[keep]
+    from sklearn.manifold import TSNE
+
+    p = float(min(perplexity, (len(features) - 1) / 3.0))
+    xy = TSNE(n_components=2, perplexity=p, init="pca", learning_rate="auto", max_iter=max_iter,
+              random_state=0).fit_transform(features)
+    fig = _figure(6.5, 5.5)
+    ax = fig.add_subplot()
+    names = group.abilities
+    for a in np.unique(ability):
+        m = ability == a
+        name = names[int(a)] if 0 <= int(a) < len(names) else "other"
+        ax.scatter(xy[m, 0], xy[m, 1], s=6, alpha=0.7, label=name)
+    ax.legend(fontsize=8, markerscale=2)
+    ax.set_title(f"t-SNE of FKS samples: {group.label} seed {run['seed']} ({len(xy)} points)")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return _save(fig, plots / f"fks_tsne_{_slug(group.label)}.png"), ""
+
+
+def _plot_anchors(group: _Group, plots: Path) -> tuple[Path | None, str]:
+    run, path, why = _artifact(group, "trajectory_anchors")
+    if path is None:
+        return None, why
+    with np.load(path) as z:
+        stages = sorted((int(k.split("_", 1)[1]), k) for k in z.files if re.fullmatch(r"stage_\d+", k))
+        if not stages:
+            return None, f"{path} holds no stage_<i> arrays"
+        last, key = stages[-1]
+        anchors = np.asarray(z[key], dtype=float)
+    if anchors.ndim != 3 or anchors.shape[-1] != 2:
+        return None, f"{path}: {key} has shape {anchors.shape}, expected [K, T, 2]"
+    fig = _figure(5, 6)
+    ax = fig.add_subplot()
+    for a in anchors:  # ego frame: x forward (up the page), y left (to the left)
+        ax.plot(np.r_[0.0, a[:, 1]], np.r_[0.0, a[:, 0]], lw=1, alpha=0.8)
+    ax.plot([0], [0], marker="^", color="black", ms=10, label="ego")
+    ax.invert_xaxis()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("y (m, left ←)")
+    ax.set_ylabel("x (m, forward)")
+    ability = group.abilities[last] if 0 <= last < len(group.abilities) else "?"
+    ax.set_title(f"{group.label} seed {run['seed']}: {len(anchors)} anchors after stage "
+                 f"{last + 1} ({ability})", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, plots / f"anchors_{_slug(group.label)}.png"), ""
+
+
+# ---------------------------------------------------------------------------------------- report
+
+def _where(results: Mapping, out_dir: Path) -> str:
+    """The run directory of ``results`` relative to the report (``(in memory)`` without one)."""
+    if "run_dir" not in results:
+        return "(in memory)"
+    try:
+        return Path(os.path.relpath(results["run_dir"], out_dir)).as_posix()
+    except ValueError:  # another drive
+        return str(results["run_dir"])
+
+
+def _reading(groups: Sequence[_Group], machine: str | None, out_dir: Path) -> str:
+    runs = sum(len(g.runs) for g in groups)
+    text = [
+        "## Reading this report", "",
+        "Success rates (SR) are in percent over fixed, seeded evaluation routes; the driving "
+        "score (DS) is route completion × infraction penalties. `SR[i][j]` is the success rate "
+        "on task j after training on task i. FR and PFR measure forgetting (lower is better), "
+        "FT and BT transfer (higher is better); ratios with a zero denominator are left out and a "
+        "metric with none left is —. Every number is the mean over seeds, with ± the 95% "
+        "Student-t confidence half-width when there is more than one seed. "
+        f"Note: {BT_NOTE}.", "",
+        f"Runs: {runs} in {len(groups)} group(s) (run directories relative to this report):", "",
+    ]
+    for g in groups:
+        dirs = ", ".join(f"seed {r['seed']}: `{_where(r, out_dir)}`" for r in g.runs)
+        versions = sorted({str((r.get("versions") or {}).get("dell-rl", "?")) for r in g.runs})
+        text.append(f"- **{g.label}** ({len(g.runs)} seed(s); dell-rl {', '.join(versions)}): {dirs}")
+    if machine:
+        text += ["", f"Machine: {machine}."]
+    return "\n".join(text)
+
+
+def write_report(run_dirs_or_results, out_dir: str | os.PathLike, title: str = "DeLL lifelong study",
+                 machine: str | None = None, tsne_max_points: int = 2000,
+                 tsne_perplexity: float = 30.0, tsne_max_iter: int = 1000) -> Path:
+    """Write ``out_dir/report.md`` and its plots under ``out_dir/plots/``.
+
+    Args:
+        run_dirs_or_results: a folder of runs (searched with :func:`find_runs`), run
+            directories, ``results.json`` paths, results dicts, or a list mixing those.
+        out_dir: where ``report.md`` and ``plots/`` go (created).
+        title: the report's heading.
+        machine: where the runs ran, e.g. ``f"{platform.processor()}, {os.cpu_count()} CPUs"``.
+        tsne_max_points: the FKS samples are subsampled to at most this many for t-SNE.
+        tsne_perplexity: t-SNE perplexity (lowered to ``(n-1)/3`` for small samples).
+        tsne_max_iter: t-SNE optimisation steps (at least 250).
+
+    Returns:
+        The path of ``report.md``.
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from dell_rl.study.report import write_report
+        >>> def run(strategy, seed, sr):
+        ...     stages = [{"after_task": a, "index": i, "driving_score": 70.0, "success_rate": 50.0,
+        ...                "multi_ability_success_rate": 50.0} for i, a in enumerate(["Merge", "TSign"])]
+        ...     return {"strategy": strategy, "seed": seed, "abilities": ["Merge", "TSign"],
+        ...             "sr_matrix": sr, "stages": stages, "metrics": {"FR": 50.0}}
+        >>> runs = [run("finetune", 0, [[80.0, 20.0], [40.0, 60.0]]),
+        ...         run("finetune", 1, [[60.0, 20.0], [40.0, 60.0]])]
+        >>> out = write_report(runs, tempfile.mkdtemp())
+        >>> text = out.read_text()
+        >>> "| After task 1 (Merge) | 70.00 ± 0.00 | 50.00 ± 0.00 | 70.00 ± 127.06 |" in text
+        True
+        >>> sorted(p.name for p in (out.parent / "plots").iterdir())
+        ['per_stage.png', 'sr_matrix_finetune.png']
+    """
+    if tsne_max_points < 5:
+        raise ValueError(f"tsne_max_points must be at least 5, got {tsne_max_points}")
+    if tsne_max_iter < 250:
+        raise ValueError(f"tsne_max_iter must be at least 250 (sklearn's minimum), got {tsne_max_iter}")
+    groups = _group(_collect(run_dirs_or_results))
+    out_dir = Path(out_dir)
+    plots = out_dir / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+
+    def link(path: Path, alt: str) -> str:
+        return f"![{alt}]({path.relative_to(out_dir).as_posix()})"
+
+    md = [f"# {title}", "", _reading(groups, machine, out_dir), "",
+          "## Strategies compared (Table 2 layout)", "", "Data: frames trained on / frames finetune sees; Time: train wall time / finetune's "
+          "(same seed).", "", _table2(groups), ""]
+    ablation = _ablation_table(groups)
+    md += ["## Ablations (Table 3 layout)", ""]
+    md += [ablation if ablation else "No ablation runs (dell-no-ffem / dell-no-tfem / dell-no-etd).", ""]
+
+    md += ["## Per-strategy results (Table 1 layout)", ""]
+    for g in groups:
+        md += [f"### {g.label} ({len(g.runs)} seed(s): {', '.join(str(s) for s in g.seeds)})", "",
+               _table1(g), "", link(_plot_sr_matrix(g, plots), f"SR matrix {g.label}"), ""]
+
+    md += ["## Figures", "", "### DS, SR and multi-ability SR per stage", ""]
+    per_stage = _plot_per_stage(groups, plots)
+    md += [link(per_stage, "per-stage metrics") if per_stage else
+           "Skipped: no lifelong (non-joint) runs.", ""]
+    md += ["### Knowledge-space sizes K_f, K_t per stage", ""]
+    ks = _plot_knowledge_spaces(groups, plots)
+    md += [link(ks, "knowledge spaces") if ks else
+           "Skipped: no run recorded knowledge_spaces (only DeLL-family models have them).", ""]
+
+    dell = [g for g in groups if g.is_dell_family]
+    md += ["### t-SNE of the fused knowledge-space samples", ""]
+    md += [] if dell else ["Skipped: no DeLL-family runs.", ""]
+    for g in dell:
+        path, why = _plot_tsne(g, plots, tsne_max_points, tsne_perplexity, tsne_max_iter)
+        md += [link(path, f"t-SNE {g.label}") if path else f"Skipped for {g.label}: {why}.", ""]
+    md += ["### Trajectory anchors after the last stage (ego frame, x forward)", ""]
+    md += [] if dell else ["Skipped: no DeLL-family runs.", ""]
+    for g in dell:
+        path, why = _plot_anchors(g, plots)
+        md += [link(path, f"anchors {g.label}") if path else f"Skipped for {g.label}: {why}.", ""]
+
+    report = out_dir / "report.md"
+    text = "\n".join(md).rstrip() + "\n"
+    atomic_write(report, lambda f: f.write(text.encode()))
+    return report
+

@@ -1,0 +1,93 @@
+"""Means over seeds with Student-t confidence intervals.
+
+A study runs each strategy with a few seeds; the report gives every number as
+``mean ± half_width`` where ``half_width = t_{(1+c)/2, n-1} · s / √n`` (``s`` the sample
+standard deviation, ``n`` the number of seeds, ``c`` the confidence).
+
+Example:
+    >>> from dell_rl.study.statistics import mean_ci, format_mean_ci
+    >>> mean, half = mean_ci([1.0, 2.0, 3.0])
+    >>> mean, round(half, 3)
+    (2.0, 2.484)
+    >>> format_mean_ci([1.0, 2.0, None, 3.0])
+    '2.00 ± 2.48'
+    >>> format_mean_ci([44.5]), format_mean_ci([None])
+    ('44.50', '—')
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+from scipy import stats
+
+__all__ = ["mean_ci", "format_mean_ci", "MISSING"]
+
+#: how a value that does not exist (no seeds, metric undefined) is printed
+MISSING = "—"
+
+
+def _present(values: Iterable[float | None]) -> np.ndarray:
+    """The non-``None`` entries of ``values`` as floats (all must be finite)."""
+    if isinstance(values, (str, bytes)):
+        raise ValueError(f"values must be a sequence of numbers, got the string {values!r}")
+    kept = [float(v) for v in values if v is not None]
+    bad = [v for v in kept if not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"values must be finite numbers (use None for a missing value); got {bad}")
+    return np.asarray(kept, dtype=np.float64)
+
+
+def mean_ci(values: Iterable[float | None], confidence: float = 0.95) -> tuple[float, float]:
+    """Mean and Student-t confidence half-width of ``values`` (``None`` entries skipped).
+
+    Args:
+        values: numbers, one per seed; ``None`` (a metric that is undefined for that seed)
+            is skipped.
+        confidence: two-sided confidence level in (0, 1).
+
+    Returns:
+        ``(mean, half_width)``. With one value the half-width is ``nan`` (a spread is not
+        defined from one sample); with no value both are ``nan``. Identical values give 0.
+
+    Example:
+        >>> from dell_rl.study.statistics import mean_ci
+        >>> mean_ci([5.0, 5.0])
+        (5.0, 0.0)
+        >>> mean_ci([7.0])
+        (7.0, nan)
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {confidence}")
+    a = _present(values)
+    n = a.size
+    if n == 0:
+        return math.nan, math.nan
+    mean = float(a.mean())
+    if n == 1:
+        return mean, math.nan
+    sd = float(a.std(ddof=1))
+    if sd == 0.0:
+        return mean, 0.0
+    t = float(stats.t.ppf(0.5 + confidence / 2.0, df=n - 1))
+    return mean, t * sd / math.sqrt(n)
+
+
+def format_mean_ci(values: Iterable[float | None], digits: int = 2, prefix: str = "",
+                   suffix: str = "", confidence: float = 0.95) -> str:
+    """``"mean ± half_width"`` (just ``"mean"`` for one value, :data:`MISSING` for none).
+
+    Example:
+        >>> from dell_rl.study.statistics import format_mean_ci
+        >>> format_mean_ci([1.3, 1.4], prefix="×")
+        '×1.35 ± 0.64'
+    """
+    mean, half = mean_ci(values, confidence)
+    if math.isnan(mean):
+        return MISSING
+    text = f"{prefix}{mean:.{digits}f}{suffix}"
+    if not math.isnan(half):
+        text += f" ± {half:.{digits}f}{suffix}"
+    return text
