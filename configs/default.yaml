@@ -26,3 +26,34 @@ model:
   dpmm_n_laps: 10
   dpmm_feature_projection_dim: 32
   size: default
+
+# data: dell_rl.study.DataConfig — 1% of the paper's frames, at least 600 per task
+# (EmgBrake 1840, TSign 1460, Merge 920, Overtake 780, GiveWay 600)
+data:
+  scale: 0.01
+  min_frames: 600
+  workers: 2
+  seed: 0
+
+# train: dell_rl.trainers.TrainConfig (paper §4.2 protocol, epochs scaled to a CPU)
+train:
+  batch_size: 32
+  epochs_aux: 1
+  epochs: 3
+  lr: 3.0e-4
+  lr_min: 3.0e-5
+  threads: 2
+  log_every: 20
+  refit:
+    max_points: 4000
+
+# eval: dell_rl.study.EvalConfig — fixed before any training; never tuned
+eval:
+  routes_per_ability: 5
+  seed: 0
+  workers: 2
+
+# strategies: each strategy's own knobs (dell_rl.lifelong)
+strategies:
+  er:
+    memory_frames: 1000

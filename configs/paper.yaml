@@ -26,3 +26,27 @@ model:
   dpmm_n_laps: 10
   dpmm_feature_projection_dim: 32
   size: paper
+
+# data: dell_rl.study.DataConfig — the paper's task sizes (184K / 146K / 92K / 78K / 11K frames)
+data:
+  scale: 1.0
+  min_frames: 600
+  workers: 8
+  seed: 0
+
+# train: dell_rl.trainers.TrainConfig — paper §4.2: 30 epochs per stage, 3e-4 → 3e-5
+train:
+  batch_size: 64
+  epochs_aux: 30
+  epochs: 30
+  lr: 3.0e-4
+  lr_min: 3.0e-5
+  device: auto
+  refit:
+    max_points: 20000
+
+# eval: dell_rl.study.EvalConfig
+eval:
+  routes_per_ability: 50
+  seed: 0
+  workers: 8

@@ -26,3 +26,38 @@ model:
   dpmm_n_laps: 10
   dpmm_feature_projection_dim: 32
   size: tiny
+
+# data: dell_rl.study.DataConfig — 150 frames per task (about one episode each)
+data:
+  scale: 0.0005
+  min_frames: 150
+  workers: 1
+  seed: 0
+  env:
+    observation:
+      bev_size: 32
+      max_objects: 8
+
+# train: dell_rl.trainers.TrainConfig
+train:
+  batch_size: 16
+  epochs_aux: 1
+  epochs: 2
+  lr: 3.0e-4
+  lr_min: 3.0e-5
+  threads: 1
+  log_every: 5
+  refit:
+    max_points: 500
+  fks_samples_per_task: 50
+
+# eval: dell_rl.study.EvalConfig — one route per ability after every task
+eval:
+  routes_per_ability: 1
+  seed: 0
+  workers: 1
+
+# strategies: each strategy's own knobs (dell_rl.lifelong)
+strategies:
+  er:
+    memory_frames: 100

@@ -8,6 +8,9 @@ Commands:
     dell eval      closed-loop evaluation of a policy on the seeded evaluation routes
     dell collect   expert rollouts into per-task storages (one ability, or all five)
     dell data      inspect task storages (``dell data info DIR``), MCAP export / import
+    dell lifelong  one lifelong run (a strategy, a seed) → RUN_DIR/results.json
+    dell benchmark strategies × seeds, resumable, one report with 95 % CIs
+    dell report    report.md and plots from run directories
 
 Example:
     >>> from dell_rl.cli import build_parser
@@ -184,11 +187,15 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
     which.add_argument("--ability", choices=ABILITIES, help="collect this ability")
     which.add_argument("--all", action="store_true",
                        help="collect every ability, in lifelong order, at --scale x the paper's sizes")
+    which.add_argument("--config", metavar="NAME|YAML",
+                       help="collect every task of a study config (its data: section: dir, sizes, "
+                            "workers, seed, env) — what `dell lifelong --config` trains on")
     p.add_argument("--frames", type=_positive_int, default=None, metavar="N",
                    help="frames of --ability (default: its paper size x --scale)")
     p.add_argument("--scale", type=float, default=0.05, metavar="F",
                    help="fraction of the paper's task sizes (184K/146K/92K/78K/11K frames; default 0.05)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset directory")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="dataset directory (required unless --config gives one)")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
                    help="collector processes; 1 collects in this process (default 1)")
     p.add_argument("--seed", type=int, default=0, metavar="S",
@@ -205,17 +212,32 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
         from dell_rl.collectors import collect_task, task_frames
         from dell_rl.data.storage import StorageError
 
-        if args.all and args.frames is not None:
+        if (args.all or args.config) and args.frames is not None:
             raise _CommandError("--frames applies to --ability; use --scale with --all")
         if not args.scale > 0:
             raise _CommandError(f"--scale must be > 0, got {args.scale}")
-        abilities = list(ABILITIES) if args.all else [args.ability]
-        env_config = _env_config(args.env_config)
+        if args.config:
+            from dell_rl.study.config import load_config
+
+            cfg = load_config(args.config)
+            abilities = list(cfg.abilities)
+            sizes = {a: cfg.data.frames(a) for a in abilities}
+            out = args.out or cfg.data_dir
+            env_config, workers, seed = dict(cfg.data.env), cfg.data.workers, cfg.data.seed
+            resume = True  # a study's storages are completed, never refused
+        else:
+            if args.out is None:
+                raise _CommandError("--out DIR is required with --ability / --all")
+            abilities = list(ABILITIES) if args.all else [args.ability]
+            sizes = {a: args.frames if args.frames is not None else task_frames(a, args.scale)
+                     for a in abilities}
+            out, env_config = args.out, _env_config(args.env_config)
+            workers, seed, resume = args.workers, args.seed, args.resume
         for ability in abilities:
-            frames = args.frames if args.frames is not None else task_frames(ability, args.scale)
+            frames = sizes[ability]
             try:
-                st = collect_task(ability, frames, args.out, workers=args.workers, seed=args.seed,
-                                  resume=args.resume, env_config=env_config,
+                st = collect_task(ability, frames, out, workers=workers, seed=seed,
+                                  resume=resume, env_config=env_config,
                                   progress=not args.no_progress, steps_per_batch=args.steps_per_batch)
             except StorageError as err:
                 raise _CommandError(str(err)) from None
@@ -322,3 +344,100 @@ def _size(n: int) -> str:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --- dell lifelong / benchmark / report ------------------------------------------------------
+def _study_errors():
+    from dell_rl.data.storage import StorageError
+    from dell_rl.trainers.checkpoint import CheckpointError
+
+    return (StorageError, CheckpointError, FileNotFoundError)
+
+
+@command("lifelong", "One lifelong run: train the five tasks in order, evaluate after each.")
+def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
+    p.add_argument("--config", default="default", metavar="NAME|YAML",
+                   help="study config: a name in configs/ (tiny, default, paper) or a YAML path")
+    p.add_argument("--strategy", default="dell", metavar="S",
+                   help="finetune, er, packnet, ewc, lwf, dell, dell-no-ffem, dell-no-tfem, "
+                        "dell-no-etd or joint (default dell)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="run seed (default 0)")
+    p.add_argument("--out", type=Path, default=None, metavar="RUN_DIR",
+                   help="run directory (default runs/<config>/<strategy>/seed_<N>)")
+    p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
+                   help="continue the run in RUN_DIR from its checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.lifelong import parse_strategies
+        from dell_rl.study.config import load_config
+        from dell_rl.study.protocol import run_lifelong
+        from dell_rl.study.report import comparison_table
+
+        (strategy,) = parse_strategies(args.strategy)
+        cfg = load_config(args.config)
+        if args.resume and args.out and args.resume != args.out:
+            raise _CommandError("give the run directory once: --resume RUN_DIR (or --out RUN_DIR)")
+        out = args.resume or args.out or Path("runs") / cfg.name / strategy / f"seed_{args.seed}"
+        try:
+            results = run_lifelong(cfg, strategy, args.seed, out, resume=args.resume is not None,
+                                   progress=not args.no_progress)
+        except _study_errors() as err:
+            raise _CommandError(str(err)) from None
+        print(comparison_table([results]))
+        print(f"wrote {out / 'results.json'}")
+        return 0
+
+    return run
+
+
+@command("benchmark", "Many lifelong runs (strategies x seeds), resumable, and one combined report.")
+def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
+    p.add_argument("--config", default="default", metavar="NAME|YAML", help="study config (default default)")
+    p.add_argument("--strategies", default="finetune,er,packnet,dell", metavar="S1,S2,...",
+                   help="comma-separated strategies (default finetune,er,packnet,dell)")
+    p.add_argument("--seeds", type=_positive_int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="benchmark directory (default runs/benchmark-<config>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.study.benchmark import run_benchmark
+        from dell_rl.study.config import load_config
+        from dell_rl.study.report import comparison_table, find_runs, load_results
+
+        cfg = load_config(args.config)
+        out = args.out or Path("runs") / f"benchmark-{cfg.name}"
+        try:
+            report = run_benchmark(cfg, args.strategies, args.seeds, out, progress=not args.no_progress)
+        except _study_errors() as err:
+            raise _CommandError(str(err)) from None
+        print(comparison_table([load_results(r) for r in find_runs(out)]))
+        print(f"report: {report}")
+        return 0
+
+    return run
+
+
+@command("report", "Write report.md and plots from run directories (results.json files).")
+def _report_command(p: argparse.ArgumentParser) -> Runner:
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN_DIR",
+                   help="run directories, or directories to search for results.json")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="where report.md goes")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.study.benchmark import machine_description
+        from dell_rl.study.report import comparison_table, find_runs, load_results, write_report
+
+        dirs = []
+        for r in args.runs:
+            found = [r] if (r / "results.json").exists() else find_runs(r)
+            if not found:
+                raise _CommandError(f"no results.json in or below {r}")
+            dirs += found
+        path = write_report(dirs, args.out, machine=machine_description())
+        print(comparison_table([load_results(d) for d in dirs]))
+        print(f"report: {path}")
+        return 0
+
+    return run

@@ -1,13 +1,33 @@
-"""dell_rl.study"""
+"""dell_rl.study: the lifelong protocol runner, the multi-seed benchmark, the report.
 
+* :func:`run_lifelong` — one run (a strategy, a seed) → ``RUN_DIR/results.json`` (``dell lifelong``);
+* :func:`run_benchmark` — strategies × seeds, resumable, one report (``dell benchmark``);
+* :func:`write_report` — ``report.md`` and plots from run directories (``dell report``);
+* :class:`StudyConfig` / :func:`load_config` — the typed study config (``configs/<name>.yaml``).
+"""
+
+from dell_rl.study.benchmark import machine_description, run_benchmark, run_dirs
+from dell_rl.study.config import DataConfig, EvalConfig, StudyConfig, config_path, load_config
+from dell_rl.study.protocol import RESULTS_FILE, open_tasks, run_lifelong
 from dell_rl.study.report import comparison_table, find_runs, load_results, write_report
 from dell_rl.study.statistics import format_mean_ci, mean_ci
 
 __all__ = [
+    "RESULTS_FILE",
+    "DataConfig",
+    "EvalConfig",
+    "StudyConfig",
     "comparison_table",
+    "config_path",
     "find_runs",
     "format_mean_ci",
+    "load_config",
     "load_results",
+    "machine_description",
     "mean_ci",
+    "open_tasks",
+    "run_benchmark",
+    "run_dirs",
+    "run_lifelong",
     "write_report",
 ]

@@ -46,6 +46,7 @@ from dell_rl.evaluation import evaluate
 from dell_rl.lifelong import Strategy, lifelong_metrics, make_strategy, summary
 from dell_rl.modules import BaselineModel, DeLLModel, make_model
 from dell_rl.study.config import StudyConfig, load_config
+from dell_rl.study.report import RESULTS_FILE as REPORT_RESULTS_FILE
 from dell_rl.trainers import (
     CHECKPOINT_FILE,
     CheckpointError,
@@ -61,7 +62,7 @@ __all__ = ["RESULTS_FILE", "open_tasks", "run_lifelong"]
 
 logger = logging.getLogger(__name__)
 
-RESULTS_FILE = "results.json"
+RESULTS_FILE = REPORT_RESULTS_FILE
 
 
 def open_tasks(cfg: StudyConfig) -> dict[str, TaskStorage]:

@@ -6,7 +6,12 @@ Example:
     (['aux', 'main'], ['main'])
 """
 
-from dell_rl.trainers.checkpoint import CHECKPOINT_FILE, CheckpointError, load_checkpoint, save_checkpoint
+from dell_rl.trainers.checkpoint import (
+    CHECKPOINT_FILE,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 from dell_rl.trainers.config import RefitConfig, TrainConfig
 from dell_rl.trainers.refit import (
     KnowledgeSpaceRefit,

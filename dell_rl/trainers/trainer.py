@@ -254,12 +254,12 @@ class LifelongTrainer:
                 frames += batch.numel()
                 self.global_step += 1
                 for k, v in losses.items():
-                    sums[k] = sums.get(k, 0.0) + float(v)
-                sums["loss"] = sums.get("loss", 0.0) + float(total)
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+                sums["loss"] = sums.get("loss", 0.0) + float(total.detach())
                 if self.logger is not None and self.global_step % self.cfg.log_every == 0:
                     for k, v in losses.items():
-                        self.logger.log_scalar(f"train/{k}", float(v), step=self.global_step)
-                    self.logger.log_scalar("train/loss", float(total), step=self.global_step)
+                        self.logger.log_scalar(f"train/{k}", float(v.detach()), step=self.global_step)
+                    self.logger.log_scalar("train/loss", float(total.detach()), step=self.global_step)
                     self.logger.log_scalar("train/lr", sched.get_last_lr()[0], step=self.global_step)
                 rate = frames / max(time.perf_counter() - t0, 1e-9)
                 bar.set_postfix(loss=f"{sums['loss'] / steps:.3f}", samples_s=f"{rate:.0f}", refresh=False)
