@@ -1,0 +1,142 @@
+"""The lifelong trainer on a tiny model and synthetic frames: stages, freezing, hooks, resume."""
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dell_rl.data import keys
+from dell_rl.lifelong import Stage, Strategy
+from dell_rl.modules import ModelConfig, make_model, semantic_grid_size
+from dell_rl.trainers import LifelongTrainer, TrainConfig
+
+SPEC = keys.ObservationSpec(bev_size=32, max_objects=8)
+
+
+def frames(n: int, task: int) -> TensorDict:
+    g = torch.Generator().manual_seed(task)
+    shapes = SPEC.shapes()
+    td = TensorDict({}, batch_size=[n])
+    for key in (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO):
+        td.set(key, torch.rand(n, *shapes[key], generator=g))
+    # two clusters of plans so the trajectory space has something to find
+    steps = torch.arange(1.0, keys.NUM_WAYPOINTS + 1)
+    wp = torch.stack([2.5 * steps, torch.zeros_like(steps)], -1).repeat(n, 1, 1)
+    wp[: n // 2, :, 1] += 0.8 * steps  # half the plans turn left
+    wp += 0.1 * torch.randn(n, keys.NUM_WAYPOINTS, 2, generator=g)
+    td.set(keys.EXPERT_WAYPOINTS, wp)
+    td.set(keys.EXPERT_TARGET_SPEED, torch.randint(keys.NUM_SPEED_CLASSES, (n,), generator=g))
+    h = semantic_grid_size(SPEC)
+    td.set(keys.AUX_BEV_SEMANTIC, torch.randint(len(keys.BEV_SEMANTIC_CLASSES), (n, h, h), generator=g))
+    td.set(keys.AUX_BOXES, torch.zeros(n, SPEC.max_objects, len(keys.BOX_FEATURES)))
+    td.set(keys.AUX_BOXES_MASK, torch.zeros(n, SPEC.max_objects, dtype=torch.bool))
+    td.set(keys.TASK, torch.full((n,), task, dtype=torch.long))
+    return td
+
+
+def model(arch: str = "baseline"):
+    torch.manual_seed(0)
+    return make_model(ModelConfig.from_size("tiny", architecture=arch), SPEC)
+
+
+CFG = TrainConfig(batch_size=8, epochs_aux=1, epochs=2, logger="none", threads=1)
+
+
+def snapshot(params):
+    return [p.detach().clone() for p in params]
+
+
+class Recorder(Strategy):
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def before_task(self, ctx):
+        self.calls.append(("before_task", ctx.index))
+
+    def before_stage(self, ctx, stage):
+        self.calls.append(("before_stage", stage.name))
+
+    def process_batch(self, ctx, batch, step):
+        self.calls.append(("batch", step))
+        return batch
+
+    def after_epoch(self, ctx, stage, epoch):
+        self.calls.append(("after_epoch", stage.name, epoch))
+
+    def after_task(self, ctx):
+        self.calls.append(("after_task", ctx.index))
+
+
+def test_task_one_two_stages_then_frozen_backbone_and_hook_order():
+    m = model()
+    rec = Recorder()
+    trainer = LifelongTrainer(m, rec, CFG, progress=False)
+    stats = trainer.train_task(0, "EmgBrake", frames(20, 0), [])
+    assert stats["stages"] == ["aux", "main"] and stats["frames_seen"] == 3 * 20
+    seq = [c for c in rec.calls if c[0] != "batch"]
+    assert seq == [("before_task", 0), ("before_stage", "aux"), ("after_epoch", "aux", 0),
+                   ("before_stage", "main"), ("after_epoch", "main", 0), ("after_epoch", "main", 1),
+                   ("after_task", 0)]
+    assert [c[1] for c in rec.calls if c[0] == "batch"] == list(range(9))  # 3 epochs x 3 batches
+    backbone = snapshot(m.backbone_parameters())
+    bn = [b.clone() for n, b in m.backbone.named_buffers() if "running_mean" in n]
+    head = snapshot(m.head_parameters())
+    trainer.train_task(1, "TSign", frames(20, 1), ["EmgBrake"])
+    assert all(torch.equal(a, b) for a, b in zip(backbone, m.backbone_parameters(), strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(
+        bn, [b for n, b in m.backbone.named_buffers() if "running_mean" in n], strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(head, m.head_parameters(), strict=True))
+
+
+def test_aux_stage_trains_only_the_perception():
+    class AuxOnly(Strategy):
+        def plan_task(self, ctx, stages):
+            return [Stage("aux", 1, aux_only=True)]
+
+    m = model()
+    heads = snapshot([*m.waypoint_head.parameters(), *m.speed_head.parameters()])
+    backbone = snapshot(m.backbone_parameters())
+    LifelongTrainer(m, AuxOnly(), CFG, progress=False).train_task(0, "EmgBrake", frames(16, 0), [])
+    assert all(torch.equal(a, b) for a, b in zip(
+        heads, [*m.waypoint_head.parameters(), *m.speed_head.parameters()], strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(backbone, m.backbone_parameters(), strict=True))
+
+
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_resume_from_an_epoch_checkpoint_gives_the_same_weights(arch):
+    data = frames(24, 0)
+    saved = []
+    m = model(arch)
+    LifelongTrainer(m, Strategy(), CFG, save_checkpoint=lambda p: saved.append(copy.deepcopy(p)),
+                    progress=False).train_task(0, "EmgBrake", data, [])
+    # checkpoints after aux epoch 0 and main epoch 0 (none after the task's last epoch)
+    assert [p["task_progress"]["stage"] for p in saved] == [1, 1]
+    assert [p["task_progress"]["epoch"] for p in saved] == [0, 1]
+    for ckpt in saved:
+        m2 = model(arch)
+        t2 = LifelongTrainer(m2, Strategy(), CFG, progress=False)
+        t2.load_state_dict(ckpt["trainer"])
+        t2.train_task(0, "EmgBrake", data, [], resume=ckpt["task_progress"])
+        for (name, a), b in zip(m.state_dict().items(), m2.state_dict().values(), strict=True):
+            if isinstance(a, torch.Tensor):
+                assert torch.equal(a, b), name
+
+
+def test_dell_refits_knowledge_spaces_between_epochs():
+    m = model("dell")
+    trainer = LifelongTrainer(m, Strategy(), CFG, progress=False)
+    stats = trainer.train_task(0, "EmgBrake", frames(40, 0), [])
+    assert stats["knowledge_spaces"]["K_t"] >= 1 and stats["knowledge_spaces"]["K_f"] >= 1
+    events = [e[0] for e in trainer.refit.events]
+    # TKS at the task's start; FKS at the main stage's start and after both its epochs
+    assert events == ["trajectory", "feature", "feature", "feature"]
+    trainer.train_task(1, "TSign", frames(40, 1), ["EmgBrake"])
+    events = [e[0] for e in trainer.refit.events[4:]]
+    assert events == ["trajectory", "feature"]  # frozen backbone: features refit once
+
+
+def test_a_task_needs_frames():
+    with pytest.raises(ValueError, match="at least 2"):
+        LifelongTrainer(model(), Strategy(), CFG, progress=False).train_task(0, "EmgBrake", frames(1, 0), [])
