@@ -6,8 +6,12 @@ replay), ``packnet``, ``ewc``, ``lwf``, ``dell`` and its ablations ``dell-no-ffe
 """
 
 from dell_rl.lifelong.dell import ABLATIONS, DeLL
+from dell_rl.lifelong.er import ExperienceReplay, ExperienceReplayConfig
+from dell_rl.lifelong.ewc import EWC, EWCConfig
 from dell_rl.lifelong.joint import Joint
+from dell_rl.lifelong.lwf import LwF, LwFConfig
 from dell_rl.lifelong.metrics import lifelong_metrics, summary
+from dell_rl.lifelong.packnet import PackNet, PackNetConfig, PackNetPolicy
 from dell_rl.lifelong.strategy import (
     Stage,
     Strategy,
@@ -21,6 +25,10 @@ from dell_rl.lifelong.strategy import (
 )
 
 register_strategy("finetune", Strategy)
+register_strategy("er", ExperienceReplay)
+register_strategy("packnet", PackNet)
+register_strategy("ewc", EWC)
+register_strategy("lwf", LwF)
 register_strategy("dell", DeLL)
 for _name, _switches in ABLATIONS.items():
     register_strategy(_name, DeLL, model_overrides=_switches)
@@ -28,8 +36,17 @@ register_strategy("joint", Joint)
 
 __all__ = [
     "ABLATIONS",
+    "EWC",
     "DeLL",
+    "EWCConfig",
+    "ExperienceReplay",
+    "ExperienceReplayConfig",
     "Joint",
+    "LwF",
+    "LwFConfig",
+    "PackNet",
+    "PackNetConfig",
+    "PackNetPolicy",
     "Stage",
     "Strategy",
     "StrategyConfig",

@@ -14,6 +14,11 @@ are never summed twice: ``det_heatmap``, ``det_offset``, ``det_size``, ``det_yaw
 
 The paper's first stage trains with the auxiliary losses only: set ``traj_coef`` and
 ``speed_coef`` to 0 (those terms are then not computed) or use ``aux_only=True``.
+
+With ``keep_outputs=True`` (or the attribute set later) the loss also writes the model's
+outputs (``model/waypoints``, ``model/target_speed_logits``, ...) into the *input* tensordict,
+with their autograd graph, so a distillation term (:class:`~dell_rl.lifelong.lwf.LwF`) can use
+the student's outputs without a second forward pass.
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class _DrivingLoss(LossModule):
         traj_coef: float = 1.0,
         speed_coef: float = 1.0,
         aux_only: bool = False,
+        keep_outputs: bool = False,
     ) -> None:
         if not isinstance(model, BaselineModel):
             raise TypeError(
@@ -91,6 +97,8 @@ class _DrivingLoss(LossModule):
         self.sem_coef, self.det_coef = float(sem_coef), float(det_coef)
         self.traj_coef = 0.0 if aux_only else float(traj_coef)
         self.speed_coef = 0.0 if aux_only else float(speed_coef)
+        #: write the model's outputs into the input tensordict (see the module docs)
+        self.keep_outputs = bool(keep_outputs)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -139,6 +147,9 @@ class _DrivingLoss(LossModule):
         t = self.tensor_keys
         with self.model_params.to_module(self.model):
             td = self.model(td)
+        if self.keep_outputs:
+            kept = td.select(*self.model.out_keys, strict=False)
+            tensordict.update(kept.reshape(tensordict.batch_size))
         out = {}
         aux_on = self.model.compute_aux
         if self.sem_coef or self.det_coef:
@@ -189,6 +200,7 @@ class BaselineLoss(_DrivingLoss):
         sem_coef, det_coef, traj_coef, speed_coef: multipliers of the four terms (a zero
             coefficient drops the term from the output).
         aux_only: the first stage of the paper's protocol: ``traj_coef = speed_coef = 0``.
+        keep_outputs: also write the model's outputs into the input tensordict.
 
     Examples:
         >>> import torch
@@ -221,7 +233,8 @@ class DeLLLoss(_DrivingLoss):
 
     Keyword Args:
         temperature: ``τ`` of ``Y_probs`` and ``Ŷ_probs`` (default: the model's).
-        sem_coef, det_coef, traj_coef, speed_coef, aux_only: as for :class:`BaselineLoss`.
+        sem_coef, det_coef, traj_coef, speed_coef, aux_only, keep_outputs: as for
+            :class:`BaselineLoss`.
 
     Examples:
         >>> import torch
