@@ -19,8 +19,12 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# The main job on the default config: collect the five task storages (data/default/), then one
+# lifelong run each of DeLL and the fine-tuning baseline (seed 0), the comparison table and the
+# report (runs/demo/report.md). Rerunning resumes: finished parts are read back.
 demo: $(STAMP)
-	$(VENV)/bin/dell eval --policy expert --routes-per-ability 20 --seed 0 --workers 2 --out runs/demo/expert_eval.json
+	$(VENV)/bin/dell collect --config default --no-progress
+	$(VENV)/bin/dell benchmark --config default --strategies finetune,dell --seeds 1 --out runs/demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check dell_rl tests benchmarks tools collectors
