@@ -45,7 +45,7 @@ train:
   threads: 2
   log_every: 20
   refit:
-    max_points: 4000
+    max_points: 1500
 
 # eval: dell_rl.study.EvalConfig — fixed before any training; never tuned
 eval:

@@ -224,6 +224,7 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
             sizes = {a: cfg.data.frames(a) for a in abilities}
             out = args.out or cfg.data_dir
             env_config, workers, seed = dict(cfg.data.env), cfg.data.workers, cfg.data.seed
+            perturbation = cfg.data.perturbation
             resume = True  # a study's storages are completed, never refused
         else:
             if args.out is None:
@@ -233,11 +234,12 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
                      for a in abilities}
             out, env_config = args.out, _env_config(args.env_config)
             workers, seed, resume = args.workers, args.seed, args.resume
+            perturbation = None
         for ability in abilities:
             frames = sizes[ability]
             try:
                 st = collect_task(ability, frames, out, workers=workers, seed=seed,
-                                  resume=resume, env_config=env_config,
+                                  resume=resume, env_config=env_config, perturbation=perturbation,
                                   progress=not args.no_progress, steps_per_batch=args.steps_per_batch)
             except StorageError as err:
                 raise _CommandError(str(err)) from None
@@ -366,6 +368,8 @@ def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
                    help="run directory (default runs/<config>/<strategy>/seed_<N>)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
                    help="continue the run in RUN_DIR from its checkpoint")
+    p.add_argument("--dagger", action="store_true",
+                   help="DAgger rounds during every task (the config's dagger: section, enabled)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     def run(args: argparse.Namespace) -> int:
@@ -376,6 +380,8 @@ def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
 
         (strategy,) = parse_strategies(args.strategy)
         cfg = load_config(args.config)
+        if args.dagger:
+            cfg = cfg.replace(dagger={"enabled": True})
         if args.resume and args.out and args.resume != args.out:
             raise _CommandError("give the run directory once: --resume RUN_DIR (or --out RUN_DIR)")
         out = args.resume or args.out or Path("runs") / cfg.name / strategy / f"seed_{args.seed}"

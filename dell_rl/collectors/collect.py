@@ -39,6 +39,7 @@ from tensordict.nn import TensorDictModule
 from tqdm.auto import tqdm
 
 from dell_rl.collectors.env_factory import EnvFactory, config_hash
+from dell_rl.collectors.perturbation import Perturbation, PerturbedExpert
 from dell_rl.data import keys
 from dell_rl.data.keys import ABILITIES
 from dell_rl.data.storage import StorageError, TaskStorage, read_meta
@@ -77,6 +78,7 @@ STORED_KEYS = (
     ("next", "reward"), ("next", "done"), ("next", "terminated"), ("next", "truncated"),
 )
 SOURCE_EXPERT, SOURCE_DAGGER = 0, 1
+_NEXT_OUTCOME = ("next", keys.OUTCOME)
 
 
 def task_frames(ability: str, scale: float = 1.0) -> int:
@@ -170,6 +172,7 @@ def collect_task(
     progress: bool = True,
     steps_per_batch: int = 200,
     headroom: int = DEFAULT_HEADROOM,
+    perturbation: Perturbation | Mapping | None = None,
 ) -> TaskStorage:
     """Collect at least ``frames`` expert frames of ``ability`` into ``<out_dir>/<ability>/``.
 
@@ -184,6 +187,9 @@ def collect_task(
         progress: show a progress bar with frames/s.
         steps_per_batch: env steps per worker between two commits.
         headroom: storage room past ``frames`` for the episode that crosses it.
+        perturbation: steering bursts on the executed expert action
+            (:class:`~dell_rl.collectors.perturbation.Perturbation`, or its mapping); the storage
+            records it and a resume must use the same.
 
     Returns:
         the opened :class:`~dell_rl.data.storage.TaskStorage`.
@@ -197,16 +203,30 @@ def collect_task(
         raise ValueError(f"seed must lie in [0, 64), got {seed}")
     env_config = dict(env_config or {})
     chash = config_hash(env_config)
+    if not isinstance(perturbation, Perturbation):
+        perturbation = Perturbation.from_dict(perturbation)
     root = Path(out_dir) / ability
     st = _open_or_create(root, ability, frames, headroom, env_config, chash, seed, resume)
+    recorded = st.meta.get("perturbation")
+    if st.meta["rounds"] and recorded != perturbation.to_dict() and not (recorded is None and not perturbation.active):
+        raise StorageError(
+            f"{root} was collected with perturbation {recorded}, now {perturbation.to_dict()}; "
+            "resume with the same data.perturbation or collect into a new directory"
+        )
+    if recorded is None:
+        st.update_meta(perturbation=perturbation.to_dict())
     if len(st) >= frames:
         logger.info("%s already holds %d >= %d frames", root, len(st), frames)
         if not st.meta["complete"]:
             st.update_meta(complete=True)
         return st
 
-    return _run_round(st, ability, frames, expert_policy(), "expert", workers, seed, env_config,
-                      progress, steps_per_batch)
+    if perturbation.active:
+        policy, source = PerturbedExpert(perturbation), "expert (perturbed)"
+    else:
+        policy, source = expert_policy(), "expert"
+    return _run_round(st, ability, frames, policy, source, workers, seed, env_config, progress,
+                      steps_per_batch)
 
 
 def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, workers: int,
@@ -214,7 +234,9 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     """One collection round into ``st`` until it holds ``frames`` frames.
 
     The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
-    learner); whole episodes are committed, tagged with the round number.
+    learner); whole episodes are committed, tagged with the round number. The round's record
+    in ``meta["rounds"]`` counts its episodes, their successes (closed-loop, from the env's
+    ``outcome``) and the frames the learner drove.
     """
     round_id = len(st.meta["rounds"])
     first_route = st.meta["next_route"]
@@ -230,13 +252,14 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                disable=not progress, dynamic_ncols=True)
     assembler = _EpisodeAssembler()
     t0, frames0, env_steps = time.perf_counter(), len(st), 0
+    episodes0, successes, learner_frames = st.meta["episodes"], 0, 0
     collector = _make_collector(factories, policy, steps_per_batch, seed)
     try:
         for batch in collector:
             batch = batch.reshape(-1)  # [workers, T] -> [workers * T], each worker's run contiguous
             env_steps += batch.shape[0]
             stored = STORED_KEYS + ((keys.SOURCE,) if keys.SOURCE in batch.keys() else ())
-            finished = assembler.add(batch.select(*stored, strict=True))
+            finished = assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True))
             if not finished:
                 continue
             chunk, eps = [], []
@@ -248,9 +271,12 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                     frames = len(st)  # done: no room left
                     break
                 n = len(ep_frames)
+                successes += int(ep_frames[_NEXT_OUTCOME][-1] == 1)
+                ep_frames = ep_frames.exclude(_NEXT_OUTCOME)
                 if keys.SOURCE not in ep_frames.keys():
                     ep_frames[keys.SOURCE] = torch.full((n,), SOURCE_EXPERT, dtype=torch.int64)
                 ep_frames[keys.ROUND] = torch.full((n,), round_id, dtype=torch.int64)
+                learner_frames += int((ep_frames[keys.SOURCE] == SOURCE_DAGGER).sum())
                 chunk.append(ep_frames)
                 eps.append((ep, train_seeds(ability, 1, start=ep)[0], n))
             if chunk:
@@ -265,8 +291,12 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
         bar.close()
     wall = time.perf_counter() - t0
     rounds = st.meta["rounds"]
+    episodes = st.meta["episodes"] - episodes0
     rounds[-1].update(finished=time.time(), wall_time=wall, frames=len(st) - frames0,
-                      env_steps=env_steps, frames_per_s=(len(st) - frames0) / max(wall, 1e-9))
+                      env_steps=env_steps, frames_per_s=(len(st) - frames0) / max(wall, 1e-9),
+                      episodes=episodes, successes=successes,
+                      success_rate=100.0 * successes / episodes if episodes else None,
+                      learner_frames=learner_frames)
     st.update_meta(rounds=rounds, complete=len(st) >= frames)
     return st
 

@@ -42,7 +42,7 @@ from dell_rl.data import keys
 __all__ = ["EnvFactory", "TrainingRoutes", "config_hash", "SCALAR_KEYS"]
 
 #: keys whose per-frame shape is ``[]`` (squeezed from GymWrapper's ``[1]``)
-SCALAR_KEYS = (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP)
+SCALAR_KEYS = (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP, keys.OUTCOME)
 
 
 def config_hash(env_config: Mapping | None) -> str:
@@ -58,6 +58,10 @@ def config_hash(env_config: Mapping | None) -> str:
 
 class TrainingRoutes(gym.Wrapper):
     """Resets on a fixed schedule of training routes and adds the provenance entries.
+
+    Provenance: ``task``, ``episode`` (the route index), ``step``, and ``outcome`` (-1 while the
+    episode runs; at its last step 1 if it ended in success, 0 otherwise — the collector reads
+    it from ``("next", "outcome")``; it is not stored).
 
     Route ``k`` of the schedule has index ``route_start + k * route_stride`` and reset seed
     ``train_seeds(ability, 1, start=index)[0]`` — never an evaluation seed. A seed passed to
@@ -86,16 +90,19 @@ class TrainingRoutes(gym.Wrapper):
         self.episode = -1
         self.t = 0
         scalar = spaces.Box(0, np.iinfo(np.int64).max, shape=(), dtype=np.int64)
+        outcome = spaces.Box(-1, 1, shape=(), dtype=np.int64)
         self.observation_space = spaces.Dict(
-            {**env.observation_space.spaces, keys.TASK: scalar, keys.EPISODE: scalar, keys.STEP: scalar}
+            {**env.observation_space.spaces, keys.TASK: scalar, keys.EPISODE: scalar, keys.STEP: scalar,
+             keys.OUTCOME: outcome}
         )
 
-    def _provenance(self, obs: dict) -> dict:
+    def _provenance(self, obs: dict, outcome: int = -1) -> dict:
         return {
             **obs,
             keys.TASK: np.asarray(self.task, dtype=np.int64),
             keys.EPISODE: np.asarray(self.episode, dtype=np.int64),
             keys.STEP: np.asarray(self.t, dtype=np.int64),
+            keys.OUTCOME: np.asarray(outcome, dtype=np.int64),
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -111,7 +118,8 @@ class TrainingRoutes(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self.t += 1
-        return self._provenance(obs), reward, terminated, truncated, info
+        outcome = int(bool(info.get("success", False))) if terminated or truncated else -1
+        return self._provenance(obs, outcome), reward, terminated, truncated, info
 
 
 class EnvFactory:

@@ -57,6 +57,7 @@ EPISODE = "episode"
 STEP = "step"
 SOURCE = "source"  # 0 = expert drove, 1 = learner drove (DAgger)
 ROUND = "round"  # collection round of a task storage (0 = the first expert collection)
+OUTCOME = "outcome"  # collection only, not stored: -1 while driving, 1 / 0 = the episode ended in success / not
 
 MODEL_FUSED = ("model", "fused")
 MODEL_WAYPOINTS = ("model", "waypoints")

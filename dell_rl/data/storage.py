@@ -316,6 +316,27 @@ class TaskStorage:
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
 
+    def rollback(self, meta: Mapping) -> None:
+        """Return to an earlier commit of this storage: ``meta`` is a ``meta.json`` it had.
+
+        Rows past the earlier commit stay on disk but are never read (they are overwritten by
+        the next append). A resumed run uses this to drop a collection round it is about to
+        redo, so the redone round sees the same routes and the storage the same frames.
+        """
+        meta = dict(meta)
+        n = int(meta.get("frames", -1))
+        ids = list(meta.get("episode_ids", []))
+        if (meta.get("ability") != self.ability or not 0 <= n <= len(self)
+                or self.meta["episode_ids"][: len(ids)] != ids):
+            raise StorageError(
+                f"{self.root}: the commit to roll back to is not an earlier state of this storage"
+            )
+        write_json_atomic(self.root / STORAGE_DIR / _TORCHRL_META,
+                          {"metadata": {}, "is_pytree": False, "len": n})
+        meta["updated"] = time.time()
+        write_json_atomic(self.root / META_FILE, meta)
+        self.meta = meta
+
     def update_meta(self, **fields) -> None:
         """Set top-level ``meta.json`` fields (not the frame bookkeeping) and commit."""
         bad = set(fields) & {"frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys",

@@ -7,6 +7,7 @@ Sections (every one optional, unknown keys rejected with the valid ones listed):
 * ``data:`` — :class:`DataConfig`: where the task storages live and how big they are;
 * ``train:`` — :class:`~dell_rl.trainers.TrainConfig`;
 * ``eval:`` — :class:`EvalConfig`: the fixed evaluation routes after every task;
+* ``dagger:`` — :class:`~dell_rl.trainers.dagger.DaggerConfig`: closed-loop refinement rounds;
 * ``strategies:`` — ``<strategy>: {...}``, each strategy's own knobs;
 * ``abilities:`` — the task order (default the paper's five).
 
@@ -18,7 +19,7 @@ Example:
     >>> StudyConfig.from_dict({"trian": {}})
     Traceback (most recent call last):
     ...
-    ValueError: unknown section(s) in the config: trian; valid sections: model, data, train, eval, strategies, abilities
+    ValueError: unknown section(s) in the config: trian; valid sections: model, data, train, eval, dagger, strategies, abilities
 """
 
 from __future__ import annotations
@@ -33,16 +34,18 @@ from typing import Any
 import yaml
 
 from dell_rl.collectors.collect import PAPER_FRAMES
+from dell_rl.collectors.perturbation import Perturbation
 from dell_rl.data.keys import ABILITIES, ObservationSpec, task_id
 from dell_rl.data.sections import section_from_dict, section_to_dict
 from dell_rl.envs.config import EnvConfig
 from dell_rl.lifelong import available_strategies, strategy_config_from_dict
 from dell_rl.modules import ModelConfig
 from dell_rl.trainers import TrainConfig
+from dell_rl.trainers.dagger import DaggerConfig
 
 __all__ = ["DataConfig", "EvalConfig", "StudyConfig", "config_path", "load_config"]
 
-_SECTIONS = ("model", "data", "train", "eval", "strategies", "abilities")
+_SECTIONS = ("model", "data", "train", "eval", "dagger", "strategies", "abilities")
 _REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
@@ -58,6 +61,9 @@ class DataConfig:
         workers: collector processes.
         seed: collection seed (selects the block of training routes).
         env: env config of every ability (its ``observation`` section sizes the model's input).
+        perturbation: steering bursts on the expert's executed action while collecting
+            (:class:`~dell_rl.collectors.perturbation.Perturbation`): recovery examples for the
+            learner; off by default.
     """
 
     dir: str | None = None
@@ -66,6 +72,7 @@ class DataConfig:
     workers: int = 2
     seed: int = 0
     env: dict = field(default_factory=dict)
+    perturbation: Perturbation = field(default_factory=Perturbation)
 
     def __post_init__(self) -> None:
         if not self.scale > 0 or self.min_frames < 2 or self.workers < 1:
@@ -112,6 +119,7 @@ class StudyConfig:
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     strategies: dict[str, dict] = field(default_factory=dict)
     abilities: tuple[str, ...] = tuple(ABILITIES)
 
@@ -128,6 +136,7 @@ class StudyConfig:
         data = section_from_dict(DataConfig, values.get("data"), "data")
         train = TrainConfig.from_dict(values.get("train"))
         ev = section_from_dict(EvalConfig, values.get("eval"), "eval")
+        dagger = DaggerConfig.from_dict(values.get("dagger"))
         strategies = dict(values.get("strategies") or {})
         for sname, section in strategies.items():
             if sname not in available_strategies():
@@ -142,7 +151,7 @@ class StudyConfig:
             raise ValueError(f"abilities must list at least two distinct abilities, got {list(abilities)}")
         if list(abilities) != sorted(abilities, key=task_id):
             raise ValueError(f"abilities must follow the lifelong order {', '.join(ABILITIES)}")
-        return cls(name, model, data, train, ev, strategies, abilities)
+        return cls(name, model, data, train, ev, dagger, strategies, abilities)
 
     def to_dict(self) -> dict[str, Any]:
         """The mapping :meth:`from_dict` rebuilds this config from."""
@@ -151,6 +160,7 @@ class StudyConfig:
             "data": section_to_dict(self.data),
             "train": self.train.to_dict(),
             "eval": section_to_dict(self.eval),
+            "dagger": self.dagger.to_dict(),
             "strategies": {k: dict(v or {}) for k, v in self.strategies.items()},
             "abilities": list(self.abilities),
         }
@@ -167,6 +177,7 @@ class StudyConfig:
         d = self.to_dict()
         d["data"].pop("workers")
         d["eval"].pop("workers")
+        d["dagger"].pop("workers")
         for k in ("logger", "log_every"):
             d["train"].pop(k)
         text = json.dumps(d, sort_keys=True, default=str)

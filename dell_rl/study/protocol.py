@@ -15,6 +15,7 @@ Run directory (``RUN_DIR``)::
 
     results.json              the run's results (schema in the README and dell_rl.study.report)
     checkpoint.pt             the latest checkpoint (resume with resume=True / --resume)
+    dagger/<ability>/         with a dagger: section, the run's DAgger frames (task storages)
     logs/                     torchrl logger output (CSV by default)
     eval/stage_<i>.json       every route of every evaluation
     fks_samples.npz           DeLL: fused features of sampled frames per task (for the t-SNE)
@@ -56,6 +57,7 @@ from dell_rl.trainers import (
     protocol_stages,
     save_checkpoint,
 )
+from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 from dell_rl.trainers.refit import sample_rows
 
 __all__ = ["RESULTS_FILE", "open_tasks", "run_lifelong"]
@@ -79,6 +81,13 @@ def open_tasks(cfg: StudyConfig) -> dict[str, TaskStorage]:
             raise StorageError(
                 f"{path} was collected with another env config than the config's data.env; "
                 f"collect into a new data.dir ({how})"
+            )
+        recorded = st.meta.get("perturbation")
+        wanted = cfg.data.perturbation
+        if (recorded or {}) != wanted.to_dict() and (recorded is not None or wanted.active):
+            raise StorageError(
+                f"{path} was collected with perturbation {recorded}, the config's "
+                f"data.perturbation is {wanted.to_dict()}; collect into a new data.dir ({how})"
             )
         if len(st) < 2:
             raise StorageError(f"{path} holds {len(st)} frames; {how}")
@@ -116,9 +125,13 @@ class _Run:
         self.hash = f"{cfg.hash()}-{strategy_name}-{self.seed}"
         self.storages = open_tasks(cfg)
         self.model = _model_for(cfg, self.strategy, self.seed)
+        self.dagger = (DaggerRounds(cfg.dagger, self.out / "dagger", cfg.data.env, self.seed)
+                       if cfg.dagger.enabled else None)
+        if self.dagger is not None:
+            round_epochs(cfg.dagger, cfg.train.epochs)  # a schedule that cannot run fails now
         self.trainer = LifelongTrainer(self.model, self.strategy, cfg.train, seed=self.seed,
                                        log_dir=self.out / "logs", save_checkpoint=self._save,
-                                       progress=progress)
+                                       dagger=self.dagger, progress=progress)
         self.state: dict[str, Any] = {"task": 0, "phase": "train", "stages": [], "sr": [], "ds": [],
                                       "train": [], "fks": [], "anchors": [], "started": time.time()}
 
@@ -152,7 +165,7 @@ class _Run:
             if self.state["phase"] == "train":
                 resume = task_progress if task_progress and task_progress["index"] == i else None
                 history = [a for a, _ in tasks[:i]]
-                stream = {a: d for a, d in tasks[:i + 1]}
+                stream = {a: self.dagger.aggregate(a, d) if self.dagger else d for a, d in tasks[:i]}
                 stats = self.trainer.train_task(i, ability, data, history, stream=stream, resume=resume)
                 self.state["train"].append(stats)
                 self._artifacts(i, ability, data)
@@ -228,7 +241,7 @@ class _Run:
             "wall_time_s": train_wall + eval_wall,
             "extra_memory_bytes": int(extra.get("extra_memory_bytes", 0)) + _memory_bytes(self.model),
             "params": sum(p.numel() for p in self.model.parameters()),
-            "dagger_frames": 0,
+            "dagger_frames": self.dagger.frames if self.dagger else 0,
             "strategy": {k: v for k, v in extra.items() if k not in ("extra_frames", "extra_memory_bytes")},
         }
         artifacts = {"fks_samples": None, "trajectory_anchors": None}
@@ -253,6 +266,8 @@ class _Run:
             "metrics": metrics,
             "cost": cost,
             "artifacts": artifacts,
+            "dagger": None if self.dagger is None else {
+                "config": self.cfg.dagger.to_dict(), "rounds": self.dagger.records},
         }
 
 

@@ -146,6 +146,11 @@ class KnowledgeSpaceRefit:
         if self.every_epoch and stage.train_backbone and not stage.aux_only:
             self.refit_features(index, data, generator)
 
+    def after_new_data(self, index: int, data, generator: torch.Generator) -> None:
+        """Refit both spaces on a task's grown data (after a DAgger round)."""
+        self.before_task(index, data, generator)
+        self.refit_features(index, data, generator)
+
     def after_task(self) -> None:
         if isinstance(self.model, DeLLModel):
             self.model.feature_space.end_task()

@@ -14,6 +14,9 @@ One task, top to bottom (:meth:`LifelongTrainer.train_task`)::
             strategy.after_epoch; refit.after_epoch; checkpoint
     strategy.after_task; refit.after_task (DPMMs freeze the task's summaries)
 
+With a ``dagger:`` section, DAgger rounds run after chosen main-stage epochs
+(:mod:`dell_rl.trainers.dagger`) and the following epochs train on the aggregate.
+
 Why a loop of our own and not ``torchrl.trainers.Trainer``: that trainer iterates a collector
 and checkpoints its modules, but it has no notion of stages with their own optimizer, of a
 frozen backbone, or of a position inside an offline epoch; an exact resume needs all three.
@@ -33,6 +36,7 @@ gradient to give).
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -48,6 +52,7 @@ from dell_rl.lifelong.strategy import Stage, Strategy, TaskContext
 from dell_rl.modules import BaselineModel, DeLLModel
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
 from dell_rl.trainers.config import TrainConfig
+from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 from dell_rl.trainers.refit import KnowledgeSpaceRefit
 
 __all__ = ["LifelongTrainer", "make_loss", "protocol_stages", "resolve_device"]
@@ -89,13 +94,15 @@ class LifelongTrainer:
         log_dir: where the torchrl logger writes (None: no logger).
         save_checkpoint: called with the trainer's checkpoint payload after every epoch and at
             the end of each task; the caller adds its own parts and writes it.
+        dagger: DAgger rounds to run during the main stage of every task
+            (:mod:`dell_rl.trainers.dagger`), or None.
         progress: show a tqdm bar (loss, samples/s).
     """
 
     def __init__(self, model: BaselineModel, strategy: Strategy, cfg: TrainConfig, *, seed: int = 0,
                  log_dir: str | Path | None = None,
                  save_checkpoint: Callable[[dict[str, Any]], None] | None = None,
-                 progress: bool = True) -> None:
+                 dagger: DaggerRounds | None = None, progress: bool = True) -> None:
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         self.model = model.to(self.device)
@@ -106,6 +113,9 @@ class LifelongTrainer:
         r = cfg.refit
         self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)
         self.save_checkpoint = save_checkpoint
+        self.dagger = dagger
+        if dagger is not None and strategy.joint:
+            raise ValueError("dagger applies to lifelong strategies; joint trains on fixed data")
         self.progress = progress
         self.logger = _make_logger(cfg.logger, log_dir)
         self.global_step = 0
@@ -119,6 +129,7 @@ class LifelongTrainer:
             "torch_rng": torch.get_rng_state(),
             "global_step": self.global_step,
             "refit_events": list(self.refit.events),
+            "dagger": None if self.dagger is None else self.dagger.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -127,6 +138,8 @@ class LifelongTrainer:
         torch.set_rng_state(state["torch_rng"])
         self.global_step = int(state["global_step"])
         self.refit.events = [tuple(e) for e in state["refit_events"]]
+        if self.dagger is not None:
+            self.dagger.load_state_dict(state["dagger"])
 
     # --- one task ------------------------------------------------------------------------------
     def train_task(self, index: int, ability: str, data, history: list[str], *,
@@ -144,8 +157,11 @@ class LifelongTrainer:
         """
         if len(data) < 2:
             raise ValueError(f"task {ability} has {len(data)} frames; a task needs at least 2")
+        expert = data
+        if self.dagger is not None:
+            data = self.dagger.aggregate(ability, expert)
         ctx = TaskContext(index, ability, data, self.model, self.loss, self.seed, self.device,
-                          list(history), {"stream": dict(stream or {})})
+                          list(history), {"stream": {**(stream or {}), ability: data}, "expert": expert})
         threads = torch.get_num_threads()
         if self.cfg.threads:
             torch.set_num_threads(self.cfg.threads)
@@ -170,10 +186,10 @@ class LifelongTrainer:
             self._configure(stage)
             params = [p for p in self.model.parameters() if p.requires_grad]
             opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
-            n_batches = _num_batches(len(ctx.data), self.cfg.batch_size)
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(
-                opt, T_max=max(1, stage.epochs * n_batches), eta_min=self.cfg.lr_min)
             resuming_stage = resume is not None and s_idx == prog["stage"] and prog["stage_state"]
+            t_max = (prog["stage_state"]["t_max"] if resuming_stage else
+                     max(1, stage.epochs * _num_batches(len(ctx.data), self.cfg.batch_size)))
+            sched = torch.optim.lr_scheduler.LambdaLR(opt, _Cosine(t_max, self.cfg.lr_min / self.cfg.lr))
             if resuming_stage:
                 opt.load_state_dict(prog["stage_state"]["optimizer"])
                 sched.load_state_dict(prog["stage_state"]["scheduler"])
@@ -189,12 +205,14 @@ class LifelongTrainer:
                 self._configure(stage)
                 self.strategy.after_epoch(ctx, stage, epoch)
                 self.refit.after_epoch(ctx.index, stage, ctx.data, ctx.generator(s_idx, epoch, 3))
+                self._dagger_round(ctx, stage, epoch)
                 self._log_epoch(ctx, stage, epoch, stats)
                 last = epoch + 1 == stage.epochs
                 prog.update(stage=s_idx + 1 if last else s_idx, epoch=0 if last else epoch + 1,
                             wall_time_s=time.perf_counter() - t_start,
                             stage_state=None if last else {"optimizer": opt.state_dict(),
-                                                           "scheduler": sched.state_dict()})
+                                                           "scheduler": sched.state_dict(),
+                                                           "t_max": t_max})
                 if not (last and s_idx + 1 == len(stages)):
                     self._checkpoint(ctx, prog)
         self.strategy.after_task(ctx)
@@ -210,6 +228,21 @@ class LifelongTrainer:
             "wall_time_s": time.perf_counter() - t_start,
             "knowledge_spaces": self.refit.sizes(),
         }
+
+    def _dagger_round(self, ctx: TaskContext, stage: Stage, epoch: int) -> None:
+        """A DAgger round after this epoch if the schedule says so; then train on the aggregate."""
+        if self.dagger is None or stage.name != "main":
+            return
+        schedule = round_epochs(self.dagger.cfg, stage.epochs)
+        done = self.dagger.rounds_done(ctx.ability)
+        if done >= len(schedule) or schedule[done] != epoch + 1:
+            return
+        policy = self.strategy.eval_policy(copy.deepcopy(self.model).cpu().eval())
+        self.dagger.run_round(ctx.ability, done, policy, progress=self.progress)
+        ctx.data = self.dagger.aggregate(ctx.ability, ctx.state["expert"])
+        ctx.state["stream"][ctx.ability] = ctx.data
+        self.refit.after_new_data(ctx.index, ctx.data, ctx.generator(100 + done))
+        self._configure(stage)
 
     def _checkpoint(self, ctx: TaskContext, prog: dict) -> None:
         if self.save_checkpoint is not None:
@@ -306,6 +339,18 @@ class LifelongTrainer:
         for name, value in self._coefs.items():
             setattr(self.loss, name, value)
         self.model.compute_aux = True
+
+
+class _Cosine:
+    """LR multiplier: cosine from 1 to ``floor`` over ``t_max`` steps, then ``floor`` (a stage
+    that grows its data with DAgger rounds runs past ``t_max`` at the floor)."""
+
+    def __init__(self, t_max: int, floor: float) -> None:
+        self.t_max, self.floor = int(t_max), float(floor)
+
+    def __call__(self, step: int) -> float:
+        frac = min(step / self.t_max, 1.0)
+        return self.floor + (1.0 - self.floor) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
 def _num_batches(n: int, batch_size: int) -> int:

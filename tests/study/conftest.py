@@ -21,5 +21,5 @@ def tiny_config(tmp_path_factory):
     cfg = load_config(path)
     for ability in cfg.abilities:
         collect_task(ability, cfg.data.frames(ability), cfg.data_dir, workers=1, seed=cfg.data.seed,
-                     env_config=cfg.data.env, progress=False)
+                     env_config=cfg.data.env, perturbation=cfg.data.perturbation, progress=False)
     return path

@@ -1,0 +1,51 @@
+"""DAgger rounds on the tiny config: expert labels at the states the learner drove to."""
+
+import dataclasses
+
+import torch
+
+from dell_rl.data import keys
+from dell_rl.data.storage import TaskStorage
+from dell_rl.lifelong import Strategy
+from dell_rl.modules import DrivingPolicy, ModelConfig, make_model
+from dell_rl.study.config import load_config
+from dell_rl.trainers import LifelongTrainer
+from dell_rl.trainers.dagger import DaggerConfig, DaggerRounds
+
+
+def test_a_round_labels_the_learners_states(tiny_config, tmp_path):
+    cfg = load_config(tiny_config)
+    torch.manual_seed(0)
+    model = make_model(ModelConfig.from_size("tiny", architecture="baseline"), cfg.data.observation)
+    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=60, beta=0.3), tmp_path, cfg.data.env)
+    rec = rounds.run_round("Merge", 0, DrivingPolicy(model.eval()), progress=False)
+    st = TaskStorage.open(tmp_path / "Merge")
+    frames = st[:]
+    source = frames[keys.SOURCE]
+    assert len(st) == rec["frames"] >= 60 and rec["beta"] == 0.3
+    assert rec["learner_frames"] == int((source == 1).sum()) > 0
+    assert set(frames[keys.ROUND].tolist()) == {0}
+    executed, expert = frames[keys.ACTION], frames[keys.EXPERT_ACTION]
+    assert torch.equal(executed[source == 0], expert[source == 0])  # the expert drove these
+    learner = executed[source == 1]
+    assert not torch.allclose(learner, expert[source == 1])  # the learner drove these...
+    assert torch.isfinite(frames[keys.EXPERT_WAYPOINTS][source == 1]).all()  # ...the expert labelled them
+    # the routes are training routes of the DAgger block, never the expert collection's
+    expert_eps = set(TaskStorage.open(cfg.data_dir / "Merge").episode_ids)
+    assert not expert_eps & set(st.episode_ids)
+    assert rec["episodes"] >= 1 and rec["success_rate"] is not None
+
+
+def test_trainer_trains_on_the_aggregate(tiny_config, tmp_path):
+    cfg = load_config(tiny_config)
+    torch.manual_seed(0)
+    model = make_model(ModelConfig.from_size("tiny", architecture="baseline"), cfg.data.observation)
+    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=60), tmp_path / "dagger", cfg.data.env)
+    expert = TaskStorage.open(cfg.data_dir / "Merge")
+    trainer = LifelongTrainer(model, Strategy(), dataclasses.replace(cfg.train, epochs=2),
+                              dagger=rounds, progress=False)
+    stats = trainer.train_task(0, "Merge", expert, [])
+    added = len(TaskStorage.open(tmp_path / "dagger" / "Merge"))
+    assert rounds.frames == added >= 60
+    # aux + main epoch 1 on the expert frames, main epoch 2 on expert + DAgger frames
+    assert stats["frames_seen"] == 2 * len(expert) + len(expert) + added
