@@ -71,6 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = argv
+    _log_to_stderr()
     try:
         return int(args.run(args) or 0)
     except (_CommandError, ValueError) as err:
@@ -80,6 +81,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # --- helpers ---------------------------------------------------------------------------------
 _version = dist_version
+
+
+def _log_to_stderr() -> None:
+    """dell-rl's INFO lines (per-epoch losses, refits, per-task results) on stderr."""
+    import logging
+
+    log = logging.getLogger("dell_rl")
+    if not log.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s", "%H:%M:%S"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
 
 
 def _env_config(text: str | None) -> dict:
