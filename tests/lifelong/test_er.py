@@ -12,14 +12,6 @@ from dell_rl.data.storage import TaskStorage
 from dell_rl.lifelong import ExperienceReplay, TaskContext, make_strategy
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the tiny model is faster on one thread than on shared cores
-    yield
-    torch.set_num_threads(threads)
-
-
 def light(n, task):
     return FrameSource(TensorDict({"x": torch.arange(n) + 1000 * task,
                                    keys.TASK: torch.full((n,), task)}, [n]))

@@ -12,14 +12,6 @@ from dell_rl.objectives import BaselineLoss
 SMALL = {"fisher_batches": 2, "batch_size": 4}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the tiny model is faster on one thread than on shared cores
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_config():
     s = make_strategy("ewc")
     assert isinstance(s, EWC)

@@ -19,14 +19,6 @@ from dell_rl.lifelong import LwF, make_strategy
 from dell_rl.objectives import BaselineLoss, total_loss
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the tiny model is faster on one thread than on shared cores
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_config():
     s = make_strategy("lwf")
     assert isinstance(s, LwF) and (s.cfg.alpha, s.cfg.temperature, s.cfg.waypoint_coef) == (1.0, 2.0, 1.0)

@@ -20,15 +20,6 @@ from dell_rl.lifelong import PackNet, PackNetPolicy, make_strategy
 from dell_rl.lifelong.packnet import RETRAIN_STAGE
 from dell_rl.objectives import BaselineLoss
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the tiny model is faster on one thread than on shared cores
-    yield
-    torch.set_num_threads(threads)
-
-
 #: single frames vs a batch of 4: float rounding only
 TOL = {"rtol": 1e-5, "atol": 1e-5}
 
