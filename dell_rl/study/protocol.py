@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import copy
 import io
+import json
 import logging
-import time
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +133,7 @@ class _Run:
                                        log_dir=self.out / "logs", save_checkpoint=self._save,
                                        dagger=self.dagger, progress=progress)
         self.state: dict[str, Any] = {"task": 0, "phase": "train", "stages": [], "sr": [], "ds": [],
-                                      "train": [], "fks": [], "anchors": [], "started": time.time()}
+                                      "train": [], "fks": [], "anchors": []}
 
     # --- checkpoints ---------------------------------------------------------------------------
     def _save(self, trainer_payload: dict[str, Any]) -> None:
@@ -308,8 +308,6 @@ def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out
     if resume and ckpt.exists():
         task_progress = run.restore()
         if done.exists() and run.state["task"] >= len(run.tasks()):
-            import json
-
             return json.loads(done.read_text())
     elif resume and done.exists():
         raise CheckpointError(f"{out} has results but no checkpoint to check them against")

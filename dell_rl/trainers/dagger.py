@@ -158,7 +158,7 @@ class DaggerRounds:
         commits = self.commits.get(ability, [])
         if len(commits) > round_index:
             raise RuntimeError(f"DAgger round {round_index} of {ability} already ran")
-        if commits and len(st) != commits[-1]["frames"] or not commits and len(st):
+        if (commits and len(st) != commits[-1]["frames"]) or (not commits and len(st)):
             # a round was interrupted after some commits: back to the last finished round
             if commits:
                 st.rollback(commits[-1])
