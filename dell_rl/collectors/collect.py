@@ -208,7 +208,7 @@ def collect_task(
     root = Path(out_dir) / ability
     st = _open_or_create(root, ability, frames, headroom, env_config, chash, seed, resume)
     recorded = st.meta.get("perturbation")
-    if st.meta["rounds"] and recorded != perturbation.to_dict() and not (recorded is None and not perturbation.active):
+    if st.meta["rounds"] and not perturbation.matches(recorded):
         raise StorageError(
             f"{root} was collected with perturbation {recorded}, now {perturbation.to_dict()}; "
             "resume with the same data.perturbation or collect into a new directory"

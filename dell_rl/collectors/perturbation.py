@@ -81,6 +81,11 @@ class Perturbation:
     def to_dict(self) -> dict:
         return section_to_dict(self)
 
+    def matches(self, recorded: Mapping[str, Any] | None) -> bool:
+        """Whether a storage whose ``meta["perturbation"]`` is ``recorded`` was collected with
+        this setting (a storage from before the field existed counts as unperturbed)."""
+        return (not self.active) if recorded is None else dict(recorded) == self.to_dict()
+
     def offset(self, episode: int, step: int) -> float:
         """The steering offset (rad) at ``step`` of ``episode`` (0 outside bursts)."""
         w, t = divmod(int(step), self.window)

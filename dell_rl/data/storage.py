@@ -316,24 +316,28 @@ class TaskStorage:
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
 
-    def rollback(self, meta: Mapping) -> None:
-        """Return to an earlier commit of this storage: ``meta`` is a ``meta.json`` it had.
+    def keep_rounds(self, n: int) -> None:
+        """Return to the commit before collection round ``n`` (keep rounds ``0..n-1``).
 
-        Rows past the earlier commit stay on disk but are never read (they are overwritten by
-        the next append). A resumed run uses this to drop a collection round it is about to
-        redo, so the redone round sees the same routes and the storage the same frames.
+        Rows of the dropped rounds stay on disk but are never read (the next append overwrites
+        them), and the route counter goes back to the dropped round's first route, so a redone
+        round drives the same routes. A resumed run uses this to drop a round it is about to
+        redo. Nothing happens when the storage has ``n`` rounds or fewer.
         """
-        meta = dict(meta)
-        n = int(meta.get("frames", -1))
-        ids = list(meta.get("episode_ids", []))
-        if (meta.get("ability") != self.ability or not 0 <= n <= len(self)
-                or self.meta["episode_ids"][: len(ids)] != ids):
-            raise StorageError(
-                f"{self.root}: the commit to roll back to is not an earlier state of this storage"
-            )
+        rounds = self.meta["rounds"]
+        if n >= len(rounds):
+            return
+        frames = int(rounds[n]["frames_before"])
+        lengths = self.meta["episode_lengths"]
+        k = int(np.searchsorted(np.cumsum([0, *lengths]), frames))
+        if sum(lengths[:k]) != frames:
+            raise StorageError(f"{self.root}: round {n} does not start at an episode boundary")
+        meta = {**self.meta, "frames": frames, "episodes": k,
+                "episode_ids": self.meta["episode_ids"][:k], "episode_lengths": lengths[:k],
+                "seeds": self.meta["seeds"][:k], "rounds": rounds[:n],
+                "next_route": int(rounds[n]["first_route"]), "updated": time.time()}
         write_json_atomic(self.root / STORAGE_DIR / _TORCHRL_META,
-                          {"metadata": {}, "is_pytree": False, "len": n})
-        meta["updated"] = time.time()
+                          {"metadata": {}, "is_pytree": False, "len": frames})
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
 

@@ -20,7 +20,6 @@ Example:
 
 from __future__ import annotations
 
-import bisect
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -121,6 +120,7 @@ class ConcatFrames:
         self.offsets = [0]
         for s in self.sources:
             self.offsets.append(self.offsets[-1] + len(s))
+        self._ends = torch.tensor(self.offsets[1:], dtype=torch.int64)
 
     def __len__(self) -> int:
         return self.offsets[-1]
@@ -129,7 +129,7 @@ class ConcatFrames:
         index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
         if index.numel() and (index.min() < 0 or index.max() >= len(self)):
             raise IndexError(f"index out of range for {len(self)} frames")
-        which = torch.tensor([bisect.bisect_right(self.offsets, int(i)) - 1 for i in index])
+        which = torch.bucketize(index, self._ends, right=True)
         parts, positions = [], []
         for k in which.unique().tolist():
             sel = (which == k).nonzero().reshape(-1)

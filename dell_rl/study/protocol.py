@@ -58,7 +58,7 @@ from dell_rl.trainers import (
     save_checkpoint,
 )
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
-from dell_rl.trainers.refit import sample_rows
+from dell_rl.trainers.refit import read_key, sample_rows
 
 __all__ = ["RESULTS_FILE", "open_tasks", "run_lifelong"]
 
@@ -84,7 +84,7 @@ def open_tasks(cfg: StudyConfig) -> dict[str, TaskStorage]:
             )
         recorded = st.meta.get("perturbation")
         wanted = cfg.data.perturbation
-        if (recorded or {}) != wanted.to_dict() and (recorded is not None or wanted.active):
+        if not wanted.matches(recorded):
             raise StorageError(
                 f"{path} was collected with perturbation {recorded}, the config's "
                 f"data.perturbation is {wanted.to_dict()}; collect into a new data.dir ({how})"
@@ -184,8 +184,7 @@ class _Run:
             g = torch.Generator().manual_seed(self.seed * 7919 + i)
             rows = sample_rows(len(data), n, g)
             feats = fused_features(self.model, data, rows).flatten(1).numpy().astype(np.float32)
-            tasks = torch.cat([data[rows[j:j + 256]].get(keys.TASK).reshape(-1)
-                               for j in range(0, len(rows), 256)]).numpy()
+            tasks = read_key(data, rows, keys.TASK).reshape(-1).numpy()
             abil = np.array([self.cfg.abilities.index(keys.ABILITIES[t]) if keys.ABILITIES[t] in
                              self.cfg.abilities else -1 for t in tasks], dtype=np.int64)
             self.state["fks"].append({"features": feats, "ability": abil,

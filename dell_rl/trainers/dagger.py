@@ -16,9 +16,9 @@ block of training routes that no expert collection of the same data seed uses
 Schedule: with ``rounds = R`` and ``E`` main-stage epochs, round ``r`` runs after epoch
 ``floor((r + 1) · E / (R + 1))`` (so every round's frames are trained on); ``R <= E - 1``.
 
-Resume: the checkpoint keeps the DAgger storages' commit records after every finished round;
-a resumed run rolls a storage back to them before redoing an interrupted round, so it collects
-the same routes and ends with the same frames.
+Resume: the checkpoint keeps the record of every finished round; a resumed run drops the
+rounds a storage holds beyond them (:meth:`~dell_rl.data.storage.TaskStorage.keep_rounds`), so
+a redone round collects the same routes and the run ends with the same frames.
 
 Example:
     >>> from dell_rl.trainers.dagger import DaggerConfig, round_epochs
@@ -124,8 +124,6 @@ class DaggerRounds:
         self.root = Path(root)
         self.env_config = dict(env_config or {})
         self.seed = int(seed)
-        #: ability -> the storage's meta.json after each finished round of that ability
-        self.commits: dict[str, list[dict]] = {}
         #: every finished round: ability, round, beta, frames, learner frames, success, wall time
         self.records: list[dict] = []
 
@@ -154,19 +152,10 @@ class DaggerRounds:
     # --- one round -----------------------------------------------------------------------------
     def run_round(self, ability: str, round_index: int, policy, progress: bool = True) -> dict:
         """Collect round ``round_index`` of ``ability`` with ``policy`` as the learner."""
+        if self.rounds_done(ability) != round_index:
+            raise RuntimeError(f"DAgger round {round_index} of {ability} is not the next round")
         st = self.storage(ability)
-        commits = self.commits.get(ability, [])
-        if len(commits) > round_index:
-            raise RuntimeError(f"DAgger round {round_index} of {ability} already ran")
-        if (commits and len(st) != commits[-1]["frames"]) or (not commits and len(st)):
-            # a round was interrupted after some commits: back to the last finished round
-            if commits:
-                st.rollback(commits[-1])
-            else:
-                st.rollback({**st.meta, "frames": 0, "episodes": 0, "episode_ids": [],
-                             "episode_lengths": [], "seeds": [], "rounds": [],
-                             "next_route": (DAGGER_ROUTE_BLOCK + self.seed % DAGGER_ROUTE_BLOCK)
-                             * ROUTES_PER_SEED})
+        st.keep_rounds(round_index)  # drop what an interrupted attempt at this round committed
         beta = self.cfg.beta_of(round_index)
         learner = copy.deepcopy(policy)
         t0 = time.perf_counter()
@@ -184,7 +173,6 @@ class DaggerRounds:
             "episodes": int(info.get("episodes", 0)), "success_rate": info.get("success_rate"),
             "wall_time_s": time.perf_counter() - t0,
         }
-        self.commits.setdefault(ability, []).append(dict(st.meta))
         self.records.append(record)
         logger.info("DAgger %s round %d (beta %.3f): %d frames, learner drove %d, success %s",
                     ability, round_index, beta, record["frames"], record["learner_frames"],
@@ -192,7 +180,7 @@ class DaggerRounds:
         return record
 
     def rounds_done(self, ability: str) -> int:
-        return len(self.commits.get(ability, []))
+        return sum(r["ability"] == ability for r in self.records)
 
     @property
     def frames(self) -> int:
@@ -201,13 +189,10 @@ class DaggerRounds:
 
     # --- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {"commits": copy.deepcopy(self.commits), "records": copy.deepcopy(self.records)}
+        return {"records": copy.deepcopy(self.records)}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self.commits = copy.deepcopy(dict(state["commits"]))
         self.records = copy.deepcopy(list(state["records"]))
-        for ability, commits in self.commits.items():
-            st = TaskStorage.open(self.root / ability)
-            if commits and len(st) != commits[-1]["frames"]:
-                st.rollback(commits[-1])
-
+        # drop rounds an interrupted run committed after this checkpoint
+        for meta in self.root.glob("*/meta.json"):
+            TaskStorage.open(meta.parent).keep_rounds(self.rounds_done(meta.parent.name))

@@ -39,7 +39,7 @@ from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel
 
 __all__ = ["KnowledgeSpaceRefit", "fused_features", "refit_feature_space", "refit_trajectory_space",
-           "sample_rows"]
+           "read_key", "sample_rows"]
 
 logger = logging.getLogger(__name__)
 _CHUNK = 256
@@ -52,7 +52,8 @@ def sample_rows(n: int, max_points: int, generator: torch.Generator) -> torch.Te
     return torch.randperm(n, generator=generator)[:max_points].sort().values
 
 
-def _read(data, rows: torch.Tensor, key) -> torch.Tensor:
+def read_key(data, rows: torch.Tensor, key) -> torch.Tensor:
+    """``data[rows][key]``, read in chunks so that only one chunk of whole frames is in memory."""
     return torch.cat([data[rows[i:i + _CHUNK]].get(key) for i in range(0, len(rows), _CHUNK)])
 
 
@@ -78,7 +79,7 @@ def refit_trajectory_space(model: DeLLModel, data, generator: torch.Generator,
                            max_points: int = 4000, n_laps: int | None = None) -> int:
     """Refit the TKS on expert waypoints of ``data``; returns the number of anchors."""
     rows = sample_rows(len(data), max_points, generator)
-    waypoints = _read(data, rows, keys.EXPERT_WAYPOINTS).float()
+    waypoints = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
     device = model.trajectory_space.means.device
     return model.trajectory_space.refit(waypoints.to(device), n_laps=n_laps)
 

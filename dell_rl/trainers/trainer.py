@@ -256,6 +256,7 @@ class LifelongTrainer:
         perm = torch.randperm(n, generator=ctx.generator(s_idx, epoch))
         n_batches = _num_batches(n, bs)
         wanted = list(dict.fromkeys([*self.loss.in_keys, keys.TASK]))
+        params = [p for g in opt.param_groups for p in g["params"]]
         frames = steps = 0
         sums: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -279,8 +280,7 @@ class LifelongTrainer:
                 total.backward()
                 self.strategy.after_backward(ctx)
                 if self.cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(
-                        [p for g in opt.param_groups for p in g["params"]], self.cfg.grad_clip)
+                    torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
                 opt.step()
                 sched.step()
                 steps += 1

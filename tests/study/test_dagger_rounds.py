@@ -49,3 +49,24 @@ def test_trainer_trains_on_the_aggregate(tiny_config, tmp_path):
     assert rounds.frames == added >= 60
     # aux + main epoch 1 on the expert frames, main epoch 2 on expert + DAgger frames
     assert stats["frames_seen"] == 2 * len(expert) + len(expert) + added
+
+
+def test_an_interrupted_round_is_redone_on_the_same_routes(tiny_config, tmp_path):
+    cfg = load_config(tiny_config)
+    torch.manual_seed(0)
+    model = make_model(ModelConfig.from_size("tiny", architecture="baseline"), cfg.data.observation)
+    dcfg = DaggerConfig(enabled=True, rounds=2, frames=40, beta=0.5)
+    first = DaggerRounds(dcfg, tmp_path, cfg.data.env)
+    first.run_round("Merge", 0, DrivingPolicy(model.eval()), progress=False)
+    state = first.state_dict()  # the checkpoint after round 0
+    first.run_round("Merge", 1, DrivingPolicy(model.eval()), progress=False)
+    done = TaskStorage.open(tmp_path / "Merge")
+    episodes, frames = done.episode_ids, done[:][keys.ACTION]
+    # resume from the checkpoint taken before round 1: round 1's frames are dropped, then redone
+    resumed = DaggerRounds(dcfg, tmp_path, cfg.data.env)
+    resumed.load_state_dict(state)
+    assert len(TaskStorage.open(tmp_path / "Merge")) == state["records"][0]["frames"]
+    resumed.run_round("Merge", 1, DrivingPolicy(model.eval()), progress=False)
+    again = TaskStorage.open(tmp_path / "Merge")
+    assert again.episode_ids == episodes
+    assert torch.equal(again[:][keys.ACTION], frames)
