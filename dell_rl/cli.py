@@ -10,6 +10,7 @@ Commands:
     dell data      inspect task storages (``dell data info DIR``), MCAP export / import
     dell lifelong  one lifelong run (a strategy, a seed) → RUN_DIR/results.json
     dell benchmark strategies × seeds, resumable, one report with 95 % CIs
+    dell dagger-study  DAgger vs plain imitation at equal expert-labelled frames, per ability
     dell report    report.md and plots from run directories
 
 Example:
@@ -433,6 +434,39 @@ def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
             raise _CommandError(str(err)) from None
         print(comparison_table([load_results(r) for r in find_runs(out)]))
         print(f"report: {report}")
+        return 0
+
+    return run
+
+
+@command("dagger-study", "DAgger vs plain imitation at equal expert-labelled frames, per ability.")
+def _dagger_study_command(p: argparse.ArgumentParser) -> Runner:
+    p.add_argument("--config", default="default", metavar="NAME|YAML",
+                   help="study config: its storages, train: and dagger: sections (default default)")
+    p.add_argument("--strategy", default="finetune", metavar="S",
+                   help="whose model both arms train (default finetune: the baseline model)")
+    p.add_argument("--seeds", type=_positive_int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
+    p.add_argument("--abilities", default=None, metavar="A,B", help="comma-separated (default the config's)")
+    p.add_argument("--routes", type=_positive_int, default=None, metavar="N",
+                   help="evaluation routes per ability (default the config's eval.routes_per_ability)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="study directory (default runs/dagger-<config>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.study.config import load_config
+        from dell_rl.study.dagger_study import markdown_table, run_dagger_study
+
+        cfg = load_config(args.config)
+        out = args.out or Path("runs") / f"dagger-{cfg.name}"
+        abilities = args.abilities.split(",") if args.abilities else None
+        try:
+            summary = run_dagger_study(cfg, args.seeds, out, strategy=args.strategy, abilities=abilities,
+                                       routes=args.routes, progress=not args.no_progress)
+        except _study_errors() as err:
+            raise _CommandError(str(err)) from None
+        print(markdown_table(summary))
+        print(f"wrote {out / 'dagger_study.json'}")
         return 0
 
     return run

@@ -31,7 +31,7 @@ from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
 
-__all__ = ["ConcatFrames", "TaskStream"]
+__all__ = ["ConcatFrames", "FramePrefix", "TaskStream"]
 
 
 class TaskStream:
@@ -138,3 +138,29 @@ class ConcatFrames:
         out = torch.cat(parts) if len(parts) > 1 else parts[0]
         order = torch.cat(positions).argsort()
         return out[order]
+
+
+class FramePrefix:
+    """The first ``frames`` frames of a frame source (``len`` + ``[index_tensor]``), read in place.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> head = FramePrefix(TensorDict({"x": torch.arange(10)}, [10]), 4)
+        >>> len(head), head[torch.tensor([3, 0])]["x"].tolist()
+        (4, [3, 0])
+    """
+
+    def __init__(self, source, frames: int):
+        if not 0 <= int(frames) <= len(source):
+            raise ValueError(f"FramePrefix: {frames} frames asked of a source holding {len(source)}")
+        self.source, self.frames = source, int(frames)
+
+    def __len__(self) -> int:
+        return self.frames
+
+    def __getitem__(self, index) -> TensorDictBase:
+        index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+        if index.numel() and (index.min() < 0 or index.max() >= self.frames):
+            raise IndexError(f"index out of range for {self.frames} frames")
+        return self.source[index]

@@ -60,7 +60,7 @@ from dell_rl.trainers import (
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 from dell_rl.trainers.refit import read_key, sample_rows
 
-__all__ = ["RESULTS_FILE", "open_tasks", "run_lifelong"]
+__all__ = ["RESULTS_FILE", "model_for", "open_tasks", "run_lifelong"]
 
 logger = logging.getLogger(__name__)
 
@@ -95,7 +95,8 @@ def open_tasks(cfg: StudyConfig) -> dict[str, TaskStorage]:
     return out
 
 
-def _model_for(cfg: StudyConfig, strategy: Strategy, seed: int) -> BaselineModel:
+def model_for(cfg: StudyConfig, strategy: Strategy, seed: int) -> BaselineModel:
+    """The strategy's model for the config's observation, initialised from ``seed``."""
     model_cfg = cfg.model.replace(architecture=strategy.architecture, **strategy.model_overrides)
     torch.manual_seed(seed)
     return make_model(model_cfg, cfg.data.observation)
@@ -124,7 +125,7 @@ class _Run:
         self.strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
         self.hash = f"{cfg.hash()}-{strategy_name}-{self.seed}"
         self.storages = open_tasks(cfg)
-        self.model = _model_for(cfg, self.strategy, self.seed)
+        self.model = model_for(cfg, self.strategy, self.seed)
         self.dagger = (DaggerRounds(cfg.dagger, self.out / "dagger", cfg.data.env, self.seed)
                        if cfg.dagger.enabled else None)
         if self.dagger is not None:
