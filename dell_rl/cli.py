@@ -307,7 +307,7 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
                 st = import_npz(args.src, args.storage, args.ability)
             else:
                 st = import_mcap(args.src, args.storage)
-                print(f"{st.ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")
+            print(f"{st.ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")
         except (StorageError, FileNotFoundError) as err:
             raise _CommandError(str(err)) from None
         return 0
