@@ -4,11 +4,13 @@ One run measures, per model (``baseline``, ``dell``) and size, in the same proce
 
 * ``forward_ms_batch1``: median latency of one driving forward pass (eval mode, no gradients,
   auxiliary heads off, as :class:`dell_rl.modules.DrivingPolicy` runs it), batch 1;
-* ``train_samples_per_s``: samples per second of a full training step (forward with the aux
-  heads, the model's loss of :mod:`dell_rl.objectives`, backward, Adam step);
+* ``train_samples_per_s``: samples per second of a full training step as the trainer runs it
+  (forward with the aux heads, the model's loss of :mod:`dell_rl.objectives`, backward, the
+  trainer's fused AdamW step), at the study's batch size (32) by default;
 * ``params``: parameter count;
 * ``peak_memory_mb``: peak memory of the training step (CUDA: ``max_memory_allocated``; CPU:
-  growth of the process' peak RSS over the run of that model, a coarse upper bound),
+  growth of the process' peak RSS over that model's warm-up, a coarse upper bound; the model
+  measured second reuses memory the first freed, so its CPU figure reads low),
 
 and the ratio of DeLL's training-step time to the baseline's (the issue asks for <= 1.3×).
 DeLL runs with ``--anchors`` active anchors in each knowledge space. The paper's reference
@@ -40,6 +42,7 @@ from tensordict import TensorDict
 from dell_rl.data import keys
 from dell_rl.modules import DeLLModel, ModelConfig, make_model
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
+from dell_rl.trainers import TrainConfig, make_optimizer
 
 PAPER = {"forward_ms_batch1": 26.29, "inference_memory_gb": 1.69}
 
@@ -68,69 +71,90 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bench(arch: str, size: str, args, device: torch.device) -> dict:
-    torch.manual_seed(0)
-    cfg = ModelConfig.from_size(size, architecture=arch)
-    model = make_model(cfg).to(device)
-    if isinstance(model, DeLLModel):
-        g = torch.Generator().manual_seed(0)
-        n_f = min(args.anchors, cfg.feature_anchors_max)
-        n_t = min(args.anchors, cfg.trajectory_anchors_max)
-        model.feature_space.set_anchors(torch.randn(n_f, cfg.fused_dim, generator=g))
-        model.trajectory_space.set_anchors(torch.randn(n_t, 10, 2, generator=g) * 5)
-        loss = DeLLLoss(model)
-    else:
-        loss = BaselineLoss(model)
-    params = sum(p.numel() for p in model.parameters())
-    data = synthetic_batch(args.batch_size, device)
-    one = synthetic_batch(1, device).select(*model.in_keys)
+class _Subject:
+    """One model of the comparison with its loss, optimizer and data, ready to be timed."""
 
-    # driving forward, batch 1
-    model.eval()
-    model.compute_aux = False
-    times = []
-    with torch.no_grad():
-        for i in range(args.warmup + args.forward_iters):
-            _sync(device)
+    def __init__(self, arch: str, size: str, args, device: torch.device) -> None:
+        torch.manual_seed(0)
+        cfg = ModelConfig.from_size(size, architecture=arch)
+        self.arch, self.size, self.device = arch, size, device
+        self.model = model = make_model(cfg).to(device)
+        if isinstance(model, DeLLModel):
+            g = torch.Generator().manual_seed(0)
+            n_f = min(args.anchors, cfg.feature_anchors_max)
+            n_t = min(args.anchors, cfg.trajectory_anchors_max)
+            model.feature_space.set_anchors(torch.randn(n_f, cfg.fused_dim, generator=g))
+            model.trajectory_space.set_anchors(torch.randn(n_t, 10, 2, generator=g) * 5)
+            self.loss = DeLLLoss(model)
+        else:
+            self.loss = BaselineLoss(model)
+        self.params = sum(p.numel() for p in model.parameters())
+        self.data = synthetic_batch(args.batch_size, device)
+        self.one = synthetic_batch(1, device).select(*model.in_keys)
+        self.opt = make_optimizer(self.loss.parameters(), TrainConfig())
+        self.forward_ms: list[float] = []
+        self.step_s: list[float] = []
+        self.peak_mb = 0.0
+
+    def forward(self, record: bool) -> None:
+        """One driving forward pass at batch 1 (eval mode, no aux heads, no gradients)."""
+        self.model.eval()
+        self.model.compute_aux = False
+        with torch.no_grad():
+            _sync(self.device)
             t = time.perf_counter()
-            model(one.clone())
-            _sync(device)
-            if i >= args.warmup:
-                times.append((time.perf_counter() - t) * 1000)
-    model.train()
-    model.compute_aux = True
-    forward_ms = statistics.median(times)
+            self.model(self.one.clone())
+            _sync(self.device)
+        if record:
+            self.forward_ms.append((time.perf_counter() - t) * 1000)
+        self.model.train()
+        self.model.compute_aux = True
 
-    # training step
-    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    rss0 = _peak_rss_mb()
-    step_times = []
-    for i in range(args.warmup + args.train_iters):
-        _sync(device)
+    def train_step(self, record: bool) -> None:
+        _sync(self.device)
         t = time.perf_counter()
-        out = loss(data)
-        opt.zero_grad(set_to_none=True)
+        out = self.loss(self.data)
+        self.opt.zero_grad(set_to_none=True)
         total_loss(out).backward()
-        opt.step()
-        _sync(device)
-        if i >= args.warmup:
-            step_times.append(time.perf_counter() - t)
-    step_s = statistics.median(step_times)
-    if device.type == "cuda":
-        peak = torch.cuda.max_memory_allocated(device) / 2**20
-    else:
-        peak = max(_peak_rss_mb() - rss0, 0.0)
-    return {
-        "model": arch,
-        "size": size,
-        "forward_ms_batch1": round(forward_ms, 3),
-        "train_step_ms": round(step_s * 1000, 2),
-        "train_samples_per_s": round(args.batch_size / step_s, 2),
-        "params": params,
-        "peak_memory_mb": round(peak, 1),
-    }
+        self.opt.step()
+        _sync(self.device)
+        if record:
+            self.step_s.append(time.perf_counter() - t)
+
+    def row(self, batch_size: int) -> dict:
+        step_s = statistics.median(self.step_s)
+        return {
+            "model": self.arch,
+            "size": self.size,
+            "forward_ms_batch1": round(statistics.median(self.forward_ms), 3),
+            "train_step_ms": round(step_s * 1000, 2),
+            "train_samples_per_s": round(batch_size / step_s, 2),
+            "params": self.params,
+            "peak_memory_mb": round(self.peak_mb, 1),
+        }
+
+
+def bench_size(size: str, args, device: torch.device) -> list[dict]:
+    """Baseline and DeLL at one size. Warm-up (and the memory reading) one model after the
+    other; then the timed forward passes and training steps alternate between the two models,
+    so a change of machine load hits both alike and the ratio stays meaningful."""
+    subjects = [_Subject(arch, size, args, device) for arch in ("baseline", "dell")]
+    for sub in subjects:
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        rss0 = _peak_rss_mb()
+        for _ in range(args.warmup):
+            sub.forward(record=False)
+            sub.train_step(record=False)
+        sub.peak_mb = (torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda"
+                       else max(_peak_rss_mb() - rss0, 0.0))
+    for _ in range(args.forward_iters):
+        for sub in subjects:
+            sub.forward(record=True)
+    for _ in range(args.train_iters):
+        for sub in subjects:
+            sub.train_step(record=True)
+    return [sub.row(args.batch_size) for sub in subjects]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,20 +163,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sizes", nargs="+", default=["default", "paper"], choices=["tiny", "default", "paper"])
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (stable numbers)")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=TrainConfig().batch_size)
     p.add_argument("--anchors", type=int, default=32, help="active anchors per knowledge space")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--forward-iters", type=int, default=20)
-    p.add_argument("--train-iters", type=int, default=5)
+    p.add_argument("--train-iters", type=int, default=10)
     args = p.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
     rows = []
     for size in args.sizes:
-        for arch in ("baseline", "dell"):
-            rows.append(bench(arch, size, args, device))
-            print(f"  measured {arch}/{size}", file=sys.stderr, flush=True)
+        rows += bench_size(size, args, device)
+        print(f"  measured {size}", file=sys.stderr, flush=True)
     ratios = {}
     for size in args.sizes:
         base = next(r for r in rows if r["size"] == size and r["model"] == "baseline")

@@ -62,7 +62,10 @@ class AnchorEmbedding(nn.Module):
 class PlanningLayer(nn.Module):
     """Pre-norm transformer layer: anchor self-attention, cross-attention to context, FFN.
 
-    ``forward(tokens [B, K, D], context [B, T, D]) -> (tokens, cross_attn [B, K, T])``.
+    ``forward(tokens [B or 1, K, D], context [B, T, D]) -> (tokens [B, K, D], cross_attn [B, K, T]
+    or None)``. Tokens of batch 1 (the first layer's: every sample starts from the same anchor
+    embeddings) run the self-attention once and are broadcast to the context's batch after it.
+    ``need_weights=False`` skips the head-averaged cross-attention weights (and returns None).
     """
 
     def __init__(self, dim: int, heads: int, ffn_ratio: int = 2, dropout: float = 0.0) -> None:
@@ -75,11 +78,12 @@ class PlanningLayer(nn.Module):
         )
 
     def forward(
-        self, tokens: torch.Tensor, context: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, tokens: torch.Tensor, context: torch.Tensor, need_weights: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         x = self.n1(tokens)
         tokens = tokens + self.self_attn(x, x, x, need_weights=False)[0]
-        upd, attn = self.cross_attn(self.n2(tokens), context, context, need_weights=True)
+        tokens = tokens.expand(context.shape[0], -1, -1)
+        upd, attn = self.cross_attn(self.n2(tokens), context, context, need_weights=need_weights)
         tokens = tokens + upd
         return tokens + self.ffn(self.n3(tokens)), attn
 
@@ -129,11 +133,11 @@ class EvolutionaryTrajectoryDecoder(nn.Module):
         b, k_max = traj.shape[0], anchors.shape[0]
         rows = mask.nonzero().squeeze(-1)
         act = anchors[rows].reshape(-1, _TRAJ).to(traj.dtype)  # [K, 20]
-        tokens = self.embed(act).unsqueeze(0).expand(b, -1, -1)
+        tokens = self.embed(act).unsqueeze(0)  # [1, K, D]: the same for every sample
         attn = None
-        for layer in self.layers:
-            tokens, attn = layer(tokens, traj)
-        tokens = self.norm(tokens)
+        for i, layer in enumerate(self.layers):
+            tokens, attn = layer(tokens, traj, need_weights=i == len(self.layers) - 1)
+        tokens = self.norm(tokens.expand(b, -1, -1))
         logits_a = self.logit_head(tokens).squeeze(-1)  # [B, K]
         offsets_a = self.offset_head(tokens) * OFFSET_SCALE_M  # [B, K, 20]
         cand_a = act.unsqueeze(0) + offsets_a

@@ -19,7 +19,13 @@ from dell_rl.trainers.refit import (
     refit_feature_space,
     refit_trajectory_space,
 )
-from dell_rl.trainers.trainer import LifelongTrainer, make_loss, protocol_stages, resolve_device
+from dell_rl.trainers.trainer import (
+    LifelongTrainer,
+    make_loss,
+    make_optimizer,
+    protocol_stages,
+    resolve_device,
+)
 
 __all__ = [
     "CHECKPOINT_FILE",
@@ -31,6 +37,7 @@ __all__ = [
     "fused_features",
     "load_checkpoint",
     "make_loss",
+    "make_optimizer",
     "protocol_stages",
     "refit_feature_space",
     "refit_trajectory_space",
