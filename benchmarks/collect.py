@@ -1,17 +1,22 @@
-"""Collection speed: frames/s of the raw env loop, the 1-worker and the 2-worker collector.
+"""Collection speed: env steps/s of the raw env loop, the 1-worker and the 2-worker collector.
 
 In one run, on one ability and the same env config:
 
 1. **raw**: a plain gymnasium loop over the registered env driven by its expert action, on the
-   same training routes the collector uses (``TrainingRoutes``), no TorchRL;
+   same training routes the collector uses (``TrainingRoutes``), no TorchRL; run before and
+   after the collectors (their mean is the reference, their spread shows the machine's drift);
 2. **1 worker**: ``collect_task(..., workers=1)`` into a fresh task storage (TorchRL
    ``Collector``, episode assembly, memmap writes and commits included);
 3. **2 workers**: the same with ``workers=2`` (``MultiSyncCollector``, spawn).
 
-Rates count committed frames over the collection's wall time; the collector runs include their
-construction (the spawn of 2 workers costs a few seconds), so use ``--frames`` of a few
-thousand for steady-state numbers. Targets (issue 3, on 2 cores): 2 workers >= 1.7x one worker,
-collector overhead over the raw loop <= 10%.
+For each collector run the round record of the storage gives ``steady_env_steps_per_s`` (env
+steps after the first batch over the time after it: the throughput the collection runs at),
+``startup_s`` (until the first batch: worker spawn, imports, env construction, the first batch
+of steps; a few seconds with spawn workers, paid once per ``collect_task`` call) and
+``frames_per_s`` (committed frames over the whole wall time, startup and the dropped partial
+episodes at the end included: what a user sees for that many frames). The targets (issue 3,
+on 2 cores) are about the steady state: 2 workers >= 1.7x one worker, collector overhead over
+the raw loop <= 10%.
 
 Usage::
 
@@ -48,13 +53,18 @@ def raw_loop(ability: str, frames: int, env_config: dict) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def collector_rate(ability: str, frames: int, workers: int, env_config: dict) -> float:
+def collector_run(ability: str, frames: int, workers: int, env_config: dict) -> dict:
+    """One ``collect_task`` into a temporary storage: its round record's speed figures."""
     from dell_rl.collectors import collect_task
 
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         st = collect_task(ability, frames, d, workers=workers, progress=False, env_config=env_config)
-        return len(st) / (time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        rec = st.meta["rounds"][-1]
+        return {"frames": len(st), "env_steps": rec["env_steps"], "wall_s": wall,
+                "frames_per_s": len(st) / wall, "startup_s": rec["startup_s"],
+                "steady_env_steps_per_s": rec["steady_env_steps_per_s"]}
 
 
 def main() -> None:
@@ -69,15 +79,23 @@ def main() -> None:
     for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(k, "1")
     res = {"ability": args.ability, "frames": args.frames, "cpus": os.cpu_count()}
-    res["raw"] = raw_loop(args.ability, args.frames, env_config)
-    res["workers_1"] = collector_rate(args.ability, args.frames, 1, env_config)
-    res["workers_2"] = collector_rate(args.ability, args.frames, 2, env_config)
-    res["speedup_2_over_1"] = res["workers_2"] / res["workers_1"]
-    res["overhead_1_over_raw"] = 1 - res["workers_1"] / res["raw"]
-    print(f"{args.ability}, {args.frames} frames, {res['cpus']} CPUs")
-    print(f"  raw env loop   {res['raw']:8.1f} frames/s")
-    print(f"  1 worker       {res['workers_1']:8.1f} frames/s  (overhead {res['overhead_1_over_raw']:+.1%}; target <= 10%)")
-    print(f"  2 workers      {res['workers_2']:8.1f} frames/s  ({res['speedup_2_over_1']:.2f}x; target >= 1.7x)")
+    raw_before = raw_loop(args.ability, args.frames, env_config)
+    res["workers_1"] = collector_run(args.ability, args.frames, 1, env_config)
+    res["workers_2"] = collector_run(args.ability, args.frames, 2, env_config)
+    raw_after = raw_loop(args.ability, args.frames, env_config)
+    res["raw"] = {"before": raw_before, "after": raw_after, "mean": (raw_before + raw_after) / 2}
+    one, two, raw = res["workers_1"], res["workers_2"], res["raw"]["mean"]
+    res["speedup_2_over_1"] = two["steady_env_steps_per_s"] / one["steady_env_steps_per_s"]
+    res["overhead_1_over_raw"] = 1 - one["steady_env_steps_per_s"] / raw
+    res["speedup_2_over_1_whole_run"] = two["frames_per_s"] / one["frames_per_s"]
+    print(f"{args.ability}, {args.frames} frames, {res['cpus']} CPUs (env steps/s; whole run: committed frames/s)")
+    print(f"  raw env loop   {raw:8.1f}  (before {raw_before:.1f}, after {raw_after:.1f})")
+    for name, r in (("1 worker ", one), ("2 workers", two)):
+        print(f"  {name}      {r['steady_env_steps_per_s']:8.1f}  startup {r['startup_s']:5.1f} s, "
+              f"whole run {r['frames_per_s']:6.1f} frames/s ({r['frames']} frames in {r['wall_s']:.1f} s)")
+    print(f"  overhead of 1 worker over raw: {res['overhead_1_over_raw']:+.1%} (target <= 10%)")
+    print(f"  2 workers / 1 worker: {res['speedup_2_over_1']:.2f}x steady (target >= 1.7x), "
+          f"{res['speedup_2_over_1_whole_run']:.2f}x whole run")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=1)

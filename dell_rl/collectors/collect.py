@@ -236,7 +236,10 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
     learner); whole episodes are committed, tagged with the round number. The round's record
     in ``meta["rounds"]`` counts its episodes, their successes (closed-loop, from the env's
-    ``outcome``) and the frames the learner drove.
+    ``outcome``) and the frames the learner drove, and its speed: ``frames_per_s`` (committed
+    frames over the whole wall time), ``startup_s`` (until the first batch: process spawn, env
+    construction, the first ``steps_per_batch`` steps) and ``steady_env_steps_per_s`` (env
+    steps after the first batch over the time after it).
     """
     round_id = len(st.meta["rounds"])
     first_route = st.meta["next_route"]
@@ -253,11 +256,14 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     assembler = _EpisodeAssembler()
     t0, frames0, env_steps = time.perf_counter(), len(st), 0
     episodes0, successes, learner_frames = st.meta["episodes"], 0, 0
+    first_batch = None  # (time, env steps) when the first batch arrived: the end of the startup
     collector = _make_collector(factories, policy, steps_per_batch, seed)
     try:
         for batch in collector:
             batch = batch.reshape(-1)  # [workers, T] -> [workers * T], each worker's run contiguous
             env_steps += batch.shape[0]
+            if first_batch is None:
+                first_batch = (time.perf_counter(), env_steps)
             stored = STORED_KEYS + ((keys.SOURCE,) if keys.SOURCE in batch.keys() else ())
             finished = assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True))
             if not finished:
@@ -289,11 +295,16 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     finally:
         collector.shutdown()
         bar.close()
-    wall = time.perf_counter() - t0
+    t_end = time.perf_counter()
+    wall = t_end - t0
     rounds = st.meta["rounds"]
     episodes = st.meta["episodes"] - episodes0
+    startup = (first_batch[0] - t0) if first_batch else wall
+    steady = ((env_steps - first_batch[1]) / (t_end - first_batch[0])
+              if first_batch and t_end > first_batch[0] and env_steps > first_batch[1] else None)
     rounds[-1].update(finished=time.time(), wall_time=wall, frames=len(st) - frames0,
                       env_steps=env_steps, frames_per_s=(len(st) - frames0) / max(wall, 1e-9),
+                      startup_s=startup, steady_env_steps_per_s=steady,
                       episodes=episodes, successes=successes,
                       success_rate=100.0 * successes / episodes if episodes else None,
                       learner_frames=learner_frames)

@@ -97,6 +97,10 @@ class TestCollectTask:
                           steps_per_batch=64)
         st = _assert_consistent(tmp_path / "Merge")
         assert len(st) >= 300 and st.meta["rounds"][0]["workers"] == 2
+        rec = st.meta["rounds"][0]
+        # the speed record: startup until the first batch, steady rate after it
+        assert 0 < rec["startup_s"] < rec["wall_time"] and rec["steady_env_steps_per_s"] > 0
+        assert rec["env_steps"] >= len(st)
 
 
 def test_kill_then_resume(tmp_path):
