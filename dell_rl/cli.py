@@ -267,7 +267,7 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
 
 
 # --- dell data -------------------------------------------------------------------------------
-@command("data", "Inspect task storages; convert them to and from MCAP.")
+@command("data", "Inspect task storages; convert them to and from MCAP and Minari, import NPZ episodes.")
 def _data_command(p: argparse.ArgumentParser) -> Runner:
     sub = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
     info = sub.add_parser("info", help="frames, episodes, keys (shapes, dtypes), ability, disk size",
@@ -289,6 +289,21 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
     npz.add_argument("src", type=Path, metavar="NPZ_DIR")
     npz.add_argument("storage", type=Path, metavar="STORAGE_DIR")
     npz.add_argument("--ability", required=True, choices=ABILITIES)
+    mex = sub.add_parser("export-minari", help="write a task storage as a Minari dataset (HDF5)",
+                         description="Write a task storage as the Minari dataset OUT_DIR/DATASET_ID "
+                                     "(data/main_data.hdf5 + metadata.json; see dell_rl.data.minari_io).")
+    mex.add_argument("storage", type=Path, metavar="STORAGE_DIR")
+    mex.add_argument("out", type=Path, metavar="OUT_DIR")
+    mex.add_argument("--dataset-id", default=None, metavar="ID", help="Minari dataset id (default dell-<ability>-v0)")
+    mim = sub.add_parser("import-minari", help="a Minari dataset -> a task storage",
+                         description="Convert a Minari dataset (its directory, data/ directory or main_data.hdf5) "
+                                     "into a task storage; see dell_rl.data.minari_io for the key mapping.")
+    mim.add_argument("src", type=Path, metavar="SRC")
+    mim.add_argument("storage", type=Path, metavar="STORAGE_DIR")
+    mim.add_argument("--ability", required=True, choices=ABILITIES)
+    mim.add_argument("--key-map", default=None, metavar="JSON",
+                     help='contract key -> path in an episode group, e.g. \'{"obs/bev": "observations/camera_bev"}\' '
+                          "(inline JSON or a .json file)")
 
     def run(args: argparse.Namespace) -> int:
         if args.data_command == "info":
@@ -301,18 +316,44 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
                 files = export_mcap(args.storage, args.out, per=args.per)
                 print(f"wrote {len(files)} MCAP file(s) to {args.out}")
                 return 0
+            if args.data_command == "export-minari":
+                from dell_rl.data.minari_io import export_minari
+
+                print(f"wrote Minari dataset {export_minari(args.storage, args.out, dataset_id=args.dataset_id)}")
+                return 0
             if args.data_command == "import-npz":
                 from dell_rl.data.npz_io import import_npz
 
                 st = import_npz(args.src, args.storage, args.ability)
+            elif args.data_command == "import-minari":
+                from dell_rl.data.minari_io import import_minari
+
+                st = import_minari(args.src, args.storage, args.ability, key_map=_key_map_arg(args.key_map))
             else:
                 st = import_mcap(args.src, args.storage)
             print(f"{st.ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")
-        except (StorageError, FileNotFoundError) as err:
+        except (StorageError, FileNotFoundError, ImportError) as err:
             raise _CommandError(str(err)) from None
         return 0
 
     return run
+
+
+def _key_map_arg(text: str | None) -> dict | None:
+    """``--key-map``: inline JSON or a .json file holding ``{contract key: HDF5 path}``."""
+    if text is None:
+        return None
+    if not text.lstrip().startswith("{"):
+        if not Path(text).is_file():
+            raise _CommandError(f"--key-map {text!r} is neither a JSON object nor an existing .json file")
+        text = Path(text).read_text()
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise _CommandError(f"--key-map is not valid JSON ({err}); e.g. '{{\"obs/bev\": \"observations/camera_bev\"}}'") from None
+    if not isinstance(value, dict):
+        raise _CommandError(f"--key-map must be a JSON object, got {type(value).__name__}")
+    return value
 
 
 def _data_info(args: argparse.Namespace) -> int:
