@@ -20,6 +20,7 @@ model:
   planner_layers: 2
   planner_heads: 8
   temperature: 1.0
+  smooth_l1_beta: 1.0
   top_k: 1
   dropout: 0.0
   dpmm_gamma0: 5.0

@@ -63,6 +63,8 @@ class ModelConfig:
         enhancement_heads: heads of the FFEM / TFEM attentions.
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
         temperature: ``τ`` of the anchor softmax (eq. 5 and eq. 8).
+        smooth_l1_beta: the SmoothL1 transition (metres) of the anchor trajectory loss (eq. 7,
+            9): errors below it get a quadratic, above it a linear penalty.
         top_k: number of most probable candidates blended into the executed plan (top-k routing).
         dropout: dropout of every transformer layer.
         dpmm_gamma0: DP concentration ``γ0`` of both knowledge spaces' DPMMs.
@@ -92,6 +94,7 @@ class ModelConfig:
     planner_layers: int = 2
     planner_heads: int = 4
     temperature: float = 1.0
+    smooth_l1_beta: float = 1.0
     top_k: int = 1
     dropout: float = 0.0
     dpmm_gamma0: float = 5.0
@@ -126,6 +129,8 @@ class ModelConfig:
             )
         if not self.temperature > 0:
             raise ValueError(f"model.temperature must be > 0, got {self.temperature!r}")
+        if not self.smooth_l1_beta >= 0:
+            raise ValueError(f"model.smooth_l1_beta must be >= 0 (0: plain L1), got {self.smooth_l1_beta!r}")
 
     @property
     def fused_dim(self) -> int:

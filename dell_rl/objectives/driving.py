@@ -267,6 +267,7 @@ class DeLLLoss(_DrivingLoss):
             )
         super().__init__(model, **kwargs)
         self.temperature = float(model.cfg.temperature if temperature is None else temperature)
+        self.smooth_l1_beta = float(model.cfg.smooth_l1_beta)
         self.evolutionary = model.trajectory_decoder is not None
 
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -274,6 +275,6 @@ class DeLLLoss(_DrivingLoss):
             return super()._traj_terms(td, target)
         terms = anchor_trajectory_loss(
             td.get(outputs.MODEL_TRAJECTORY_CANDIDATES), td.get(keys.MODEL_ANCHOR_LOGITS),
-            td.get(outputs.MODEL_ANCHOR_MASK), target, self.temperature,
+            td.get(outputs.MODEL_ANCHOR_MASK), target, self.temperature, self.smooth_l1_beta,
         )
         return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}

@@ -8,8 +8,9 @@ and the expert trajectory ``Y``:
 * ``L_best = SmoothL1(Ŷ_trajs[k*] − Y)``, ``k*`` the candidate closest to ``Y``;
 * ``L_weighted = Σ_k Y_probs[k] · SmoothL1(Ŷ_trajs[k] − Y)``.
 
-SmoothL1 is averaged over the 20 coordinates (metres, ``beta = 1``); everything is averaged
-over the batch. Inactive anchor rows (``mask`` false) take no part.
+SmoothL1 is averaged over the 20 coordinates (metres; transition ``beta``, the model config's
+``smooth_l1_beta``, 0 = plain L1); everything is averaged over the batch. Inactive anchor
+rows (``mask`` false) take no part.
 
 Example:
     >>> import torch
@@ -44,6 +45,7 @@ def anchor_trajectory_loss(
     mask: torch.Tensor,
     target: torch.Tensor,
     temperature: float = 1.0,
+    beta: float = 1.0,
 ) -> dict[str, torch.Tensor]:
     """``prob``, ``best`` and ``weighted`` terms of eq. 7–9.
 
@@ -53,6 +55,7 @@ def anchor_trajectory_loss(
         mask: ``[B, K]`` or ``[K]`` bool, active rows.
         target: ``[B, 10, 2]`` or ``[B, 20]`` expert waypoints.
         temperature: ``τ``.
+        beta: SmoothL1 transition in metres (0: L1).
     """
     b, k, _ = candidates.shape
     target = target.reshape(b, 1, keys.NUM_WAYPOINTS * 2).to(candidates.dtype)
@@ -67,7 +70,7 @@ def anchor_trajectory_loss(
     pred_log = (logits / temperature).masked_fill(~mask, float("-inf")).log_softmax(-1)
     kl = torch.where(mask, y_probs * (y_log - pred_log), torch.zeros_like(dist)).sum(-1)
     per_cand = F.smooth_l1_loss(
-        candidates, target.expand(b, k, -1), reduction="none"
+        candidates, target.expand(b, k, -1), reduction="none", beta=beta
     ).mean(-1)  # [B, K]
     best = per_cand.gather(1, dist.masked_fill(~mask, -neg_inf).argmin(-1, keepdim=True))
     weighted = (y_probs * per_cand.masked_fill(~mask, 0.0)).sum(-1)
