@@ -10,6 +10,7 @@ Commands:
     dell data      inspect task storages (``dell data info DIR``), MCAP export / import
     dell lifelong  one lifelong run (a strategy, a seed) → RUN_DIR/results.json
     dell benchmark strategies × seeds, resumable, one report with 95 % CIs
+    dell task      one ability learned as a first task, evaluated closed loop
     dell dagger-study  DAgger vs plain imitation at equal expert-labelled frames, per ability
     dell report    report.md and plots from run directories
 
@@ -403,7 +404,20 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-# --- dell lifelong / benchmark / report ------------------------------------------------------
+# --- dell lifelong / benchmark / task / dagger-study / report ------------------------------------
+def _add_study_config(p: argparse.ArgumentParser, help_text: str) -> None:
+    p.add_argument("--config", default="default", metavar="NAME|YAML", help=help_text)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a config value (YAML), repeatable: --set model.smooth_l1_beta=0.1 "
+                        "--set train.epochs=5")
+
+
+def _study_config(args: argparse.Namespace):
+    from dell_rl.study.config import load_config
+
+    return load_config(args.config).override(args.set)
+
+
 def _study_errors():
     from dell_rl.data.storage import StorageError
     from dell_rl.trainers.checkpoint import CheckpointError
@@ -413,8 +427,7 @@ def _study_errors():
 
 @command("lifelong", "One lifelong run: train the five tasks in order, evaluate after each.")
 def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
-    p.add_argument("--config", default="default", metavar="NAME|YAML",
-                   help="study config: a name in configs/ (tiny, default, paper) or a YAML path")
+    _add_study_config(p, "study config: a name in configs/ (tiny, default, paper) or a YAML path")
     p.add_argument("--strategy", default="dell", metavar="S",
                    help="finetune, er, packnet, ewc, lwf, dell, dell-no-ffem, dell-no-tfem, "
                         "dell-no-etd or joint (default dell)")
@@ -429,12 +442,11 @@ def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
 
     def run(args: argparse.Namespace) -> int:
         from dell_rl.lifelong import parse_strategies
-        from dell_rl.study.config import load_config
         from dell_rl.study.protocol import run_lifelong
         from dell_rl.study.report import comparison_table
 
         (strategy,) = parse_strategies(args.strategy)
-        cfg = load_config(args.config)
+        cfg = _study_config(args)
         if args.dagger:
             cfg = cfg.replace(dagger={"enabled": True})
         if args.resume and args.out and args.resume != args.out:
@@ -454,7 +466,7 @@ def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
 
 @command("benchmark", "Many lifelong runs (strategies x seeds), resumable, and one combined report.")
 def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
-    p.add_argument("--config", default="default", metavar="NAME|YAML", help="study config (default default)")
+    _add_study_config(p, "study config (default default)")
     p.add_argument("--strategies", default="finetune,er,packnet,dell", metavar="S1,S2,...",
                    help="comma-separated strategies (default finetune,er,packnet,dell)")
     p.add_argument("--seeds", type=_positive_int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
@@ -464,10 +476,9 @@ def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
 
     def run(args: argparse.Namespace) -> int:
         from dell_rl.study.benchmark import run_benchmark
-        from dell_rl.study.config import load_config
         from dell_rl.study.report import comparison_table, find_runs, load_results
 
-        cfg = load_config(args.config)
+        cfg = _study_config(args)
         out = args.out or Path("runs") / f"benchmark-{cfg.name}"
         try:
             report = run_benchmark(cfg, args.strategies, args.seeds, out, progress=not args.no_progress)
@@ -480,10 +491,42 @@ def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
     return run
 
 
+@command("task", "Learn one ability as a first task and evaluate it closed loop (quick experiments).")
+def _task_command(p: argparse.ArgumentParser) -> Runner:
+    _add_study_config(p, "study config: its storage of the ability, train:, eval: (default default)")
+    p.add_argument("--ability", required=True, choices=ABILITIES)
+    p.add_argument("--strategy", default="finetune", metavar="S",
+                   help="whose model and eval policy (default finetune: the baseline; dell for DeLL)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="run seed (default 0)")
+    p.add_argument("--dagger", action="store_true", help="the config's DAgger rounds during the main stage")
+    p.add_argument("--routes", type=_positive_int, default=None, metavar="N",
+                   help="evaluation routes (default the config's eval.routes_per_ability)")
+    p.add_argument("--out", type=Path, default=None, metavar="RUN_DIR",
+                   help="run directory (default runs/task-<config>/<strategy>/<ability>/seed_<N>)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.study.single_task import run_single_task
+
+        cfg = _study_config(args)
+        out = args.out or Path("runs") / f"task-{cfg.name}" / args.strategy / args.ability / f"seed_{args.seed}"
+        try:
+            row = run_single_task(cfg, args.strategy, args.ability, args.seed, out, dagger=args.dagger,
+                                  routes=args.routes, progress=not args.no_progress)
+        except _study_errors() as err:
+            raise _CommandError(str(err)) from None
+        print(f"{args.strategy} on {args.ability} (seed {args.seed}): SR {row['success_rate']:.1f} %, "
+              f"DS {row['driving_score']:.1f} over {row['routes']} routes; {row['frames_seen']} frames "
+              f"seen in {row['train_wall_time_s']:.0f} s ({row['dagger_frames']} DAgger frames)")
+        print(f"wrote {out / 'results.json'}")
+        return 0
+
+    return run
+
+
 @command("dagger-study", "DAgger vs plain imitation at equal expert-labelled frames, per ability.")
 def _dagger_study_command(p: argparse.ArgumentParser) -> Runner:
-    p.add_argument("--config", default="default", metavar="NAME|YAML",
-                   help="study config: its storages, train: and dagger: sections (default default)")
+    _add_study_config(p, "study config: its storages, train: and dagger: sections (default default)")
     p.add_argument("--strategy", default="finetune", metavar="S",
                    help="whose model both arms train (default finetune: the baseline model)")
     p.add_argument("--seeds", type=_positive_int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
@@ -495,10 +538,9 @@ def _dagger_study_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     def run(args: argparse.Namespace) -> int:
-        from dell_rl.study.config import load_config
         from dell_rl.study.dagger_study import markdown_table, run_dagger_study
 
-        cfg = load_config(args.config)
+        cfg = _study_config(args)
         out = args.out or Path("runs") / f"dagger-{cfg.name}"
         abilities = args.abilities.split(",") if args.abilities else None
         try:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -194,6 +194,36 @@ class StudyConfig:
             else:
                 d[sec] = values
         return StudyConfig.from_dict(d, self.name)
+
+    def override(self, assignments: Sequence[str]) -> StudyConfig:
+        """A copy with dotted keys set from ``KEY=VALUE`` strings (values parsed as YAML), as
+        ``--set`` gives them: ``cfg.override(["model.smooth_l1_beta=0.1", "train.refit.max_points=800"])``.
+
+        Example:
+            >>> cfg = StudyConfig().override(["train.epochs=5", "train.refit.max_points=800"])
+            >>> cfg.train.epochs, cfg.train.refit.max_points
+            (5, 800)
+        """
+        d = self.to_dict()
+        for text in assignments:
+            key, sep, value = str(text).partition("=")
+            path = [p for p in key.strip().split(".") if p]
+            if not sep or len(path) < 2 or path[0] not in _SECTIONS:
+                raise ValueError(f"--set {text!r}: write SECTION.KEY=VALUE with a section of "
+                                 f"{', '.join(_SECTIONS)}, e.g. model.smooth_l1_beta=0.1")
+            node = d
+            for i, part in enumerate(path[:-1]):
+                node = node.setdefault(part, {}) if isinstance(node, dict) else None
+                if not isinstance(node, dict):
+                    raise ValueError(f"--set {text!r}: {'.'.join(path[:i + 1])} is not a section")
+            try:
+                node[path[-1]] = yaml.safe_load(value)
+            except yaml.YAMLError as err:
+                raise ValueError(f"--set {text!r}: the value is not valid YAML ({err})") from None
+        try:
+            return StudyConfig.from_dict(d, self.name)
+        except ValueError as err:
+            raise ValueError(f"--set {' '.join(assignments)}: {err}") from None
 
 
 def config_path(name: str | Path) -> Path:

@@ -21,8 +21,8 @@ Directory ``OUT``::
     dagger_study.json                    every run's row and the per-ability comparison
     dagger_study.md                      the comparison table (mean ± 95 % CI over seeds)
 
-The study resumes: a run with a ``results.json`` is read back, any other run directory is
-cleared and the run redone from the start (a run is one task; minutes on a CPU).
+Each run is a :func:`~dell_rl.study.single_task.run_single_task` run, so the study resumes: a
+run with a ``results.json`` is read back, any other run directory is cleared and redone.
 
 Example:
     >>> from dell_rl.study.dagger_study import extra_seed
@@ -32,10 +32,7 @@ Example:
 
 from __future__ import annotations
 
-import copy
-import json
 import logging
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -44,13 +41,12 @@ from dell_rl.collectors import collect_task
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.provenance import versions
 from dell_rl.data.stream import ConcatFrames, FramePrefix
-from dell_rl.evaluation import evaluate
 from dell_rl.lifelong import make_strategy, parse_strategies
 from dell_rl.study.config import StudyConfig, load_config
-from dell_rl.study.protocol import RESULTS_FILE, model_for, open_tasks
+from dell_rl.study.protocol import open_tasks
+from dell_rl.study.single_task import run_single_task
 from dell_rl.study.statistics import MISSING, format_mean_ci, mean_ci
-from dell_rl.trainers import LifelongTrainer
-from dell_rl.trainers.dagger import DaggerRounds, round_epochs
+from dell_rl.trainers.dagger import round_epochs
 
 __all__ = ["ARMS", "SUMMARY_FILE", "comparison_rows", "extra_seed", "run_dagger_study"]
 
@@ -66,51 +62,11 @@ def extra_seed(data_seed: int) -> int:
     return (int(data_seed) + 16) % 32
 
 
-def _single_task_run(cfg: StudyConfig, strategy_name: str, ability: str, seed: int, data,
-                     run_dir: Path, *, dagger: bool, routes: int, progress: bool) -> dict[str, Any]:
-    """Train ``ability`` as a first task on ``data`` (with DAgger rounds or not), evaluate it."""
-    strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
-    model = model_for(cfg, strategy, seed)
-    rounds = DaggerRounds(cfg.dagger, run_dir / "dagger", cfg.data.env, seed) if dagger else None
-    trainer = LifelongTrainer(model, strategy, cfg.train, seed=seed, log_dir=run_dir / "logs",
-                              dagger=rounds, progress=progress)
-    stats = trainer.train_task(0, ability, data, [])
-    policy = strategy.eval_policy(copy.deepcopy(model).cpu().eval())
-    ev = cfg.eval
-    result = evaluate(policy, [ability], routes, seed=ev.seed, workers=ev.workers,
-                      env_config=cfg.data.env, progress=progress)
-    write_json_atomic(run_dir / "eval.json", result.to_dict())
-    s = result.summary
-    return {
-        "ability": ability, "seed": seed, "strategy": strategy_name,
-        "arm": "dagger" if dagger else "plain",
-        "success_rate": s["ability_success_rate"][ability],
-        "driving_score": s["ability_driving_score"][ability],
-        "route_completion": s["route_completion"],
-        "infraction_counts": s["infraction_counts"],
-        "routes": routes,
-        "expert_frames": len(data),
-        "dagger_frames": rounds.frames if rounds else 0,
-        "frames_seen": stats["frames_seen"],
-        "train_wall_time_s": stats["wall_time_s"],
-        "eval_wall_time_s": result.config["wall_time"],
-        "dagger_rounds": rounds.records if rounds else [],
-    }
-
-
 def _run(cfg: StudyConfig, strategy: str, ability: str, seed: int, data, run_dir: Path, *,
          dagger: bool, routes: int, progress: bool) -> dict[str, Any]:
-    """A finished run's row read back, or the run done now."""
-    done = run_dir / RESULTS_FILE
-    if done.exists():
-        return json.loads(done.read_text())
-    if run_dir.exists():  # an interrupted run: redone from the start
-        shutil.rmtree(run_dir)
-    logger.info("%s %s seed %d -> %s", "dagger" if dagger else "plain", ability, seed, run_dir)
-    row = _single_task_run(cfg, strategy, ability, seed, data, run_dir, dagger=dagger, routes=routes,
+    return run_single_task(cfg, strategy, ability, seed, run_dir, data=data, dagger=dagger,
+                           routes=routes, extra={"arm": "dagger" if dagger else "plain"},
                            progress=progress)
-    write_json_atomic(done, {**row, "versions": versions(), "config": cfg.to_dict()})
-    return row
 
 
 def run_dagger_study(config: StudyConfig | str | Path, seeds: Sequence[int] | int, out_dir: str | Path,
@@ -146,7 +102,7 @@ def run_dagger_study(config: StudyConfig | str | Path, seeds: Sequence[int] | in
                          f"got seeds {seed_list}, unknown abilities {unknown}")
     routes = int(routes or cfg.eval.routes_per_ability)
     out = Path(out_dir)
-    storages = open_tasks(cfg)
+    storages = open_tasks(cfg, names)
     rows = []
     for ability in names:
         expert = storages[ability]

@@ -31,6 +31,7 @@ import copy
 import io
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -67,12 +68,13 @@ logger = logging.getLogger(__name__)
 RESULTS_FILE = REPORT_RESULTS_FILE
 
 
-def open_tasks(cfg: StudyConfig) -> dict[str, TaskStorage]:
-    """The task storages of the study, checked against its env config and sizes."""
+def open_tasks(cfg: StudyConfig, abilities: Sequence[str] | None = None) -> dict[str, TaskStorage]:
+    """The task storages of the study (or of some of its ``abilities``), checked against its
+    env config and perturbation setting."""
     root = cfg.data_dir
     how = f"collect them with `dell collect --config {cfg.name}`"
     out = {}
-    for ability in cfg.abilities:
+    for ability in abilities or cfg.abilities:
         path = root / ability
         if not (path / "meta.json").exists():
             raise StorageError(f"no task storage for {ability} at {path}; {how}")

@@ -1,0 +1,132 @@
+"""One ability learned as a first task and evaluated closed loop: ``dell task``.
+
+The quickest experiment on a model, a loss setting or DAgger: train one ability the way the
+lifelong protocol trains task 1 (the aux stage, then the main stage of ``train:``; with
+``dagger`` the config's DAgger rounds during the main stage), then drive the ability's fixed
+evaluation routes. No other ability is trained or evaluated, so there is no forgetting to
+measure; :mod:`dell_rl.study.dagger_study` builds its comparison from such runs.
+
+Run directory::
+
+    results.json   success rate, driving score, route completion, infractions, frames, times
+    eval.json      every evaluation route
+    logs/          the trainer's logger
+    dagger/        with ``dagger``: the run's DAgger storage
+
+A run directory with a ``results.json`` of the same config, strategy, ability, seed and DAgger
+setting is read back (of another: refused); any other content is cleared and the run done from
+the start (one task: minutes on a CPU).
+
+Example:
+    >>> from dell_rl.study.single_task import run_single_task
+    >>> row = run_single_task("default", "finetune", "Merge", 0, "runs/task/Merge")  # doctest: +SKIP
+    >>> row["success_rate"], row["frames_seen"]  # doctest: +SKIP
+    (60.0, 3040)
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from dell_rl.data.atomic import write_json_atomic
+from dell_rl.data.provenance import versions
+from dell_rl.evaluation import evaluate
+from dell_rl.lifelong import make_strategy, parse_strategies
+from dell_rl.study.config import StudyConfig, load_config
+from dell_rl.study.protocol import RESULTS_FILE, model_for, open_tasks
+from dell_rl.trainers import CheckpointError, LifelongTrainer
+from dell_rl.trainers.dagger import DaggerRounds, round_epochs
+
+__all__ = ["run_single_task", "train_and_evaluate"]
+
+logger = logging.getLogger(__name__)
+
+
+def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed: int, data,
+                       run_dir: Path, *, dagger: bool, routes: int, progress: bool) -> dict[str, Any]:
+    """Train ``ability`` as a first task on ``data`` (with DAgger rounds or not), evaluate it;
+    writes ``run_dir/eval.json`` and returns the run's row."""
+    strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
+    if strategy.joint:
+        raise ValueError("joint trains on every task at once; a single-task run needs a lifelong strategy")
+    model = model_for(cfg, strategy, seed)
+    rounds = None
+    if dagger:
+        round_epochs(cfg.dagger, cfg.train.epochs)  # a schedule that cannot run fails now
+        rounds = DaggerRounds(cfg.dagger, run_dir / "dagger", cfg.data.env, seed)
+    trainer = LifelongTrainer(model, strategy, cfg.train, seed=seed, log_dir=run_dir / "logs",
+                              dagger=rounds, progress=progress)
+    stats = trainer.train_task(0, ability, data, [])
+    policy = strategy.eval_policy(copy.deepcopy(model).cpu().eval())
+    ev = cfg.eval
+    result = evaluate(policy, [ability], routes, seed=ev.seed, workers=ev.workers,
+                      env_config=cfg.data.env, progress=progress)
+    write_json_atomic(run_dir / "eval.json", result.to_dict())
+    s = result.summary
+    return {
+        "ability": ability, "seed": seed, "strategy": strategy_name,
+        "success_rate": s["ability_success_rate"][ability],
+        "driving_score": s["ability_driving_score"][ability],
+        "route_completion": s["route_completion"],
+        "infraction_counts": s["infraction_counts"],
+        "routes": routes,
+        "expert_frames": len(data),
+        "dagger_frames": rounds.frames if rounds else 0,
+        "frames_seen": stats["frames_seen"],
+        "knowledge_spaces": stats["knowledge_spaces"],
+        "train_wall_time_s": stats["wall_time_s"],
+        "eval_wall_time_s": result.config["wall_time"],
+        "dagger_rounds": rounds.records if rounds else [],
+    }
+
+
+def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: str, seed: int,
+                    out_dir: str | Path, *, data=None, dagger: bool = False, routes: int | None = None,
+                    extra: Mapping[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run (or read back) one single-task run (module docstring) in ``out_dir``.
+
+    Args:
+        config: a :class:`StudyConfig`, config name or YAML path.
+        strategy: a lifelong strategy name (its model and eval policy).
+        ability: the ability to learn.
+        seed: the run seed.
+        out_dir: the run directory.
+        data: the frames to train on (default: the config's storage of ``ability``).
+        dagger: run the config's DAgger rounds (whatever ``dagger.enabled`` says).
+        routes: evaluation routes (default ``eval.routes_per_ability``).
+        extra: entries added to the row before it is written.
+        progress: progress bars.
+    """
+    cfg = config if isinstance(config, StudyConfig) else load_config(config)
+    (strategy,) = parse_strategies(strategy)
+    if ability not in cfg.abilities:
+        raise ValueError(f"{ability!r} is not an ability of the config ({', '.join(cfg.abilities)})")
+    out = Path(out_dir)
+    done = out / RESULTS_FILE
+    if done.exists():
+        row = json.loads(done.read_text())
+        same = (StudyConfig.from_dict(row.get("config"), cfg.name).hash() == cfg.hash()
+                and (row.get("strategy"), row.get("ability"), row.get("seed")) == (strategy, ability, int(seed))
+                and bool(row.get("dagger_rounds")) == bool(dagger))
+        if not same:
+            raise CheckpointError(
+                f"{out} holds a finished run of another config, strategy, ability, seed or DAgger "
+                "setting; choose another output directory (--out)"
+            )
+        return row
+    if data is None:
+        data = open_tasks(cfg, [ability])[ability]
+    if out.exists():  # an interrupted run: redone from the start
+        shutil.rmtree(out)
+    logger.info("%s %s seed %d%s -> %s", strategy, ability, seed, " with DAgger" if dagger else "", out)
+    row = train_and_evaluate(cfg, strategy, ability, int(seed), data, out, dagger=dagger,
+                             routes=int(routes or cfg.eval.routes_per_ability), progress=progress)
+    row.update(extra or {})
+    write_json_atomic(done, {**row, "versions": versions(), "config": cfg.to_dict()})
+    return row

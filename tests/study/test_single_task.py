@@ -1,0 +1,45 @@
+"""`dell task`: one ability as a first task on the tiny config, `--set` overrides, read-back."""
+
+import json
+
+import pytest
+
+from dell_rl.cli import main
+from dell_rl.data.storage import TaskStorage
+from dell_rl.study.config import load_config
+
+
+def test_task_trains_evaluates_and_reads_back(tiny_config, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["task", "--config", str(tiny_config), "--ability", "Merge", "--set", "train.epochs=1",
+            "--routes", "1", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    row = json.loads((out / "results.json").read_text())
+    frames = len(TaskStorage.open(load_config(tiny_config).data_dir / "Merge"))
+    assert row["config"]["train"]["epochs"] == 1 and row["routes"] == 1
+    assert row["frames_seen"] == 2 * frames  # one aux epoch and one main epoch
+    assert 0.0 <= row["success_rate"] <= 100.0 and (out / "eval.json").exists()
+    assert "SR" in capsys.readouterr().out
+    stamp = (out / "results.json").stat().st_mtime_ns
+    assert main(args) == 0  # finished: read back, not redone
+    assert (out / "results.json").stat().st_mtime_ns == stamp
+    # the same directory with another config is refused, not read back
+    other = [a if a != "train.epochs=1" else "train.epochs=2" for a in args]
+    assert main(other) == 2
+    assert "another config" in capsys.readouterr().err
+
+
+def test_set_errors_name_the_key(tiny_config, tmp_path, capsys):
+    base = ["task", "--config", str(tiny_config), "--ability", "Merge", "--out", str(tmp_path / "r")]
+    assert main(base + ["--set", "model.no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().err
+    assert main(base + ["--set", "train.epochs"]) == 2
+    assert "SECTION.KEY=VALUE" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_override_reaches_nested_sections(tiny_config):
+    cfg = load_config(tiny_config).override(["train.refit.max_points=77", "model.smooth_l1_beta=0"])
+    assert cfg.train.refit.max_points == 77 and cfg.model.smooth_l1_beta == 0.0
+    with pytest.raises(ValueError, match="not a section"):
+        cfg.override(["abilities.first=Merge"])
