@@ -149,6 +149,9 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
         default="expert",
         help=f"registered policy name (one of: {', '.join(available_policies())}; default expert)",
     )
+    p.add_argument("--run", dest="run_dir", type=Path, default=None, metavar="RUN_DIR",
+                   help="drive the model a `dell lifelong` / `dell task` run trained (its checkpoint.pt) "
+                        "instead of --policy; the env config defaults to the run's")
     p.add_argument("--routes-per-ability", type=_positive_int, default=10, metavar="N",
                    help="evaluation routes per ability (default 10)")
     p.add_argument("--seed", type=int, default=0, metavar="S",
@@ -168,21 +171,34 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
 
         if args.out is not None and args.out.is_dir():
             raise _CommandError(f"--out {args.out} is a directory; give a file path")
-        policy = make_policy(args.policy)
+        env_config = _env_config(args.env_config)
+        name = args.policy
+        if args.run_dir is not None:
+            from dell_rl.study.run_policy import load_run
+
+            try:
+                run = load_run(args.run_dir)
+            except _study_errors() as err:
+                raise _CommandError(str(err)) from None
+            policy, name = run["policy"], f"{run['strategy']} run {args.run_dir}"
+            if args.env_config is None:
+                env_config = dict(run["config"].data.env)
+        else:
+            policy = make_policy(args.policy)
         result = evaluate(
             policy,
             abilities=args.abilities,
             routes_per_ability=args.routes_per_ability,
             seed=args.seed,
             workers=args.workers,
-            env_config=_env_config(args.env_config),
+            env_config=env_config,
             progress=not args.no_progress,
         )
-        result.config["policy"] = args.policy
+        result.config["policy"] = name
         result.config["argv"] = args.argv
         cfg = result.config
         print(
-            f"policy {args.policy}: {len(cfg['abilities'])} abilities x "
+            f"policy {name}: {len(cfg['abilities'])} abilities x "
             f"{cfg['routes_per_ability']} routes (evaluation seed {cfg['seed']}), "
             f"{cfg['workers']} worker(s), {cfg['wall_time']:.1f} s"
         )

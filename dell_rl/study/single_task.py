@@ -9,6 +9,7 @@ measure; :mod:`dell_rl.study.dagger_study` builds its comparison from such runs.
 Run directory::
 
     results.json   success rate, driving score, route completion, infractions, frames, times
+    checkpoint.pt  the model after its task (``dell eval --run RUN_DIR`` drives it again)
     eval.json      every evaluation route
     logs/          the trainer's logger
     dagger/        with ``dagger``: the run's DAgger storage
@@ -40,7 +41,7 @@ from dell_rl.evaluation import evaluate
 from dell_rl.lifelong import make_strategy, parse_strategies
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.protocol import RESULTS_FILE, model_for, open_tasks
-from dell_rl.trainers import CheckpointError, LifelongTrainer
+from dell_rl.trainers import CHECKPOINT_FILE, CheckpointError, LifelongTrainer, save_checkpoint
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 
 __all__ = ["run_single_task", "train_and_evaluate"]
@@ -63,6 +64,9 @@ def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed:
     trainer = LifelongTrainer(model, strategy, cfg.train, seed=seed, log_dir=run_dir / "logs",
                               dagger=rounds, progress=progress)
     stats = trainer.train_task(0, ability, data, [])
+    save_checkpoint(run_dir / CHECKPOINT_FILE,
+                    {"trainer": trainer.state_dict(), "config": cfg.to_dict(), "strategy": strategy_name,
+                     "seed": seed, "ability": ability}, config_hash=f"{cfg.hash()}-{strategy_name}-{seed}")
     policy = strategy.eval_policy(copy.deepcopy(model).cpu().eval())
     ev = cfg.eval
     result = evaluate(policy, [ability], routes, seed=ev.seed, workers=ev.workers,

@@ -20,6 +20,14 @@ def test_task_trains_evaluates_and_reads_back(tiny_config, tmp_path, capsys):
     assert row["frames_seen"] == 2 * frames  # one aux epoch and one main epoch
     assert 0.0 <= row["success_rate"] <= 100.0 and (out / "eval.json").exists()
     assert "SR" in capsys.readouterr().out
+    # the saved model drives the same route the same way again (`dell eval --run`)
+    again = tmp_path / "again.json"
+    assert main(["eval", "--run", str(out), "--abilities", "Merge", "--routes-per-ability", "1",
+                 "--out", str(again), "--no-progress"]) == 0
+    replay = json.loads(again.read_text())
+    first = json.loads((out / "eval.json").read_text())
+    assert replay["summary"]["driving_score"] == first["summary"]["driving_score"]
+    assert main(["eval", "--run", str(tmp_path), "--no-progress"]) == 2  # not a run directory
     stamp = (out / "results.json").stat().st_mtime_ns
     assert main(args) == 0  # finished: read back, not redone
     assert (out / "results.json").stat().st_mtime_ns == stamp
