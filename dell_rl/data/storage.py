@@ -316,6 +316,39 @@ class TaskStorage:
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
 
+    def copy_to(self, root: str | os.PathLike, capacity: int | None = None) -> TaskStorage:
+        """A copy of this storage at ``root`` (a new directory) with room for ``capacity``
+        frames (default: this storage's), e.g. to append DAgger rounds without touching the
+        expert dataset. Built in a temporary sibling directory and renamed into place: a failed
+        copy leaves nothing at ``root``.
+        """
+        root = Path(root)
+        if root.exists():
+            raise StorageError(f"{root} already exists; copy the storage into a new directory")
+        capacity = max(len(self), 1, int(capacity or self.meta["capacity"]))
+        tmp = root.with_name(f".{root.name}.copy-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            out = TaskStorage.create(tmp, self.ability, capacity, env_config=self.meta["env_config"],
+                                     config_hash=self.meta["config_hash"],
+                                     target_frames=self.meta["target_frames"])
+            seeds = dict(zip(self.meta["episode_ids"], self.meta["seeds"], strict=True))
+            spans = self.episode_spans()
+            for i in range(0, len(spans), 16):  # a few episodes at a time: bounded memory
+                chunk = spans[i:i + 16]
+                out.append(self[torch.arange(chunk[0][1], chunk[-1][2])],
+                           [(e, seeds[e], b - a) for e, a, b in chunk])
+            managed = {"frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys",
+                       "capacity", "contract_version", "format", "created", "updated"}
+            out.update_meta(**{k: v for k, v in self.meta.items() if k not in managed},
+                            copied_from=str(self.root))
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        root.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, root)
+        return TaskStorage.open(root)
+
     def keep_rounds(self, n: int) -> None:
         """Return to the commit before collection round ``n`` (keep rounds ``0..n-1``).
 

@@ -46,6 +46,23 @@ class TestRoundTrip:
         batch = rb.sample()
         assert batch.shape == (64,) and int(batch[keys.EPISODE].max()) <= 2
 
+    def test_copy_to_a_larger_storage(self, stored, tmp_path):
+        root, frames = stored
+        st = TaskStorage.open(root)
+        st.update_meta(next_route=7, rounds=[{"round": 0, "frames_before": 0, "first_route": 0}])
+        copy = st.copy_to(tmp_path / "copy" / "Merge", capacity=500)
+        assert copy.meta["capacity"] == 500 and copy.meta["copied_from"] == str(root)
+        for k in ("episode_ids", "episode_lengths", "seeds", "next_route", "rounds", "config_hash",
+                  "env_config", "target_frames", "keys"):
+            assert copy.meta[k] == st.meta[k], k
+        assert (copy[:] == frames).all()
+        extra, eps = episodes([(9, 20)])
+        copy.append(extra, eps)  # the room is there; the original is untouched
+        assert len(TaskStorage.open(copy.root)) == 115 and len(TaskStorage.open(root)) == 95
+        with pytest.raises(StorageError, match="already exists"):
+            st.copy_to(copy.root)
+        assert not list((tmp_path / "copy").glob(".*"))  # no temporary directory left
+
     def test_append_after_reopen(self, stored):
         root, _ = stored
         st = TaskStorage.open(root)
