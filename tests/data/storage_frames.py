@@ -27,3 +27,20 @@ def episodes(ids_lengths) -> tuple[TensorDict, list[tuple[int, int, int]]]:
     """Frames of several episodes and their ``(id, seed, length)`` records."""
     tds = [episode(e, n) for e, n in ids_lengths]
     return torch.cat(tds), [(e, 1000 + e, n) for e, n in ids_lengths]
+
+
+#: the meta fields every exact round trip keeps
+ROUND_TRIP_FIELDS = ("ability", "frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys",
+                     "config_hash")
+
+
+def assert_identical(a, b, fields=ROUND_TRIP_FIELDS) -> None:
+    """Two task storages hold the same keys, dtypes, shapes and values, and agree on ``fields``."""
+    ta, tb = a[:], b[:]
+    assert set(ta.keys(True, True)) == set(tb.keys(True, True))
+    for key in ta.keys(True, True):
+        assert ta.get(key).dtype == tb.get(key).dtype, key
+        assert ta.get(key).shape == tb.get(key).shape, key
+        assert torch.equal(ta.get(key), tb.get(key)), key
+    for field in fields:
+        assert a.meta[field] == b.meta[field], field

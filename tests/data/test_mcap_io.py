@@ -3,8 +3,8 @@
 import json
 
 import pytest
-import torch
 from mcap.reader import make_reader
+from storage_frames import assert_identical
 
 from dell_rl.collectors import collect_task
 from dell_rl.data import keys
@@ -18,17 +18,6 @@ SMALL = {"observation": {"bev_size": 32, "max_objects": 8}}
 def storage(tmp_path_factory):
     root = tmp_path_factory.mktemp("collected")
     return collect_task("TSign", 120, root, workers=1, seed=0, progress=False, env_config=SMALL)
-
-
-def assert_identical(a: TaskStorage, b: TaskStorage) -> None:
-    ta, tb = a[:], b[:]
-    assert set(ta.keys(True, True)) == set(tb.keys(True, True))
-    for key in ta.keys(True, True):
-        assert ta.get(key).dtype == tb.get(key).dtype, key
-        assert ta.get(key).shape == tb.get(key).shape, key
-        assert torch.equal(ta.get(key), tb.get(key)), key
-    for field in ("ability", "frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys", "config_hash"):
-        assert a.meta[field] == b.meta[field], field
 
 
 class TestRoundTrip:

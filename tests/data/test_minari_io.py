@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from storage_frames import ROUND_TRIP_FIELDS
+from storage_frames import assert_identical as assert_storages_identical
 
 from dell_rl.cli import main
 from dell_rl.collectors import collect_task
@@ -28,15 +30,7 @@ def storage(tmp_path_factory):
 
 
 def assert_identical(a: TaskStorage, b: TaskStorage) -> None:
-    ta, tb = a[:], b[:]
-    assert set(ta.keys(True, True)) == set(tb.keys(True, True))
-    for key in ta.keys(True, True):
-        assert ta.get(key).dtype == tb.get(key).dtype, key
-        assert ta.get(key).shape == tb.get(key).shape, key
-        assert torch.equal(ta.get(key), tb.get(key)), key
-    for field in ("ability", "frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys",
-                  "config_hash", "env_config", "rounds", "next_route", "complete"):
-        assert a.meta[field] == b.meta[field], field
+    assert_storages_identical(a, b, ROUND_TRIP_FIELDS + ("env_config", "rounds", "next_route", "complete"))
 
 
 def leftovers(parent):
