@@ -22,9 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: physical action bounds of the ego: acceleration (m/s²), front-wheel steering (rad)
-ACCELERATION_RANGE = (-8.0, 4.0)
-STEERING_RANGE = (-0.7, 0.7)
+from dell_rl.data.keys import ACCELERATION_RANGE, STEERING_RANGE  # the contract's action bounds
+
 #: highway-env's vehicle length, the wheelbase of its bicycle model
 WHEELBASE = 5.0
 

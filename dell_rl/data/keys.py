@@ -67,6 +67,9 @@ MODEL_ANCHOR_LOGITS = ("model", "anchor_logits")
 MODEL_ANCHOR_OFFSETS = ("model", "anchor_offsets")
 
 ACTION = "action"
+#: physical bounds of ``action`` (and ``expert/action``): acceleration (m/s²), front-wheel steering (rad)
+ACCELERATION_RANGE = (-8.0, 4.0)
+STEERING_RANGE = (-0.7, 0.7)
 
 # --- BEV raster ------------------------------------------------------------------------------
 #: channel order of ``obs/bev`` (values in [0, 1])

@@ -101,7 +101,6 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from dell_rl.control import ACCELERATION_RANGE, STEERING_RANGE
 from dell_rl.data import keys
 from dell_rl.data.storage import StorageError, TaskStorage
 
@@ -512,7 +511,7 @@ def _spaces(schema: dict) -> tuple[str, str]:
             obs[name[len("obs/"):]] = _box(low, high, spec["shape"], spec["dtype"])
     spec = schema.get("action", {"shape": [2], "dtype": "float32"})
     if spec["shape"] == [2]:
-        low, high = (ACCELERATION_RANGE[0], STEERING_RANGE[0]), (ACCELERATION_RANGE[1], STEERING_RANGE[1])
+        low, high = (keys.ACCELERATION_RANGE[0], keys.STEERING_RANGE[0]), (keys.ACCELERATION_RANGE[1], keys.STEERING_RANGE[1])
     else:
         low, high = -math.inf, math.inf
     action = _box(low, high, spec["shape"], spec["dtype"])
