@@ -142,7 +142,7 @@ class _Run:
     def _save(self, trainer_payload: dict[str, Any]) -> None:
         save_checkpoint(self.out / CHECKPOINT_FILE,
                         {**trainer_payload, "study": self.state, "strategy": self.strategy_name,
-                         "seed": self.seed, "config": self.cfg.to_dict()},
+                         "seed": self.seed, "config": self.cfg.to_dict(), "config_name": self.cfg.name},
                         config_hash=self.hash)
 
     def save(self) -> None:

@@ -39,7 +39,7 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
     missing = [k for k in ("config", "strategy", "seed", "trainer") if k not in ckpt]
     if missing:
         raise CheckpointError(f"{path} is not a run checkpoint (no {', '.join(missing)})")
-    cfg = StudyConfig.from_dict(ckpt["config"], name=Path(run_dir).name)
+    cfg = StudyConfig.from_dict(ckpt["config"], name=ckpt.get("config_name") or "run")
     strategy = make_strategy(ckpt["strategy"], cfg.strategy_config(ckpt["strategy"]))
     model = model_for(cfg, strategy, int(ckpt["seed"]))
     strategy.setup(model)

@@ -65,7 +65,8 @@ def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed:
                               dagger=rounds, progress=progress)
     stats = trainer.train_task(0, ability, data, [])
     save_checkpoint(run_dir / CHECKPOINT_FILE,
-                    {"trainer": trainer.state_dict(), "config": cfg.to_dict(), "strategy": strategy_name,
+                    {"trainer": trainer.state_dict(), "config": cfg.to_dict(), "config_name": cfg.name,
+                     "strategy": strategy_name,
                      "seed": seed, "ability": ability}, config_hash=f"{cfg.hash()}-{strategy_name}-{seed}")
     policy = strategy.eval_policy(copy.deepcopy(model).cpu().eval())
     ev = cfg.eval

@@ -70,6 +70,12 @@ def test_dell_grows_knowledge_spaces(tiny_config, tmp_path):
     anchors = np.load(tmp_path / "dell" / "trajectory_anchors.npz")
     assert anchors["stage_4"].shape[1:] == (10, 2)
     assert res["cost"]["extra_memory_bytes"] > 0
+    # the run's checkpoint rebuilds its DeLL model, anchor tables included (dell eval --run)
+    from dell_rl.study.run_policy import load_run
+
+    run = load_run(tmp_path / "dell")
+    assert run["strategy"] == "dell" and run["progress"]["task"] == 5
+    assert run["model"].trajectory_space.anchors()["means"].shape[0] == sizes[-1]["K_t"]
 
 
 def test_sigkill_during_task_2_then_resume_gives_the_same_results(tiny_config, finetune_run, tmp_path):
