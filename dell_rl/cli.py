@@ -97,36 +97,43 @@ def _log_to_stderr() -> None:
         log.setLevel(logging.INFO)
 
 
-def _env_config(text: str | None) -> dict:
-    """``--env-config``: a JSON object, or the path of a .json / .yaml file holding one."""
+def _mapping_arg(text: str | None, flag: str) -> dict | None:
+    """A mapping given on the command line: a JSON object, or the path of a .json / .yaml file
+    holding one (``None`` when the flag is absent)."""
     if text is None:
-        return {}
+        return None
     path = Path(text)
     if path.suffix in (".json", ".yaml", ".yml"):
         if not path.is_file():
-            raise _CommandError(f"--env-config file {path} does not exist")
+            raise _CommandError(f"{flag} file {path} does not exist")
         if path.suffix == ".json":
             try:
                 value = json.loads(path.read_text())
             except json.JSONDecodeError as err:
-                raise _CommandError(f"--env-config file {path} is not valid JSON: {err}") from None
+                raise _CommandError(f"{flag} file {path} is not valid JSON: {err}") from None
         else:
             import yaml
 
             try:
                 value = yaml.safe_load(path.read_text())
             except yaml.YAMLError as err:
-                raise _CommandError(f"--env-config file {path} is not valid YAML: {err}") from None
+                raise _CommandError(f"{flag} file {path} is not valid YAML: {err}") from None
     else:
         try:
             value = json.loads(text)
         except json.JSONDecodeError as err:
             raise _CommandError(
-                f"--env-config must be a JSON object or a .json/.yaml file, got {text!r} ({err})"
+                f"{flag} is not valid JSON ({err}); {flag} must be a JSON object or a .json/.yaml "
+                f"file, got {text!r}"
             ) from None
     if not isinstance(value, dict):
-        raise _CommandError(f"--env-config must hold a mapping, got {type(value).__name__}")
+        raise _CommandError(f"{flag} must hold a mapping, got {type(value).__name__}")
     return value
+
+
+def _env_config(text: str | None) -> dict:
+    """``--env-config``: a JSON object, or the path of a .json / .yaml file holding one."""
+    return _mapping_arg(text, "--env-config") or {}
 
 
 def _positive_int(text: str) -> int:
@@ -345,7 +352,7 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
             elif args.data_command == "import-minari":
                 from dell_rl.data.minari_io import import_minari
 
-                st = import_minari(args.src, args.storage, args.ability, key_map=_key_map_arg(args.key_map))
+                st = import_minari(args.src, args.storage, args.ability, key_map=_mapping_arg(args.key_map, "--key-map"))
             else:
                 st = import_mcap(args.src, args.storage)
             print(f"{st.ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")
@@ -354,23 +361,6 @@ def _data_command(p: argparse.ArgumentParser) -> Runner:
         return 0
 
     return run
-
-
-def _key_map_arg(text: str | None) -> dict | None:
-    """``--key-map``: inline JSON or a .json file holding ``{contract key: HDF5 path}``."""
-    if text is None:
-        return None
-    if not text.lstrip().startswith("{"):
-        if not Path(text).is_file():
-            raise _CommandError(f"--key-map {text!r} is neither a JSON object nor an existing .json file")
-        text = Path(text).read_text()
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise _CommandError(f"--key-map is not valid JSON ({err}); e.g. '{{\"obs/bev\": \"observations/camera_bev\"}}'") from None
-    if not isinstance(value, dict):
-        raise _CommandError(f"--key-map must be a JSON object, got {type(value).__name__}")
-    return value
 
 
 def _data_info(args: argparse.Namespace) -> int:

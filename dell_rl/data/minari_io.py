@@ -91,8 +91,6 @@ import json
 import math
 import os
 import re
-import shutil
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -102,7 +100,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
-from dell_rl.data.storage import StorageError, TaskStorage
+from dell_rl.data.storage import StorageError, TaskStorage, building
 
 __all__ = ["import_minari", "export_minari", "DEFAULT_KEY_MAP", "REQUIRED", "MAIN_FILE", "METADATA_FILE"]
 
@@ -453,9 +451,7 @@ def import_minari(src: str | os.PathLike, storage_dir: str | os.PathLike, abilit
         dell_meta = (minari_meta.get(RECORD_ATTR) or {}).get("meta", {}) if record else {}
         dataset_id = minari_meta.get("dataset_id") or _text_attr(f.attrs.get("dataset_id"))
         total = sum(ep.length for ep in episodes)
-        storage_dir.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{storage_dir.name}.", suffix=".import", dir=storage_dir.parent))
-        try:
+        with building(storage_dir) as tmp:
             st = TaskStorage.create(tmp, ability, capacity=max(total, 1),
                                     target_frames=dell_meta.get("target_frames", total),
                                     env_config=dell_meta.get("env_config"), config_hash=dell_meta.get("config_hash"))
@@ -465,10 +461,6 @@ def import_minari(src: str | os.PathLike, storage_dir: str | os.PathLike, abilit
             st.update_meta(**{"complete": True, **restored, "imported_from": str(src),
                               "minari_dataset_id": dataset_id})
             del st
-            os.replace(tmp, storage_dir)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
     return TaskStorage.open(storage_dir)
 
 
@@ -543,9 +535,7 @@ def export_minari(storage: str | os.PathLike | TaskStorage, out_dir: str | os.Pa
         raise StorageError(f"{final} already exists; delete it or choose another dataset id (--dataset-id)")
     placement = _placement(sorted(schema))
     frames = st[:]
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
-    try:
+    with building(final) as tmp:
         data = tmp / "data"
         data.mkdir()
         record = {"format": _RECORD_FORMAT, "contract_version": keys.CONTRACT_VERSION, "ability": st.ability,
@@ -569,10 +559,6 @@ def export_minari(storage: str | os.PathLike | TaskStorage, out_dir: str | os.Pa
                                              if k not in ("keys", "episode_ids", "episode_lengths", "seeds")}},
         }
         (data / METADATA_FILE).write_text(json.dumps(meta))
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

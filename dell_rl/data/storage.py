@@ -41,8 +41,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import tempfile
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +90,32 @@ def _package_version() -> str | None:
         return metadata.version("dell-rl")
     except metadata.PackageNotFoundError:
         return None
+
+
+@contextmanager
+def building(root: str | os.PathLike) -> Iterator[Path]:
+    """A temporary sibling directory to build a new task storage (or any directory) in: renamed
+    to ``root`` when the block ends, removed when it raises, so ``root`` is complete or absent.
+    ``root`` may exist as an empty directory.
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp()) / "Merge"
+        >>> with building(root) as tmp:
+        ...     _ = (tmp / "meta.json").write_text("{}")
+        >>> sorted(p.name for p in root.iterdir()), [p.name for p in root.parent.iterdir()]
+        (['meta.json'], ['Merge'])
+    """
+    root = Path(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".build", dir=root.parent))
+    try:
+        yield tmp
+        os.replace(tmp, root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 class TaskStorage:
@@ -319,16 +347,13 @@ class TaskStorage:
     def copy_to(self, root: str | os.PathLike, capacity: int | None = None) -> TaskStorage:
         """A copy of this storage at ``root`` (a new directory) with room for ``capacity``
         frames (default: this storage's), e.g. to append DAgger rounds without touching the
-        expert dataset. Built in a temporary sibling directory and renamed into place: a failed
-        copy leaves nothing at ``root``.
+        expert dataset. Built with :func:`building`: a failed copy leaves nothing at ``root``.
         """
         root = Path(root)
         if root.exists():
             raise StorageError(f"{root} already exists; copy the storage into a new directory")
         capacity = max(len(self), 1, int(capacity or self.meta["capacity"]))
-        tmp = root.with_name(f".{root.name}.copy-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        try:
+        with building(root) as tmp:
             out = TaskStorage.create(tmp, self.ability, capacity, env_config=self.meta["env_config"],
                                      config_hash=self.meta["config_hash"],
                                      target_frames=self.meta["target_frames"])
@@ -342,11 +367,6 @@ class TaskStorage:
                        "capacity", "contract_version", "format", "created", "updated"}
             out.update_meta(**{k: v for k, v in self.meta.items() if k not in managed},
                             copied_from=str(self.root))
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        root.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(tmp, root)
         return TaskStorage.open(root)
 
     def keep_rounds(self, n: int) -> None:

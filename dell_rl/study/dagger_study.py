@@ -38,15 +38,14 @@ from pathlib import Path
 from typing import Any
 
 from dell_rl.collectors import collect_task
-from dell_rl.data.atomic import write_json_atomic
+from dell_rl.data.atomic import atomic_write, write_json_atomic
 from dell_rl.data.provenance import versions
 from dell_rl.data.stream import ConcatFrames, FramePrefix
-from dell_rl.lifelong import make_strategy, parse_strategies
+from dell_rl.lifelong import parse_strategies
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.protocol import open_tasks
 from dell_rl.study.single_task import run_single_task
 from dell_rl.study.statistics import MISSING, format_mean_ci, mean_ci
-from dell_rl.trainers.dagger import round_epochs
 
 __all__ = ["ARMS", "SUMMARY_FILE", "comparison_rows", "extra_seed", "run_dagger_study"]
 
@@ -90,10 +89,7 @@ def run_dagger_study(config: StudyConfig | str | Path, seeds: Sequence[int] | in
     """
     cfg = config if isinstance(config, StudyConfig) else load_config(config)
     cfg = cfg.replace(dagger={"enabled": True})
-    round_epochs(cfg.dagger, cfg.train.epochs)  # a schedule that cannot run fails now
     (strategy,) = parse_strategies(strategy)
-    if make_strategy(strategy, cfg.strategy_config(strategy)).joint:
-        raise ValueError("the DAgger study trains one task; joint has no task to refine")
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     names = list(abilities or cfg.abilities)
     unknown = [a for a in names if a not in cfg.abilities]
@@ -126,7 +122,7 @@ def run_dagger_study(config: StudyConfig | str | Path, seeds: Sequence[int] | in
     }
     summary["dagger_at_least_plain"] = sum(c["dagger_at_least_plain"] for c in summary["comparison"])
     write_json_atomic(out / SUMMARY_FILE, summary)
-    (out / "dagger_study.md").write_text(markdown_table(summary) + "\n")
+    atomic_write(out / "dagger_study.md", lambda f: f.write((markdown_table(summary) + "\n").encode()))
     return summary
 
 

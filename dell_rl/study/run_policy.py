@@ -16,7 +16,6 @@ Example:
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +44,7 @@ def load_run(run_dir: str | Path) -> dict[str, Any]:
     strategy.setup(model)
     model.load_state_dict(ckpt["trainer"]["model"])
     strategy.load_state_dict(ckpt["trainer"]["strategy"])
-    model = copy.deepcopy(model).cpu().eval()
+    model = model.cpu().eval()
     return {"config": cfg, "strategy": ckpt["strategy"], "seed": int(ckpt["seed"]), "model": model,
             "policy": strategy.eval_policy(model), "progress": ckpt.get("study")}
 

@@ -15,8 +15,8 @@ Run directory::
     dagger/        with ``dagger``: the run's DAgger storage
 
 A run directory with a ``results.json`` of the same config, strategy, ability, seed and DAgger
-setting is read back (of another: refused); any other content is cleared and the run done from
-the start (one task: minutes on a CPU).
+setting is read back (of another: refused); an interrupted run is cleared and done from the
+start (one task: minutes on a CPU); a directory holding anything else is refused.
 
 Example:
     >>> from dell_rl.study.single_task import run_single_task
@@ -47,6 +47,9 @@ from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 __all__ = ["run_single_task", "train_and_evaluate"]
 
 logger = logging.getLogger(__name__)
+
+#: what a run directory holds (an interrupted run with anything else in it is refused, not cleared)
+_RUN_ENTRIES = {RESULTS_FILE, CHECKPOINT_FILE, "eval.json", "logs", "dagger"}
 
 
 def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed: int, data,
@@ -128,6 +131,12 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
     if data is None:
         data = open_tasks(cfg, [ability])[ability]
     if out.exists():  # an interrupted run: redone from the start
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in _RUN_ENTRIES)
+        if foreign:
+            raise CheckpointError(
+                f"{out} is not a run directory (it holds {', '.join(foreign[:5])}); choose another "
+                "output directory (--out)"
+            )
         shutil.rmtree(out)
     logger.info("%s %s seed %d%s -> %s", strategy, ability, seed, " with DAgger" if dagger else "", out)
     row = train_and_evaluate(cfg, strategy, ability, int(seed), data, out, dagger=dagger,

@@ -1,13 +1,8 @@
-"""Run the strategy tests on one torch thread (restored afterwards): the tiny model is faster on
-one thread than on two shared cores."""
+"""The strategy tests run on one torch thread (the shared ``one_thread`` fixture)."""
 
 import pytest
-import torch
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _one_thread(one_thread):
     yield
-    torch.set_num_threads(threads)

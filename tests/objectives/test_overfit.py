@@ -33,13 +33,7 @@ def frames():
     return make_frames(256, seed=0)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small convolutions: one thread is as fast, and far more stable on a shared machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # small convolutions: one thread is as fast
 
 
 def fit_knowledge_spaces(model, frames):

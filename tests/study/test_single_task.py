@@ -51,3 +51,11 @@ def test_override_reaches_nested_sections(tiny_config):
     assert cfg.train.refit.max_points == 77 and cfg.model.smooth_l1_beta == 0.0
     with pytest.raises(ValueError, match="not a section"):
         cfg.override(["abilities.first=Merge"])
+
+
+def test_a_directory_that_is_not_a_run_is_refused_not_cleared(tiny_config, tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert main(["task", "--config", str(tiny_config), "--ability", "Merge", "--out", str(tmp_path),
+                 "--no-progress"]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    assert (tmp_path / "notes.txt").read_text() == "mine"
