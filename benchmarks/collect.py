@@ -53,13 +53,14 @@ def raw_loop(ability: str, frames: int, env_config: dict) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def collector_run(ability: str, frames: int, workers: int, env_config: dict) -> dict:
+def collector_run(ability: str, frames: int, workers: int, envs: int, env_config: dict) -> dict:
     """One ``collect_task`` into a temporary storage: its round record's speed figures."""
     from dell_rl.collectors import collect_task
 
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        st = collect_task(ability, frames, d, workers=workers, progress=False, env_config=env_config)
+        st = collect_task(ability, frames, d, workers=workers, envs_per_worker=envs, progress=False,
+                          env_config=env_config)
         wall = time.perf_counter() - t0
         rec = st.meta["rounds"][-1]
         return {"frames": len(st), "env_steps": rec["env_steps"], "wall_s": wall,
@@ -71,6 +72,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ability", default="Merge")
     p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--envs-per-worker", type=int, default=8, help="sub-envs per worker (both runs)")
     p.add_argument("--env-config", default="{}", help="env config JSON")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args()
@@ -80,8 +82,9 @@ def main() -> None:
         os.environ.setdefault(k, "1")
     res = {"ability": args.ability, "frames": args.frames, "cpus": os.cpu_count()}
     raw_before = raw_loop(args.ability, args.frames, env_config)
-    res["workers_1"] = collector_run(args.ability, args.frames, 1, env_config)
-    res["workers_2"] = collector_run(args.ability, args.frames, 2, env_config)
+    res["envs_per_worker"] = args.envs_per_worker
+    res["workers_1"] = collector_run(args.ability, args.frames, 1, args.envs_per_worker, env_config)
+    res["workers_2"] = collector_run(args.ability, args.frames, 2, args.envs_per_worker, env_config)
     raw_after = raw_loop(args.ability, args.frames, env_config)
     res["raw"] = {"before": raw_before, "after": raw_after, "mean": (raw_before + raw_after) / 2}
     one, two, raw = res["workers_1"], res["workers_2"], res["raw"]["mean"]

@@ -244,6 +244,9 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
                    help="env config: a JSON object or a .json/.yaml file")
     p.add_argument("--steps-per-batch", type=_positive_int, default=200, metavar="T",
                    help="env steps per worker between two commits (default 200)")
+    p.add_argument("--envs-per-worker", type=_positive_int, default=None, metavar="N",
+                   help="sub-envs each worker steps in lockstep, one batched TorchRL step for all "
+                        "(default: up to 8, fewer for a small collection)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def run(args: argparse.Namespace) -> int:
@@ -278,7 +281,8 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
             try:
                 st = collect_task(ability, frames, out, workers=workers, seed=seed,
                                   resume=resume, env_config=env_config, perturbation=perturbation,
-                                  progress=not args.no_progress, steps_per_batch=args.steps_per_batch)
+                                  progress=not args.no_progress, steps_per_batch=args.steps_per_batch,
+                                  envs_per_worker=args.envs_per_worker)
             except StorageError as err:
                 raise _CommandError(str(err)) from None
             last = st.meta["rounds"][-1] if st.meta["rounds"] else {}

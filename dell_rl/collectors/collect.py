@@ -29,6 +29,8 @@ Example:
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -53,6 +55,7 @@ __all__ = [
     "STORED_KEYS",
     "collect_all",
     "collect_task",
+    "default_envs_per_worker",
     "expert_policy",
     "task_frames",
 ]
@@ -71,6 +74,10 @@ PAPER_FRAMES: dict[str, int] = {
 ROUTES_PER_SEED = 1 << 20
 #: room past the requested frames so that the episode crossing the target fits
 DEFAULT_HEADROOM = 4096
+#: most sub-envs one worker steps in lockstep (:func:`default_envs_per_worker`)
+MAX_ENVS_PER_WORKER = 8
+#: fewest frames each sub-env should drive in a round (:func:`default_envs_per_worker`)
+MIN_FRAMES_PER_ENV = 600
 
 #: keys of a collector batch that go into the storage (``source`` and ``round`` are added)
 STORED_KEYS = (
@@ -114,16 +121,24 @@ def expert_policy() -> TensorDictModule:
 
 
 def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int):
+    """A ``Collector`` (one worker, this process) or a ``MultiSyncCollector`` of spawn workers.
+
+    Each worker steps its factory's ``envs`` sub-envs ``ceil(steps_per_worker / envs)`` times
+    per batch. The single-process collector returns its own buffer (``return_same_td``): the
+    caller copies what it keeps before asking for the next batch.
+    """
     from torchrl.collectors import Collector, MultiSyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
+    envs = factories[0].envs
+    frames = -(-steps_per_worker // envs) * envs  # whole lockstep steps of every sub-env
     common = dict(total_frames=-1, auto_register_policy_transforms=False)
     if len(factories) == 1:
-        collector = Collector(factories[0], policy, frames_per_batch=steps_per_worker, **common)
+        collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
         with _single_threaded_children():
             collector = MultiSyncCollector(
-                list(factories), policy, frames_per_batch=steps_per_worker * len(factories),
+                list(factories), policy, frames_per_batch=frames * len(factories),
                 num_sub_threads=1, cat_results="stack",
                 weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **common,
             )
@@ -133,31 +148,90 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
 
 
 class _EpisodeAssembler:
-    """Gathers the frames of each episode across batches; hands out the finished ones."""
+    """Cuts a batch into episodes, row by row (a row is one sub-env's run); hands out the finished ones.
+
+    Rows keep their sub-env across batches (``[workers, envs, T]`` reshaped to
+    ``[workers * envs, T]``), so an episode that crosses a batch boundary continues in the same
+    row. The chunks are views of the batch it was handed, which must be the caller's own copy.
+    """
 
     def __init__(self):
         self.pending: dict[int, list[TensorDictBase]] = {}
 
-    def add(self, batch: TensorDictBase) -> list[tuple[int, TensorDictBase]]:
-        episode = batch[keys.EPISODE]
-        done = batch["next", "done"].reshape(episode.shape[0], -1).any(-1)
+    def add(self, batch: TensorDictBase) -> list[list[TensorDictBase]]:
+        rows, steps = batch.shape
+        done = batch["next", "done"].reshape(rows, steps, -1).any(-1)
+        ends: dict[int, list[int]] = {}
+        for r, t in done.nonzero().tolist():
+            ends.setdefault(r, []).append(t)
         finished = []
-        for ep in dict.fromkeys(episode.tolist()):
-            mask = episode == ep
-            part = batch[mask]
-            chunks = self.pending.setdefault(ep, [])
-            if not chunks and int(part[keys.STEP][0]) != 0:
-                logger.warning("dropping episode %d: its first frame is step %d", ep, int(part[keys.STEP][0]))
-                self.pending.pop(ep)
-                continue
-            chunks.append(part)
-            if bool(done[mask][-1]):
-                frames = torch.cat(self.pending.pop(ep))
-                steps = frames[keys.STEP]
-                if not torch.equal(steps, torch.arange(len(steps))):
-                    raise RuntimeError(f"episode {ep} has non-consecutive steps; collector bug")
-                finished.append((ep, frames))
+        for r in range(rows):
+            start = 0
+            for end in [*ends.get(r, []), steps - 1]:
+                if end < start:
+                    continue
+                part = batch[r, start:end + 1]
+                start = end + 1
+                chunks = self.pending.setdefault(r, [])
+                if not chunks and int(part[keys.STEP][0]) != 0:
+                    logger.warning("dropping a run of %d frames of episode %d: it does not start at step 0",
+                                   part.shape[0], int(part[keys.EPISODE][0]))
+                    self.pending.pop(r)
+                    continue
+                chunks.append(part)
+                if bool(done[r, end]):
+                    finished.append(self._check(self.pending.pop(r)))
         return finished
+
+    @staticmethod
+    def _check(chunks: list[TensorDictBase]) -> list[TensorDictBase]:
+        steps = torch.cat([c[keys.STEP] for c in chunks])
+        episodes = torch.cat([c[keys.EPISODE] for c in chunks])
+        if not torch.equal(steps, torch.arange(len(steps))) or not (episodes == episodes[0]).all():
+            raise RuntimeError(f"episode {int(episodes[0])} has non-consecutive steps; collector bug")
+        return chunks
+
+
+class _Committer:
+    """Appends finished episodes to the task storage on a background thread.
+
+    The memmap writes release the GIL, so the collector keeps stepping while a batch is
+    written. :meth:`TaskStorage.append` runs one call at a time, in order, so the commit
+    protocol (rows first, then ``meta.json``) is the same as on the main thread. At most
+    ``depth`` appends wait in the queue; an error in the thread is raised on the next
+    :meth:`put` or in :meth:`close`.
+    """
+
+    def __init__(self, st: TaskStorage, bar, depth: int = 2):
+        self.st, self.bar = st, bar
+        self.error: BaseException | None = None
+        self.queue: queue.Queue = queue.Queue(maxsize=depth)
+        self.thread = threading.Thread(target=self._run, name="dell-commit", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while (item := self.queue.get()) is not None:
+            if self.error is not None:
+                continue
+            chunks, episodes = item
+            try:
+                self.st.append(chunks, episodes)
+                self.bar.update(sum(n for _, _, n in episodes))
+                self.bar.set_postfix(episodes=self.st.meta["episodes"], refresh=False)
+            except BaseException as err:  # noqa: BLE001  (handed to the main thread)
+                self.error = err
+
+    def put(self, chunks: list[TensorDictBase], episodes: list[tuple[int, int, int]]) -> None:
+        if self.error is not None:
+            raise self.error
+        self.queue.put((chunks, episodes))
+
+    def close(self, raise_error: bool = True) -> None:
+        """Finish the queued appends and stop the thread."""
+        self.queue.put(None)
+        self.thread.join()
+        if raise_error and self.error is not None:
+            raise self.error
 
 
 def collect_task(
@@ -171,6 +245,7 @@ def collect_task(
     env_config: Mapping | None = None,
     progress: bool = True,
     steps_per_batch: int = 200,
+    envs_per_worker: int | None = None,
     headroom: int = DEFAULT_HEADROOM,
     perturbation: Perturbation | Mapping | None = None,
 ) -> TaskStorage:
@@ -186,6 +261,8 @@ def collect_task(
         env_config: env config dict (the storage records it and its hash).
         progress: show a progress bar with frames/s.
         steps_per_batch: env steps per worker between two commits.
+        envs_per_worker: sub-envs each worker steps in lockstep (one batched TorchRL step
+            serves them all); default :func:`default_envs_per_worker` of ``frames`` and ``workers``.
         headroom: storage room past ``frames`` for the episode that crosses it.
         perturbation: steering bursts on the executed expert action
             (:class:`~dell_rl.collectors.perturbation.Perturbation`, or its mapping); the storage
@@ -226,11 +303,26 @@ def collect_task(
     else:
         policy, source = expert_policy(), "expert"
     return _run_round(st, ability, frames, policy, source, workers, seed, env_config, progress,
-                      steps_per_batch)
+                      steps_per_batch, envs_per_worker)
+
+
+def default_envs_per_worker(frames: int, workers: int) -> int:
+    """Default sub-envs per worker: :data:`MAX_ENVS_PER_WORKER`, fewer for a small collection.
+
+    The partial episodes still running when the target is reached are dropped, about half an
+    episode per sub-env, so each sub-env should drive at least
+    :data:`MIN_FRAMES_PER_ENV` frames (a few episodes).
+
+    Example:
+        >>> default_envs_per_worker(100_000, 2), default_envs_per_worker(3000, 1), default_envs_per_worker(200, 1)
+        (8, 5, 1)
+    """
+    return max(1, min(MAX_ENVS_PER_WORKER, frames // (workers * MIN_FRAMES_PER_ENV)))
 
 
 def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, workers: int,
-               seed: int, env_config: dict, progress: bool, steps_per_batch: int) -> TaskStorage:
+               seed: int, env_config: dict, progress: bool, steps_per_batch: int,
+               envs: int | None = None) -> TaskStorage:
     """One collection round into ``st`` until it holds ``frames`` frames.
 
     The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
@@ -241,12 +333,16 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     construction, the first ``steps_per_batch`` steps) and ``steady_env_steps_per_s`` (env
     steps after the first batch over the time after it).
     """
+    envs = default_envs_per_worker(frames - len(st), workers) if envs is None else envs
+    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
+        raise ValueError(f"envs_per_worker must be an integer >= 1, got {envs!r}")
     round_id = len(st.meta["rounds"])
     first_route = st.meta["next_route"]
-    factories = [EnvFactory(ability, env_config, first_route + w, workers) for w in range(workers)]
+    factories = [EnvFactory(ability, env_config, first_route + w * envs, workers * envs, envs)
+                 for w in range(workers)]
     rounds = st.meta["rounds"] + [{
-        "round": round_id, "source": source, "workers": workers, "seed": seed,
-        "first_route": first_route, "frames_before": len(st), "started": time.time(),
+        "round": round_id, "source": source, "workers": workers, "envs_per_worker": envs,
+        "seed": seed, "first_route": first_route, "frames_before": len(st), "started": time.time(),
         "finished": None,
     }]
     st.update_meta(rounds=rounds, target_frames=frames, complete=False)
@@ -255,50 +351,53 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                disable=not progress, dynamic_ncols=True)
     assembler = _EpisodeAssembler()
     t0, frames0, env_steps = time.perf_counter(), len(st), 0
-    episodes0, successes, learner_frames = st.meta["episodes"], 0, 0
+    committed, capacity = len(st), st.meta["capacity"]  # frames handed to the committer
+    episodes, successes, learner_frames = 0, 0, 0
     first_batch = None  # (time, env steps) when the first batch arrived: the end of the startup
     collector = _make_collector(factories, policy, steps_per_batch, seed)
+    committer = _Committer(st, bar)
+    failed = True
     try:
         for batch in collector:
-            batch = batch.reshape(-1)  # [workers, T] -> [workers * T], each worker's run contiguous
-            env_steps += batch.shape[0]
+            batch = batch.reshape(-1, batch.shape[-1])  # [workers, envs, T] -> [rows, T]
+            env_steps += batch.numel()
             if first_batch is None:
                 first_batch = (time.perf_counter(), env_steps)
             stored = STORED_KEYS + ((keys.SOURCE,) if keys.SOURCE in batch.keys() else ())
-            finished = assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True))
-            if not finished:
-                continue
-            chunk, eps = [], []
-            for ep, ep_frames in finished:
-                if len(st) + sum(len(c) for c in chunk) >= frames:
+            finished = assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True).clone())
+            chunks, eps = [], []
+            for parts in finished:
+                if committed >= frames:
                     break
-                if len(st) + sum(len(c) for c in chunk) + len(ep_frames) > st.meta["capacity"]:
-                    logger.warning("episode %d (%d frames) does not fit the storage; stopping", ep, len(ep_frames))
-                    frames = len(st)  # done: no room left
+                n = sum(p.shape[0] for p in parts)
+                if committed + n > capacity:
+                    logger.warning("an episode of %d frames does not fit the storage; stopping", n)
+                    frames = committed  # done: no room left
                     break
-                n = len(ep_frames)
-                successes += int(ep_frames[_NEXT_OUTCOME][-1] == 1)
-                ep_frames = ep_frames.exclude(_NEXT_OUTCOME)
-                if keys.SOURCE not in ep_frames.keys():
-                    ep_frames[keys.SOURCE] = torch.full((n,), SOURCE_EXPERT, dtype=torch.int64)
-                ep_frames[keys.ROUND] = torch.full((n,), round_id, dtype=torch.int64)
-                learner_frames += int((ep_frames[keys.SOURCE] == SOURCE_DAGGER).sum())
-                chunk.append(ep_frames)
+                ep = int(parts[0][keys.EPISODE][0])
+                successes += int(parts[-1][_NEXT_OUTCOME][-1] == 1)
+                for part in parts:
+                    part = part.exclude(_NEXT_OUTCOME)
+                    if keys.SOURCE not in part.keys():
+                        part[keys.SOURCE] = torch.full((part.shape[0],), SOURCE_EXPERT, dtype=torch.int64)
+                    part[keys.ROUND] = torch.full((part.shape[0],), round_id, dtype=torch.int64)
+                    learner_frames += int((part[keys.SOURCE] == SOURCE_DAGGER).sum())
+                    chunks.append(part)
                 eps.append((ep, train_seeds(ability, 1, start=ep)[0], n))
-            if chunk:
-                before = len(st)
-                st.append(torch.cat(chunk), eps)
-                bar.update(len(st) - before)
-                bar.set_postfix(episodes=st.meta["episodes"], refresh=False)
-            if len(st) >= frames:
+                committed += n
+                episodes += 1
+            if chunks:
+                committer.put(chunks, eps)
+            if committed >= frames:
                 break
+        failed = False
     finally:
         collector.shutdown()
+        committer.close(raise_error=not failed)
         bar.close()
     t_end = time.perf_counter()
     wall = t_end - t0
     rounds = st.meta["rounds"]
-    episodes = st.meta["episodes"] - episodes0
     startup = (first_batch[0] - t0) if first_batch else wall
     steady = ((env_steps - first_batch[1]) / (t_end - first_batch[0])
               if first_batch and t_end > first_batch[0] and env_steps > first_batch[1] else None)

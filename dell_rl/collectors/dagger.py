@@ -103,6 +103,7 @@ def collect_dagger(
     env_config: Mapping | None = None,
     progress: bool = True,
     steps_per_batch: int = 200,
+    envs_per_worker: int | None = None,
 ) -> TaskStorage:
     """Append one DAgger round of at least ``frames`` frames to ``<out_dir>/<ability>/``.
 
@@ -122,7 +123,7 @@ def collect_dagger(
         )
     policy = BetaMixture(learner, beta, per=per, seed=seed, round_id=len(st.meta["rounds"]))
     st = _run_round(st, ability, target, policy, f"dagger beta={beta:g} per={per}", workers, seed,
-                    env_config, progress, steps_per_batch)
+                    env_config, progress, steps_per_batch, envs_per_worker)
     rounds = st.meta["rounds"]
     rounds[-1]["beta"], rounds[-1]["per"] = beta, per
     st.update_meta(rounds=rounds)

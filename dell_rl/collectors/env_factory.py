@@ -11,19 +11,19 @@ so it can be handed to the ``spawn`` workers of a multi-process collector. The e
 - carries the provenance keys of the contract: ``"task"`` (ability index), ``"episode"`` (the
   route index: unique within a task storage and across collection rounds) and ``"step"``
   (step within the episode), all int64 of shape ``[]``;
-- gives every contract key its contract shape: gymnasium's scalar ``Box`` entries (e.g.
-  ``expert/target_speed``) arrive through ``GymWrapper`` with shape ``[1]``; a
-  ``SqueezeTransform`` brings them back to ``[]``.
+- is batched: ``envs`` sub-envs in one gymnasium ``SyncVectorEnv`` (batch ``[envs]``), each
+  with its own route schedule, so every contract key has its contract shape per sub-env
+  (scalars such as ``expert/target_speed`` are ``[envs]``, no squeeze needed).
 
 Example:
     >>> from dell_rl.collectors.env_factory import EnvFactory
-    >>> make = EnvFactory("Merge", {"observation": {"bev_size": 16, "max_objects": 4}})
+    >>> make = EnvFactory("Merge", {"observation": {"bev_size": 16, "max_objects": 4}}, envs=2)
     >>> env = make()
     >>> td = env.reset()
-    >>> env.observation_spec["expert", "target_speed"].shape
-    torch.Size([])
-    >>> td["expert", "target_speed"].shape, int(td["task"]), int(td["episode"]), int(td["step"])
-    (torch.Size([]), 2, 0, 0)
+    >>> env.batch_size, env.observation_spec["expert", "target_speed"].shape
+    (torch.Size([2]), torch.Size([2]))
+    >>> td["task"].tolist(), td["episode"].tolist(), td["step"].tolist()
+    ([2, 2], [0, 1], [0, 0])
     >>> env.close()
 """
 
@@ -39,11 +39,7 @@ from gymnasium import spaces
 
 from dell_rl.data import keys
 
-__all__ = ["EnvFactory", "TrainingRoutes", "config_hash", "SCALAR_KEYS"]
-
-#: keys whose per-frame shape is ``[]`` (squeezed from GymWrapper's ``[1]``)
-SCALAR_KEYS = (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP, keys.OUTCOME)
-
+__all__ = ["EnvFactory", "TrainingRoutes", "config_hash"]
 
 def config_hash(env_config: Mapping | None) -> str:
     """A short stable hash of an env config (key order does not matter).
@@ -122,39 +118,62 @@ class TrainingRoutes(gym.Wrapper):
         return self._provenance(obs, outcome), reward, terminated, truncated, info
 
 
-class EnvFactory:
-    """Picklable factory of the TorchRL collection env of one ability.
+class _RouteEnv:
+    """Picklable maker of one ``TrainingRoutes`` env (a sub-env of the vector env)."""
 
-    Args:
-        ability: one of :data:`~dell_rl.data.keys.ABILITIES`.
-        env_config: the env's config dict (unknown keys raise when the env is built).
-        route_start: index of the first training route this env drives.
-        route_stride: step between its route indices (the number of workers).
+    def __init__(self, ability: str, env_config: dict, route_start: int, route_stride: int):
+        self.ability, self.env_config = ability, env_config
+        self.route_start, self.route_stride = route_start, route_stride
 
-    Calling it returns a ``TransformedEnv(GymEnv(env_id(ability), config=...), SqueezeTransform)``.
-    """
-
-    def __init__(self, ability: str, env_config: Mapping | None = None, route_start: int = 0,
-                 route_stride: int = 1):
-        keys.task_id(ability)  # clear error for an unknown ability, before any worker starts
-        self.ability = ability
-        self.env_config = dict(env_config or {})
-        self.route_start = int(route_start)
-        self.route_stride = int(route_stride)
-
-    def __repr__(self) -> str:
-        return (f"{type(self).__name__}({self.ability!r}, route_start={self.route_start}, "
-                f"route_stride={self.route_stride})")
-
-    def __call__(self):
-        from torchrl.envs import GymWrapper, SqueezeTransform, TransformedEnv
-
+    def __call__(self) -> TrainingRoutes:
         import dell_rl  # noqa: F401  (registers the envs inside spawned workers)
         from dell_rl.envs import env_id
 
         base = gym.make(env_id(self.ability), config=self.env_config)
-        wrapped = TrainingRoutes(base, self.ability, self.route_start, self.route_stride)
-        env = GymWrapper(wrapped)
-        return TransformedEnv(
-            env, SqueezeTransform(dim=-1, in_keys=list(SCALAR_KEYS), out_keys=list(SCALAR_KEYS))
-        )
+        return TrainingRoutes(base, self.ability, self.route_start, self.route_stride)
+
+
+class EnvFactory:
+    """Picklable factory of the TorchRL collection env of one ability: ``envs`` sub-envs, batch ``[envs]``.
+
+    Args:
+        ability: one of :data:`~dell_rl.data.keys.ABILITIES`.
+        env_config: the env's config dict (unknown keys raise when the env is built).
+        route_start: index of the first training route of sub-env 0; sub-env ``i`` starts at
+            ``route_start + i``.
+        route_stride: step between the route indices of one sub-env (``>= envs``; default
+            ``envs``, the whole collection's env count when several workers share a schedule).
+        envs: sub-envs stepped in lockstep in one process.
+
+    Calling it returns ``GymWrapper(SyncVectorEnv(...))`` with gymnasium's
+    ``AutoresetMode.DISABLED``: TorchRL resets exactly the sub-envs that are done (a
+    ``reset_mask``), so no step is spent on gymnasium's next-step autoreset. One TorchRL step
+    then serves ``envs`` env steps, which spreads TorchRL's per-call cost (about 0.4 ms, a
+    third of an env step) over the batch.
+    """
+
+    def __init__(self, ability: str, env_config: Mapping | None = None, route_start: int = 0,
+                 route_stride: int | None = None, envs: int = 1):
+        keys.task_id(ability)  # clear error for an unknown ability, before any worker starts
+        if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
+            raise ValueError(f"envs must be an integer >= 1, got {envs!r}")
+        route_stride = envs if route_stride is None else int(route_stride)
+        if route_stride < envs:
+            raise ValueError(f"route_stride ({route_stride}) must be >= envs ({envs}): sub-envs would share routes")
+        self.ability = ability
+        self.env_config = dict(env_config or {})
+        self.route_start = int(route_start)
+        self.route_stride = route_stride
+        self.envs = envs
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({self.ability!r}, route_start={self.route_start}, "
+                f"route_stride={self.route_stride}, envs={self.envs})")
+
+    def __call__(self):
+        from torchrl.envs import GymWrapper
+
+        makers = [_RouteEnv(self.ability, self.env_config, self.route_start + i, self.route_stride)
+                  for i in range(self.envs)]
+        vec = gym.vector.SyncVectorEnv(makers, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        return GymWrapper(vec)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CONTRACT_VERSION = 1
+CONTRACT_VERSION = 2  # 2: obs/bev and aux/bev_semantic are uint8
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -72,7 +72,30 @@ ACCELERATION_RANGE = (-8.0, 4.0)
 STEERING_RANGE = (-0.7, 0.7)
 
 # --- BEV raster ------------------------------------------------------------------------------
-#: channel order of ``obs/bev`` (values in [0, 1])
+#: ``obs/bev`` is uint8: a channel value ``x`` in [0, 1] is stored as ``round(BEV_SCALE * x)``
+#: (a quarter of float32's bytes on disk and in every copy; consumers divide by ``BEV_SCALE``)
+BEV_SCALE = 255
+
+
+def encode_bev(bev: np.ndarray) -> np.ndarray:
+    """uint8 ``obs/bev`` of a float raster with values in [0, 1].
+
+    Example:
+        >>> encode_bev(np.array([0.0, 0.5, 1.0])).tolist()
+        [0, 128, 255]
+    """
+    bev = np.asarray(bev)
+    if bev.dtype == np.uint8:
+        return bev
+    if bev.dtype.kind != "f":
+        raise ValueError(f"obs/bev must be uint8 or a float raster in [0, 1], got dtype {bev.dtype}")
+    if bev.size and (float(bev.min()) < 0.0 or float(bev.max()) > 1.0):
+        raise ValueError(f"a float obs/bev must lie in [0, 1] (got [{bev.min():g}, {bev.max():g}]); "
+                         f"scale it first (uint8 value = round({BEV_SCALE} * x))")
+    return np.rint(bev * BEV_SCALE).astype(np.uint8)
+
+
+#: channel order of ``obs/bev`` (values in [0, 1], stored as uint8 — :data:`BEV_SCALE`)
 BEV_CHANNELS: tuple[str, ...] = (
     "drivable",  # any lane surface
     "lane_lines",  # lane borders (solid and dashed)
@@ -178,7 +201,8 @@ class ObservationSpec:
     def dtypes(self) -> dict[tuple[str, ...] | str, np.dtype]:
         """numpy dtype of every key in :meth:`shapes`."""
         out = {k: np.dtype(np.float32) for k in self.shapes()}
+        out[OBS_BEV] = np.dtype(np.uint8)
         out[EXPERT_TARGET_SPEED] = np.dtype(np.int64)
-        out[AUX_BEV_SEMANTIC] = np.dtype(np.int64)
+        out[AUX_BEV_SEMANTIC] = np.dtype(np.uint8)
         out[AUX_BOXES_MASK] = np.dtype(bool)
         return out

@@ -5,7 +5,7 @@ since Minari 0.5, ``data/metadata.json``). The HDF5 file has one group per episo
 
     episode_<id>/                 attrs: id, total_steps, seed (optional)
         observations/             a dataset, or a group (Dict space) of datasets / groups, [T+1, ...]
-            bev                   float32 [T+1, 7, 64, 64]       -> obs/bev
+            bev                   uint8   [T+1, 7, 64, 64]       -> obs/bev (float in [0, 1]: encoded)
             objects               float32 [T+1, 16, 10]          -> obs/objects
             ego                   float32 [T+1, 12]              -> obs/ego
         actions                   float32 [T, 2]                 -> action
@@ -136,8 +136,8 @@ DEFAULT_KEY_MAP: dict[str, str] = {
 REQUIRED = ("obs/bev", "obs/objects", "obs/ego", "expert/waypoints", "expert/target_speed")
 _STEP_KEYS = ("action", "next/reward", "next/terminated", "next/truncated")  # exactly T entries
 _NEXT = {"next/reward": "rewards", "next/terminated": "terminations", "next/truncated": "truncations"}
-_DTYPES = {**{k: np.float32 for k in DEFAULT_KEY_MAP}, "expert/target_speed": np.int64,
-           "aux/bev_semantic": np.int64, "aux/boxes_mask": np.bool_, "next/terminated": np.bool_,
+_DTYPES = {**{k: np.float32 for k in DEFAULT_KEY_MAP}, "obs/bev": np.uint8, "expert/target_speed": np.int64,
+           "aux/bev_semantic": np.uint8, "aux/boxes_mask": np.bool_, "next/terminated": np.bool_,
            "next/truncated": np.bool_, "next/done": np.bool_, keys.SOURCE: np.int64, keys.ROUND: np.int64,
            keys.STEP: np.int64}
 #: fixed per-frame dimensions of the contract (None: set by the observation config)
@@ -349,7 +349,12 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
     for k, (hp, data) in ep.sources.items():
         a = np.asarray(data[:n])
         dtype = _DTYPES.get(k)
-        if dtype is not None and np.dtype(dtype).kind in "iub" and a.dtype.kind == "f":
+        if k == "obs/bev":
+            try:
+                a = keys.encode_bev(a)
+            except ValueError as err:
+                raise StorageError(f"{path}: {ep.name}: '{hp}' ({k}): {err}") from None
+        elif dtype is not None and np.dtype(dtype).kind in "iub" and a.dtype.kind == "f":
             if not np.all(np.isfinite(a)) or not np.array_equal(a, np.round(a)):
                 hint = " (a class index into keys.TARGET_SPEED_CLASSES: use keys.speed_to_class)" \
                     if k == "expert/target_speed" else ""
@@ -499,7 +504,7 @@ def _spaces(schema: dict) -> tuple[str, str]:
     obs = {}
     for name, spec in schema.items():
         if name.startswith("obs/"):
-            low, high = (0.0, 1.0) if name == "obs/bev" else (-math.inf, math.inf)
+            low, high = (0, keys.BEV_SCALE) if name == "obs/bev" else (-math.inf, math.inf)
             obs[name[len("obs/"):]] = _box(low, high, spec["shape"], spec["dtype"])
     spec = schema.get("action", {"shape": [2], "dtype": "float32"})
     if spec["shape"] == [2]:

@@ -5,12 +5,13 @@ the contract (:mod:`dell_rl.data.keys`) with ``/`` between levels and has the ep
 its first dimension::
 
     episode_0000.npz
-        obs/bev              float32 [T, 7, 64, 64]
+        obs/bev              uint8   [T, 7, 64, 64]  (or float32 in [0, 1]: encoded, keys.encode_bev)
         obs/objects          float32 [T, 16, 10]
         obs/ego              float32 [T, 12]
         expert/waypoints     float32 [T, 10, 2]
         expert/target_speed  int64   [T]
         expert/action        float32 [T, 2]          (optional, like every aux/* key)
+        aux/bev_semantic     uint8   [T, 32, 32]     (optional: class indices)
         action               float32 [T, 2]          (optional: what was executed)
 
 The ``obs/*`` keys and ``expert/waypoints`` / ``expert/target_speed`` are required; shapes
@@ -48,8 +49,8 @@ _SEP = "/"
 REQUIRED = (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.EXPERT_TARGET_SPEED)
 OPTIONAL = (keys.EXPERT_ACTION, keys.AUX_BEV_SEMANTIC, keys.AUX_BOXES, keys.AUX_BOXES_MASK, keys.ACTION)
 _NAMES = {_SEP.join(k) if isinstance(k, tuple) else k: k for k in REQUIRED + OPTIONAL}
-_DTYPES = {**{k: np.float32 for k in _NAMES}, "expert/target_speed": np.int64, "aux/bev_semantic": np.int64,
-           "aux/boxes_mask": np.bool_}
+_DTYPES = {**{k: np.float32 for k in _NAMES}, "obs/bev": np.uint8, "expert/target_speed": np.int64,
+           "aux/bev_semantic": np.uint8, "aux/boxes_mask": np.bool_}
 
 
 def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, ability: str) -> TaskStorage:
@@ -77,6 +78,10 @@ def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, abili
             raise StorageError(f"{path}: shapes {ep_shapes} differ from the first file's {shapes}")
         shapes = ep_shapes
         n = next(iter(lengths.values()))
+        try:
+            arrays["obs/bev"] = keys.encode_bev(arrays["obs/bev"])
+        except ValueError as err:
+            raise StorageError(f"{path}: {err}") from None
         fields = {_NAMES[name]: torch.from_numpy(np.ascontiguousarray(a, dtype=_DTYPES[name])) for name, a in arrays.items()}
         fields[keys.TASK] = torch.full((n,), keys.task_id(ability), dtype=torch.int64)
         fields[keys.EPISODE] = torch.full((n,), i, dtype=torch.int64)

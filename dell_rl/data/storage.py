@@ -43,7 +43,7 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -295,21 +295,26 @@ class TaskStorage:
         }
 
     # --- writing -----------------------------------------------------------------------------
-    def append(self, frames: TensorDictBase, episodes: Iterable[tuple[int, int, int]],
-               next_route: int | None = None) -> None:
+    def append(self, frames: TensorDictBase | Sequence[TensorDictBase],
+               episodes: Iterable[tuple[int, int, int]], next_route: int | None = None) -> None:
         """Write whole episodes and commit them.
 
         Args:
-            frames: 1-D TensorDict of the episodes' frames, episode after episode.
+            frames: 1-D TensorDict of the episodes' frames, episode after episode, or a sequence
+                of 1-D TensorDicts written one after the other (e.g. the chunks of each episode,
+                without concatenating them first).
             episodes: ``(episode_id, route_seed, length)`` of each episode in ``frames``.
             next_route: the first route index a later collection round may use.
         """
         episodes = [(int(e), int(s), int(n)) for e, s, n in episodes]
-        n = frames.shape[0] if frames.batch_dims else 0
-        if frames.batch_dims != 1 or sum(e[2] for e in episodes) != n:
+        parts = [frames] if isinstance(frames, TensorDictBase) else list(frames)
+        if any(p.batch_dims != 1 for p in parts):
+            raise ValueError(f"frames must be 1-D; got batches {[tuple(p.shape) for p in parts]}")
+        n = sum(p.shape[0] for p in parts)
+        if sum(e[2] for e in episodes) != n:
             raise ValueError(
-                f"frames must be 1-D and hold the listed episodes; got batch {tuple(frames.shape)} "
-                f"for {sum(e[2] for e in episodes)} listed frames"
+                f"frames must hold the listed episodes; got {n} frames for "
+                f"{sum(e[2] for e in episodes)} listed frames"
             )
         known = set(self.meta["episode_ids"])
         dup = [e for e, _, _ in episodes if e in known]
@@ -321,13 +326,21 @@ class TaskStorage:
                 f"{self.root} has room for {self.meta['capacity']} frames; {start} stored + {n} new "
                 "do not fit"
             )
-        schema = _schema(frames)
-        if self.meta["keys"] and schema != self.meta["keys"]:
-            diff = [k for k in set(schema) | set(self.meta["keys"])
-                    if schema.get(k) != self.meta["keys"].get(k)]
-            raise ValueError(f"frames do not match the keys of {self.root} (differ: {sorted(diff)})")
+        schema = self.meta["keys"]
+        for part in parts:
+            if not part.shape[0]:
+                continue
+            got = _schema(part)
+            if schema and got != schema:
+                diff = [k for k in set(got) | set(schema) if got.get(k) != schema.get(k)]
+                raise ValueError(f"frames do not match the keys of {self.root} (differ: {sorted(diff)})")
+            schema = got
         if n:
-            self.storage.set(torch.arange(start, start + n), frames)
+            at = start
+            for part in parts:
+                if part.shape[0]:
+                    self.storage.set(slice(at, at + part.shape[0]), part)
+                    at += part.shape[0]
             write_json_atomic(self.root / STORAGE_DIR / _TORCHRL_META,
                               {"metadata": {}, "is_pytree": False, "len": start + n})
         meta = dict(self.meta)

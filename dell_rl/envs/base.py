@@ -41,7 +41,7 @@ def observation_space(spec: keys.ObservationSpec) -> spaces.Dict:
     """The nested gymnasium space of the contract: ``{"obs": ..., "expert": ..., "aux": ...}``."""
     shapes, dtypes = spec.shapes(), spec.dtypes()
     bounds = {
-        keys.OBS_BEV: (0.0, 1.0),
+        keys.OBS_BEV: (0, keys.BEV_SCALE),
         keys.EXPERT_TARGET_SPEED: (0, keys.NUM_SPEED_CLASSES - 1),
         keys.EXPERT_ACTION: (ACTION_LOW, ACTION_HIGH),
         keys.AUX_BEV_SEMANTIC: (0, len(keys.BEV_SEMANTIC_CLASSES) - 1),

@@ -6,7 +6,7 @@ Example:
     >>> from dell_rl.envs.confounders import ConfounderSampler
     >>> sampler = ConfounderSampler(Confounders(bev_noise=0.1))
     >>> sampler.reset(np.random.default_rng(0))
-    >>> obs = {("obs", "bev"): np.zeros((7, 4, 4), np.float32)}
+    >>> obs = {("obs", "bev"): np.zeros((7, 4, 4), np.uint8)}
     >>> bool(sampler.apply(obs)[("obs", "bev")].max() > 0)
     True
 """
@@ -49,8 +49,9 @@ class ConfounderSampler:
                 rows, cols = (-int(round(x / self.bev_resolution)) for x in self.offset)
                 bev = _shift(bev, rows, cols)
             if c.bev_noise:
-                bev = np.clip(bev + self.rng.normal(0.0, c.bev_noise, bev.shape), 0.0, 1.0)
-            out[keys.OBS_BEV] = bev.astype(np.float32)
+                noisy = bev / keys.BEV_SCALE + self.rng.normal(0.0, c.bev_noise, bev.shape)
+                bev = keys.encode_bev(np.clip(noisy, 0.0, 1.0))
+            out[keys.OBS_BEV] = bev
         if keys.OBS_OBJECTS in obs:
             objects = obs[keys.OBS_OBJECTS].copy()
             present = objects[:, 0] > 0

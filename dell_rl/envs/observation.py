@@ -123,7 +123,7 @@ class ObservationBuilder:
 
     # --- observation -------------------------------------------------------------------------
     def build(self, world: World) -> dict[tuple[str, str], np.ndarray]:
-        bev = self._bev(world)
+        bev = keys.encode_bev(self._bev(world))
         objects, boxes, mask = self._objects(world)
         return {
             keys.OBS_BEV: bev,
@@ -242,7 +242,7 @@ class ObservationBuilder:
             for dj in range(k):
                 if di or dj:
                     np.maximum(pooled, bev[:, di : n * k : k, dj : n * k : k], out=pooled)
-        sem = np.zeros((n, n), dtype=np.int64)
+        sem = np.zeros((n, n), dtype=np.uint8)
         sem[pooled[_C["drivable"]] > 0] = _SEM["road"]
         sem[pooled[_C["route"]] > 0] = _SEM["route"]
         sem[pooled[_C["lane_lines"]] > 0] = _SEM["lane_line"]

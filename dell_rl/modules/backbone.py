@@ -195,7 +195,9 @@ class PerceptionBackbone(nn.Module):
             ``fusion_heads``).
         spec: the observation sizes (``bev_size`` must be a multiple of 8).
 
-    ``forward(bev [B, C, S, S], objects [B, N, F]) -> BackboneOutput``.
+    ``forward(bev [B, C, S, S], objects [B, N, F]) -> BackboneOutput``; ``bev`` is the
+    contract's uint8 raster (divided by :data:`~dell_rl.data.keys.BEV_SCALE` here) or a float
+    raster already in [0, 1].
     """
 
     def __init__(self, cfg: ModelConfig, spec: keys.ObservationSpec | None = None) -> None:
@@ -227,6 +229,8 @@ class PerceptionBackbone(nn.Module):
                 f"obs/bev has {bev.shape[-3]} channels, the contract has {self.in_channels} "
                 f"({', '.join(keys.BEV_CHANNELS)})"
             )
+        if not bev.is_floating_point():  # the contract's uint8 raster
+            bev = bev.to(self.stem[0].weight.dtype) / keys.BEV_SCALE
         obj, pad = self.objects(objects)
         x0 = self.stage0(self.stem(bev))
         x1 = self.stage1(x0)

@@ -14,7 +14,7 @@ from collect_helpers import SMALL, SMALL_JSON, dell, dell_popen
 from torchrl.envs.utils import check_env_specs
 
 from dell_rl.cli import main
-from dell_rl.collectors import EnvFactory, collect_task, task_frames
+from dell_rl.collectors import EnvFactory, collect_task, expert_policy, task_frames
 from dell_rl.collectors.collect import PAPER_FRAMES, ROUTES_PER_SEED
 from dell_rl.data import keys
 from dell_rl.data.storage import META_FILE, TaskStorage, read_meta
@@ -41,24 +41,40 @@ def _assert_consistent(root):
 
 class TestEnvFactory:
     def test_check_env_specs_and_contract_shapes(self):
-        env = EnvFactory("TSign", SMALL)()
+        env = EnvFactory("TSign", SMALL, envs=2)()
         check_env_specs(env)
         td = env.rollout(3)
+        assert td.shape == (2, 3)
         for key in (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP):
-            assert td[key].shape == (3,) and td[key].dtype == torch.int64, key
-        assert td[keys.STEP].tolist() == [0, 1, 2] and int(td[keys.TASK][0]) == keys.task_id("TSign")
-        assert td[keys.OBS_BEV].shape == (3, 7, 16, 16)
+            assert td[key].shape == (2, 3) and td[key].dtype == torch.int64, key
+        assert td[keys.STEP].tolist() == [[0, 1, 2]] * 2 and int(td[keys.TASK][0, 0]) == keys.task_id("TSign")
+        assert td[keys.OBS_BEV].shape == (2, 3, 7, 16, 16)
         env.close()
 
     def test_picklable_and_route_schedule(self):
-        make = pickle.loads(pickle.dumps(EnvFactory("Merge", SMALL, route_start=5, route_stride=3)))
+        make = pickle.loads(pickle.dumps(EnvFactory("Merge", SMALL, route_start=5, route_stride=6, envs=2)))
         env = make()
-        assert [int(env.reset()[keys.EPISODE]) for _ in range(3)] == [5, 8, 11]
+        assert [env.reset()[keys.EPISODE].tolist() for _ in range(3)] == [[5, 6], [11, 12], [17, 18]]
         env.close()
 
-    def test_unknown_ability(self):
+    def test_partial_reset_moves_only_the_done_sub_env_to_its_next_route(self):
+        env = EnvFactory("Merge", SMALL, route_start=0, route_stride=3, envs=3)()
+        td = env.rollout(400, expert_policy(), break_when_any_done=False)
+        for i in range(3):
+            routes = list(dict.fromkeys(td[keys.EPISODE][i].tolist()))
+            assert routes == list(range(i, i + 3 * len(routes), 3))
+            for r in routes:  # each episode is whole inside its row, steps from 0
+                steps = td[keys.STEP][i][td[keys.EPISODE][i] == r]
+                assert torch.equal(steps, torch.arange(len(steps)))
+        env.close()
+
+    def test_bad_arguments(self):
         with pytest.raises(ValueError, match="unknown ability"):
             EnvFactory("Parking")
+        with pytest.raises(ValueError, match="envs must be an integer"):
+            EnvFactory("Merge", envs=0)
+        with pytest.raises(ValueError, match="would share routes"):
+            EnvFactory("Merge", envs=4, route_stride=2)
 
 
 def test_task_frames_follow_paper_proportions():
@@ -101,6 +117,34 @@ class TestCollectTask:
         # the speed record: startup until the first batch, steady rate after it
         assert 0 < rec["startup_s"] < rec["wall_time"] and rec["steady_env_steps_per_s"] > 0
         assert rec["env_steps"] >= len(st)
+
+
+    def test_two_workers_with_several_envs_each(self, tmp_path):
+        st = collect_task("TSign", 400, tmp_path, workers=2, envs_per_worker=2, progress=False,
+                          env_config=SMALL, steps_per_batch=40)
+        st = _assert_consistent(tmp_path / "TSign")
+        rec = st.meta["rounds"][0]
+        assert rec["workers"] == 2 and rec["envs_per_worker"] == 2
+        # 4 sub-envs share the schedule: route r is driven by sub-env r mod 4, never twice
+        assert all(e < 4 * (len(st.meta["episode_ids"]) + 1) for e in st.meta["episode_ids"])
+
+    def test_lockstep_envs_are_deterministic(self, tmp_path):
+        runs = [collect_task("Merge", 250, tmp_path / str(i), envs_per_worker=3, progress=False,
+                             env_config=SMALL, steps_per_batch=30) for i in range(2)]
+        for i, st in enumerate(runs):
+            _assert_consistent(tmp_path / str(i) / "Merge")
+            assert st.meta["rounds"][0]["envs_per_worker"] == 3
+        a, b = (st[:] for st in runs)
+        assert runs[0].meta["episode_ids"] == runs[1].meta["episode_ids"]
+        assert (a == b).all()
+
+    def test_a_failed_commit_stops_the_round_with_its_error(self, tmp_path, monkeypatch):
+        def broken(self, frames, episodes, next_route=None):
+            raise OSError("disk full (simulated)")
+
+        monkeypatch.setattr(TaskStorage, "append", broken)
+        with pytest.raises(OSError, match="disk full"):
+            collect_task("Merge", 2000, tmp_path, progress=False, env_config=SMALL, steps_per_batch=64)
 
 
 def test_kill_then_resume(tmp_path):
@@ -147,7 +191,7 @@ class TestCli:
         assert main(["data", "info", str(tmp_path / "GiveWay"), "--json"]) == 0
         data = json.loads(capsys.readouterr().out)
         assert data["ability"] == "GiveWay" and data["frames"] >= 20
-        assert data["keys"]["obs/bev"] == {"shape": [7, 16, 16], "dtype": "float32"}
+        assert data["keys"]["obs/bev"] == {"shape": [7, 16, 16], "dtype": "uint8"}
         # an existing storage without --resume: a clear error, exit code 2
         assert main(["collect", "--ability", "GiveWay", "--frames", "20", "--out", str(tmp_path),
                      "--env-config", SMALL_JSON, "--no-progress"]) == 2

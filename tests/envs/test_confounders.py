@@ -67,8 +67,9 @@ class TestEach:
         clean, noisy = run("EmgBrake", 2, steps=3), run("EmgBrake", 2, {"bev_noise": 0.05}, steps=3)
         for a, b in zip(clean, noisy, strict=True):
             assert not np.array_equal(a[keys.OBS_BEV], b[keys.OBS_BEV])
-            assert 0.0 <= b[keys.OBS_BEV].min() and b[keys.OBS_BEV].max() <= 1.0
-            assert np.abs(a[keys.OBS_BEV] - b[keys.OBS_BEV]).mean() < 0.05
+            assert b[keys.OBS_BEV].dtype == np.uint8
+            diff = a[keys.OBS_BEV].astype(np.float64) - b[keys.OBS_BEV].astype(np.float64)
+            assert np.abs(diff / keys.BEV_SCALE).mean() < 0.05
             np.testing.assert_array_equal(a[keys.OBS_OBJECTS], b[keys.OBS_OBJECTS])
 
     def test_object_noise_keeps_rows(self):
@@ -110,7 +111,7 @@ class TestEach:
             row = np.floor((n * r - spec.bev_behind - objects[:, 1]) / r).astype(int)
             col = np.floor((n * r / 2.0 - objects[:, 2]) / r).astype(int)
             inside = (row >= 1) & (row < n - 1) & (col >= 1) & (col < n - 1)
-            assert (f[keys.OBS_BEV][vehicles, row[inside], col[inside]] == 1.0).all()
+            assert (f[keys.OBS_BEV][vehicles, row[inside], col[inside]] == keys.BEV_SCALE).all()
             seen += int(inside.sum())
         assert seen > 0
 
@@ -135,8 +136,8 @@ class TestSampler:
         sampler = ConfounderSampler(Confounders(position_jitter=1.0), bev_resolution=resolution)
         sampler.reset(np.random.default_rng(0))
         sampler.offset = np.array([2.0, -2.0])  # 2 m ahead, 2 m to the right
-        bev = np.zeros((7, 16, 16), np.float32)
-        bev[3, 8, 8] = 1.0
+        bev = np.zeros((7, 16, 16), np.uint8)
+        bev[3, 8, 8] = keys.BEV_SCALE
         out = sampler.apply({keys.OBS_BEV: bev})[keys.OBS_BEV]
         k = int(round(2.0 / resolution))
-        assert out[3, 8 - k, 8 + k] == 1.0 and out.sum() == 1.0
+        assert out[3, 8 - k, 8 + k] == keys.BEV_SCALE and int(out.sum()) == keys.BEV_SCALE

@@ -47,7 +47,8 @@ class TestLayout:
 
     def test_ranges(self, ability):
         for obs, _ in frames(ability, seed=2, steps=20):
-            bev = obs[keys.OBS_BEV]
+            assert obs[keys.OBS_BEV].dtype == np.uint8
+            bev = obs[keys.OBS_BEV] / keys.BEV_SCALE
             assert bev.min() >= 0.0 and bev.max() <= 1.0
             sem = obs[keys.AUX_BEV_SEMANTIC]
             assert sem.min() >= 0 and sem.max() < len(keys.BEV_SEMANTIC_CLASSES)
@@ -57,7 +58,7 @@ class TestLayout:
 
     def test_static_layers_present(self, ability):
         obs, _ = next(frames(ability, seed=0, steps=0))
-        bev = obs[keys.OBS_BEV]
+        bev = obs[keys.OBS_BEV] / keys.BEV_SCALE
         for name in ("drivable", "lane_lines", "route", "speed_limit"):
             assert bev[keys.BEV_CHANNELS.index(name)].any(), name
         # the ego stands on its route: the pixels just around the ego are route and drivable
@@ -109,7 +110,7 @@ class TestObjects:
         seen = 0
         every_frame = (f for seed in (2, 3, 4) for f in frames(ability, seed=seed, steps=60))
         for obs, env in every_frame:
-            bev = obs[keys.OBS_BEV]
+            bev = obs[keys.OBS_BEV] / keys.BEV_SCALE
             objects = obs[keys.OBS_OBJECTS][obs[keys.AUX_BOXES_MASK]]
             row, col = pixel(spec, objects[:, 1], objects[:, 2])
             inside = (row >= 0) & (row < spec.bev_size) & (col >= 0) & (col < spec.bev_size)

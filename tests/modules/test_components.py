@@ -35,6 +35,17 @@ def test_backbone_aux_and_decoder_shapes(obs):
     assert fused.shape == (3, 11, CFG.dim)
 
 
+def test_backbone_reads_the_uint8_raster_as_its_float_value():
+    torch.manual_seed(0)
+    net = PerceptionBackbone(CFG).eval()
+    raster = torch.randint(0, keys.BEV_SCALE + 1, (2, len(keys.BEV_CHANNELS), 64, 64), dtype=torch.uint8)
+    objects = torch.zeros(2, 16, len(keys.OBJECT_FEATURES))
+    with torch.no_grad():
+        stored = net(raster, objects).bev_map
+        scaled = net(raster.float() / keys.BEV_SCALE, objects).bev_map
+    torch.testing.assert_close(stored, scaled)
+
+
 def test_backbone_rejects_wrong_channels():
     with pytest.raises(ValueError, match="channels"):
         PerceptionBackbone(CFG)(torch.rand(1, 5, 64, 64), torch.zeros(1, 16, 10))
