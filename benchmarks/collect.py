@@ -6,8 +6,9 @@ In one run, on one ability and the same env config:
    same training routes the collector uses (``TrainingRoutes``), no TorchRL; run before and
    after the collectors (their mean is the reference, their spread shows the machine's drift);
 2. **1 worker**: ``collect_task(..., workers=1)`` into a fresh task storage (TorchRL
-   ``Collector``, episode assembly, memmap writes and commits included);
-3. **2 workers**: the same with ``workers=2`` (``MultiSyncCollector``, spawn).
+   ``Collector`` over ``--envs-per-worker`` sub-envs, episode assembly, memmap writes and commits
+   included);
+3. **2 workers**: the same with ``workers=2`` (``MultiAsyncCollector``, spawn).
 
 For each collector run the round record of the storage gives ``steady_env_steps_per_s`` (env
 steps after the first batch over the time after it: the throughput the collection runs at),
@@ -18,9 +19,14 @@ episodes at the end included: what a user sees for that many frames). The target
 on 2 cores) are about the steady state: 2 workers >= 1.7x one worker, collector overhead over
 the raw loop <= 10%.
 
+Two more loops split the 1-worker overhead (``--no-breakdown`` skips them): **interleaved**,
+the raw loop over the same number of envs stepped in turn in one process (what stepping
+several envs costs before any TorchRL code runs), and **collector only**, the TorchRL
+``Collector`` over the same batched env with no storage behind it.
+
 Usage::
 
-    python benchmarks/collect.py                       # Merge, 3000 frames
+    python benchmarks/collect.py                       # Merge, 12000 frames per collector run
     python benchmarks/collect.py --ability TSign --frames 5000 --json out.json
 """
 
@@ -53,6 +59,44 @@ def raw_loop(ability: str, frames: int, env_config: dict) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def interleaved_loop(ability: str, frames: int, envs: int, env_config: dict) -> float:
+    """The raw loop over ``envs`` envs stepped in turn (no TorchRL)."""
+    import dell_rl  # noqa: F401
+    from dell_rl.collectors.env_factory import TrainingRoutes
+    from dell_rl.envs import env_id
+
+    pool = [TrainingRoutes(gym.make(env_id(ability), config=env_config), ability, i, envs) for i in range(envs)]
+    obs = [env.reset()[0] for env in pool]
+    n, t0 = 0, time.perf_counter()
+    while n < frames:
+        for i, env in enumerate(pool):
+            o, _, term, trunc, _ = env.step(obs[i]["expert"]["action"])
+            obs[i] = env.reset()[0] if term or trunc else o
+            n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def collector_only(ability: str, frames: int, envs: int, env_config: dict) -> float:
+    """The TorchRL ``Collector`` of a 1-worker collection, its batches dropped: steady steps/s."""
+    from torchrl.collectors import Collector
+
+    from dell_rl.collectors import EnvFactory, expert_policy
+
+    collector = Collector(EnvFactory(ability, env_config, envs=envs), expert_policy(),
+                          frames_per_batch=-(-200 // envs) * envs, total_frames=-1,
+                          return_same_td=True, auto_register_policy_transforms=False)
+    it = iter(collector)
+    next(it)  # startup
+    n, t0 = 0, time.perf_counter()
+    for batch in it:
+        n += batch.numel()
+        if n >= frames:
+            break
+    rate = n / (time.perf_counter() - t0)
+    collector.shutdown()
+    return rate
+
+
 def collector_run(ability: str, frames: int, workers: int, envs: int, env_config: dict) -> dict:
     """One ``collect_task`` into a temporary storage: its round record's speed figures."""
     from dell_rl.collectors import collect_task
@@ -71,28 +115,37 @@ def collector_run(ability: str, frames: int, workers: int, envs: int, env_config
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--ability", default="Merge")
-    p.add_argument("--frames", type=int, default=3000)
+    p.add_argument("--frames", type=int, default=12000, help="frames per collector run")
+    p.add_argument("--raw-frames", type=int, default=4000, help="frames per raw loop")
     p.add_argument("--envs-per-worker", type=int, default=8, help="sub-envs per worker (both runs)")
     p.add_argument("--env-config", default="{}", help="env config JSON")
+    p.add_argument("--no-breakdown", action="store_true", help="skip the interleaved / collector-only loops")
     p.add_argument("--json", default=None, help="write the results here")
     args = p.parse_args()
     env_config = json.loads(args.env_config)
     torch.set_num_threads(1)
     for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(k, "1")
-    res = {"ability": args.ability, "frames": args.frames, "cpus": os.cpu_count()}
-    raw_before = raw_loop(args.ability, args.frames, env_config)
-    res["envs_per_worker"] = args.envs_per_worker
-    res["workers_1"] = collector_run(args.ability, args.frames, 1, args.envs_per_worker, env_config)
-    res["workers_2"] = collector_run(args.ability, args.frames, 2, args.envs_per_worker, env_config)
-    raw_after = raw_loop(args.ability, args.frames, env_config)
+    envs = args.envs_per_worker
+    res = {"ability": args.ability, "frames": args.frames, "cpus": os.cpu_count(), "envs_per_worker": envs}
+    raw_before = raw_loop(args.ability, args.raw_frames, env_config)
+    if not args.no_breakdown:
+        res["interleaved"] = interleaved_loop(args.ability, args.raw_frames, envs, env_config)
+        res["collector_only"] = collector_only(args.ability, args.raw_frames * 2, envs, env_config)
+    res["workers_1"] = collector_run(args.ability, args.frames, 1, envs, env_config)
+    res["workers_2"] = collector_run(args.ability, args.frames, 2, envs, env_config)
+    raw_after = raw_loop(args.ability, args.raw_frames, env_config)
     res["raw"] = {"before": raw_before, "after": raw_after, "mean": (raw_before + raw_after) / 2}
     one, two, raw = res["workers_1"], res["workers_2"], res["raw"]["mean"]
     res["speedup_2_over_1"] = two["steady_env_steps_per_s"] / one["steady_env_steps_per_s"]
     res["overhead_1_over_raw"] = 1 - one["steady_env_steps_per_s"] / raw
     res["speedup_2_over_1_whole_run"] = two["frames_per_s"] / one["frames_per_s"]
-    print(f"{args.ability}, {args.frames} frames, {res['cpus']} CPUs (env steps/s; whole run: committed frames/s)")
+    print(f"{args.ability}, {args.frames} frames per collector run, {envs} envs per worker, {res['cpus']} CPUs "
+          "(env steps/s; whole run: committed frames/s)")
     print(f"  raw env loop   {raw:8.1f}  (before {raw_before:.1f}, after {raw_after:.1f})")
+    if not args.no_breakdown:
+        for name, key in (("interleaved  ", "interleaved"), ("collector only", "collector_only")):
+            print(f"  {name} {res[key]:8.1f}  ({1 - res[key] / raw:+.1%} vs raw)")
     for name, r in (("1 worker ", one), ("2 workers", two)):
         print(f"  {name}      {r['steady_env_steps_per_s']:8.1f}  startup {r['startup_s']:5.1f} s, "
               f"whole run {r['frames_per_s']:6.1f} frames/s ({r['frames']} frames in {r['wall_s']:.1f} s)")

@@ -121,13 +121,16 @@ def expert_policy() -> TensorDictModule:
 
 
 def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int):
-    """A ``Collector`` (one worker, this process) or a ``MultiSyncCollector`` of spawn workers.
+    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of spawn workers.
 
     Each worker steps its factory's ``envs`` sub-envs ``ceil(steps_per_worker / envs)`` times
-    per batch. The single-process collector returns its own buffer (``return_same_td``): the
-    caller copies what it keeps before asking for the next batch.
+    per batch and starts its next batch as soon as the main process has taken the last one (the
+    synchronous ``MultiSyncCollector`` holds every worker until the slowest is done and the
+    main process has stacked their batches: 1.5x one worker on 2 cores against 1.7x+ here).
+    The single-process collector returns its own buffer (``return_same_td``): the caller copies
+    what it keeps before asking for the next batch.
     """
-    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.collectors import Collector, MultiAsyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     envs = factories[0].envs
@@ -137,9 +140,8 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
         collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
         with _single_threaded_children():
-            collector = MultiSyncCollector(
-                list(factories), policy, frames_per_batch=frames * len(factories),
-                num_sub_threads=1, cat_results="stack",
+            collector = MultiAsyncCollector(
+                list(factories), policy, frames_per_batch=frames, num_sub_threads=1,
                 weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **common,
             )
     # no collector.set_seed: the route schedule of each env fixes every reset seed
@@ -148,11 +150,12 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
 
 
 class _EpisodeAssembler:
-    """Cuts a batch into episodes, row by row (a row is one sub-env's run); hands out the finished ones.
+    """Cuts batches ``[sub-envs, T]`` into episodes; hands out the finished ones.
 
-    Rows keep their sub-env across batches (``[workers, envs, T]`` reshaped to
-    ``[workers * envs, T]``), so an episode that crosses a batch boundary continues in the same
-    row. The chunks are views of the batch it was handed, which must be the caller's own copy.
+    A row is one sub-env's run of ``T`` steps: it holds the end of one episode and the start of
+    the next wherever ``next/done`` is set. Episodes are keyed by their id (the route index),
+    so the batches may come from any worker in any order. The chunks are views of the batch
+    they came from, which must be the caller's own copy.
     """
 
     def __init__(self):
@@ -172,15 +175,16 @@ class _EpisodeAssembler:
                     continue
                 part = batch[r, start:end + 1]
                 start = end + 1
-                chunks = self.pending.setdefault(r, [])
+                episode = int(part[keys.EPISODE][0])
+                chunks = self.pending.setdefault(episode, [])
                 if not chunks and int(part[keys.STEP][0]) != 0:
-                    logger.warning("dropping a run of %d frames of episode %d: it does not start at step 0",
-                                   part.shape[0], int(part[keys.EPISODE][0]))
-                    self.pending.pop(r)
+                    logger.warning("dropping %d frames of episode %d: they do not start at step 0",
+                                   part.shape[0], episode)
+                    self.pending.pop(episode)
                     continue
                 chunks.append(part)
                 if bool(done[r, end]):
-                    finished.append(self._check(self.pending.pop(r)))
+                    finished.append(self._check(self.pending.pop(episode)))
         return finished
 
     @staticmethod
@@ -359,7 +363,6 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     failed = True
     try:
         for batch in collector:
-            batch = batch.reshape(-1, batch.shape[-1])  # [workers, envs, T] -> [rows, T]
             env_steps += batch.numel()
             if first_batch is None:
                 first_batch = (time.perf_counter(), env_steps)

@@ -229,8 +229,8 @@ class PerceptionBackbone(nn.Module):
                 f"obs/bev has {bev.shape[-3]} channels, the contract has {self.in_channels} "
                 f"({', '.join(keys.BEV_CHANNELS)})"
             )
-        if not bev.is_floating_point():  # the contract's uint8 raster
-            bev = bev.to(self.stem[0].weight.dtype) / keys.BEV_SCALE
+        dtype = self.stem[0].weight.dtype
+        bev = bev.to(dtype) if bev.is_floating_point() else bev.to(dtype) / keys.BEV_SCALE
         obj, pad = self.objects(objects)
         x0 = self.stage0(self.stem(bev))
         x1 = self.stage1(x0)

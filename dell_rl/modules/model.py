@@ -136,7 +136,7 @@ class BaselineModel(TensorDictModuleBase):
         lead = bev.shape[:-3]
         return (
             lead,
-            bev.reshape(-1, *bev.shape[-3:]).float(),
+            bev.reshape(-1, *bev.shape[-3:]),  # uint8 or float: the backbone scales it
             objects.reshape(-1, *objects.shape[-2:]).float(),
             ego.reshape(-1, ego.shape[-1]).float(),
         )

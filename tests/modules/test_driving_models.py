@@ -95,6 +95,18 @@ def test_any_batch_shape(batch):
     _check(out, {**COMMON, **EVO_KEYS}, batch)
 
 
+@pytest.mark.parametrize("factory", [lambda: BaselineModel(TINY), dell], ids=["baseline", "dell"])
+def test_the_stored_uint8_raster_drives_the_model_like_its_float_value(factory):
+    model = factory().eval()
+    td = random_obs(2)
+    stored = td.clone()
+    stored[keys.OBS_BEV] = (td[keys.OBS_BEV] * keys.BEV_SCALE).round().to(torch.uint8)
+    td[keys.OBS_BEV] = stored[keys.OBS_BEV].float() / keys.BEV_SCALE
+    with torch.no_grad():
+        a, b = model(stored)[keys.MODEL_WAYPOINTS], model(td)[keys.MODEL_WAYPOINTS]
+    torch.testing.assert_close(a, b)
+
+
 def test_gates_and_attention_are_inspectable():
     out = dell()(random_obs(2))
     gate = out.get(outputs.MODEL_FFEM_GATE)
