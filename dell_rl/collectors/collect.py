@@ -1,18 +1,23 @@
 """Expert rollouts into task storages with TorchRL collectors.
 
 :func:`collect_task` drives the in-env expert (:class:`ExpertPolicy`: ``action <- expert/action``)
-on training routes with ``torchrl.collectors.Collector`` (1 worker) or ``MultiSyncCollector``
-(2+ ``spawn`` workers, one BLAS/OpenMP thread each), and commits **whole episodes** into the
-task storage ``<out_dir>/<ability>/`` (:class:`~dell_rl.data.storage.TaskStorage`) after every
-batch; partial episodes at the end of a run are dropped. ``resume=True`` continues a storage
-from its last committed episode on routes no earlier round used, so a killed collection is
-completed without a duplicated episode.
+on training routes and commits **whole episodes** into the task storage ``<out_dir>/<ability>/``
+(:class:`~dell_rl.data.storage.TaskStorage`) after every batch; partial episodes at the end of a
+run are dropped. ``resume=True`` continues a storage from its last committed episode on routes
+no earlier round used, so a killed collection is completed without a duplicated episode.
+
+How it runs: each worker steps ``envs_per_worker`` sub-envs in lockstep, one batched TorchRL
+step for all of them (:class:`~dell_rl.collectors.env_factory.EnvFactory`); one worker is a
+``torchrl.collectors.Collector`` in this process, several are a ``MultiAsyncCollector`` of
+``spawn`` workers with one BLAS/OpenMP thread each. The main process cuts each batch into
+episodes and hands the finished ones to a writer thread, which appends them to the storage
+while the collector keeps stepping (the memmap writes release the GIL).
 
 Routes: collection seed ``seed`` owns route indices ``[seed * 2**20, (seed + 1) * 2**20)`` of
-:func:`dell_rl.envs.seeds.train_seeds`; worker ``w`` of ``W`` drives indices
-``first + w, first + w + W, ...``. The stored ``episode`` key is the route index. With one
-worker the storage is a deterministic function of (ability, frames, seed, env config); with
-several, which episodes finish first depends on timing.
+:func:`dell_rl.envs.seeds.train_seeds`; with ``W`` workers of ``N`` sub-envs, sub-env ``i`` of
+worker ``w`` drives indices ``first + w*N + i + k*W*N``. The stored ``episode`` key is the route
+index. With one worker the storage is a deterministic function of (ability, frames, seed,
+sub-envs, env config); with several, which episodes finish first depends on timing.
 
 Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
 scales them by one factor.
@@ -126,7 +131,8 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
     Each worker steps its factory's ``envs`` sub-envs ``ceil(steps_per_worker / envs)`` times
     per batch and starts its next batch as soon as the main process has taken the last one (the
     synchronous ``MultiSyncCollector`` holds every worker until the slowest is done and the
-    main process has stacked their batches: 1.5x one worker on 2 cores against 1.7x+ here).
+    main process has stacked their batches: 849 against 928 env steps/s with 2 workers of 8
+    sub-envs on 2 cores, Merge, 12000 frames).
     The single-process collector returns its own buffer (``return_same_td``): the caller copies
     what it keeps before asking for the next batch.
     """
