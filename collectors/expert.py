@@ -38,7 +38,7 @@ def main() -> int:
         frames = cfg["frames"] or max(cfg["min_frames"], task_frames(ability, cfg["scale"]))
         st = collect_task(ability, frames, cfg["out"], workers=cfg["workers"], seed=cfg["seed"],
                           resume=cfg["resume"], env_config=cfg["env"],
-                          steps_per_batch=cfg["steps_per_batch"])
+                          steps_per_batch=cfg["steps_per_batch"], envs_per_worker=cfg["envs_per_worker"])
         print(f"{ability}: {len(st)} frames, {st.meta['episodes']} episodes -> {st.root}")
     return 0
 

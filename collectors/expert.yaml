@@ -8,4 +8,5 @@ workers: 2                 # collector processes (1: in this process)
 seed: 0                    # collection seed in [0, 64): the block of training routes
 resume: true               # continue existing storages from their last complete episode
 steps_per_batch: 200
+envs_per_worker: null      # sub-envs per worker stepped in lockstep (null: up to 8, fewer for small tasks)
 env: {}                    # env config of every ability (e.g. {observation: {bev_size: 32}})

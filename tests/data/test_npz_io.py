@@ -40,7 +40,25 @@ def _episode(path, t=4, **override):
     np.savez(path, **arrays)
 
 
+def test_a_float_raster_in_0_1_is_stored_as_the_contract_uint8(tmp_path):
+    bev = np.zeros((4, 7, 8, 8), np.float32)
+    bev[:, 0] = 1.0
+    bev[:, 5] = 0.5
+    _episode(tmp_path / "a.npz", **{"obs/bev": bev})
+    st = import_npz(tmp_path, tmp_path / "st" / "Merge", "Merge")
+    stored = st[:][keys.OBS_BEV]
+    assert stored.dtype == torch.uint8
+    assert int(stored[:, 0].min()) == keys.BEV_SCALE and int(stored[:, 5].max()) == 128 and int(stored[:, 1].max()) == 0
+
+
 class TestBadInput:
+    def test_a_float_raster_outside_0_1_names_the_file_and_the_scale(self, tmp_path):
+        _episode(tmp_path / "a.npz", **{"obs/bev": np.full((4, 7, 8, 8), 3.0, np.float32)})
+        with pytest.raises(StorageError, match=r"a\.npz: a float obs/bev must lie in \[0, 1\].*round\(255"):
+            import_npz(tmp_path, tmp_path / "st" / "Merge", "Merge")
+        assert not (tmp_path / "st" / "Merge").exists()
+
+
     def test_unknown_and_missing_arrays(self, tmp_path):
         _episode(tmp_path / "a.npz", **{"obs/lidar": np.zeros((4, 3)), "obs/ego": None})
         with pytest.raises(StorageError, match=r"unknown arrays \['obs/lidar'\].*missing \['obs/ego'\].*valid names"):
