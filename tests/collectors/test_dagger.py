@@ -23,10 +23,13 @@ def storage(tmp_path):
     return tmp_path
 
 
-def test_round_labels_learner_states_with_the_expert(storage):
+@pytest.mark.parametrize("envs", [1, 3])
+def test_round_labels_learner_states_with_the_expert(storage, envs):
     before = TaskStorage.open(storage / "Merge")
     n0 = len(before)
-    st = collect_dagger(learner(), "Merge", 150, storage, beta=0.5, env_config=SMALL, progress=False)
+    st = collect_dagger(learner(), "Merge", 150, storage, beta=0.5, env_config=SMALL, progress=False,
+                        envs_per_worker=envs)
+    assert st.meta["rounds"][-1]["envs_per_worker"] == envs
     assert len(st) >= n0 + 150
     new = st[n0:len(st)]
     source, action, expert = new[keys.SOURCE], new[keys.ACTION], new[keys.EXPERT_ACTION]
