@@ -42,25 +42,8 @@ import gymnasium as gym
 import torch
 
 
-def raw_loop(ability: str, frames: int, env_config: dict) -> float:
-    import dell_rl  # noqa: F401
-    from dell_rl.collectors.env_factory import TrainingRoutes
-    from dell_rl.envs import env_id
-
-    env = TrainingRoutes(gym.make(env_id(ability), config=env_config), ability)
-    n, t0 = 0, time.perf_counter()
-    while n < frames:
-        obs, _ = env.reset()
-        done = False
-        while not done:
-            obs, _, term, trunc, _ = env.step(obs["expert"]["action"])
-            n += 1
-            done = term or trunc
-    return n / (time.perf_counter() - t0)
-
-
-def interleaved_loop(ability: str, frames: int, envs: int, env_config: dict) -> float:
-    """The raw loop over ``envs`` envs stepped in turn (no TorchRL)."""
+def raw_loop(ability: str, frames: int, env_config: dict, envs: int = 1) -> float:
+    """Env steps/s of a plain gymnasium loop over ``envs`` envs stepped in turn (no TorchRL)."""
     import dell_rl  # noqa: F401
     from dell_rl.collectors.env_factory import TrainingRoutes
     from dell_rl.envs import env_id
@@ -78,13 +61,10 @@ def interleaved_loop(ability: str, frames: int, envs: int, env_config: dict) -> 
 
 def collector_only(ability: str, frames: int, envs: int, env_config: dict) -> float:
     """The TorchRL ``Collector`` of a 1-worker collection, its batches dropped: steady steps/s."""
-    from torchrl.collectors import Collector
-
     from dell_rl.collectors import EnvFactory, expert_policy
+    from dell_rl.collectors.collect import _make_collector
 
-    collector = Collector(EnvFactory(ability, env_config, envs=envs), expert_policy(),
-                          frames_per_batch=-(-200 // envs) * envs, total_frames=-1,
-                          return_same_td=True, auto_register_policy_transforms=False)
+    collector = _make_collector([EnvFactory(ability, env_config, envs=envs)], expert_policy(), 200, seed=0)
     it = iter(collector)
     next(it)  # startup
     n, t0 = 0, time.perf_counter()
@@ -130,7 +110,7 @@ def main() -> None:
     res = {"ability": args.ability, "frames": args.frames, "cpus": os.cpu_count(), "envs_per_worker": envs}
     raw_before = raw_loop(args.ability, args.raw_frames, env_config)
     if not args.no_breakdown:
-        res["interleaved"] = interleaved_loop(args.ability, args.raw_frames, envs, env_config)
+        res["interleaved"] = raw_loop(args.ability, args.raw_frames, env_config, envs)
         res["collector_only"] = collector_only(args.ability, args.raw_frames * 2, envs, env_config)
     res["workers_1"] = collector_run(args.ability, args.frames, 1, envs, env_config)
     res["workers_2"] = collector_run(args.ability, args.frames, 2, envs, env_config)

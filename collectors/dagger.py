@@ -10,11 +10,10 @@ made with room for every round. A thin program over :func:`dell_rl.collectors.co
     python collectors/dagger.py run=runs/task-default/finetune/Merge/seed_0 rounds=3
 """
 
-import argparse
 import sys
 from pathlib import Path
 
-from expert import load
+from expert import parse_config
 
 from dell_rl.collectors import collect_dagger
 from dell_rl.data.storage import TaskStorage
@@ -24,11 +23,7 @@ HERE = Path(__file__).resolve().parent
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--config", type=Path, default=HERE / "dagger.yaml")
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
-    args = p.parse_args()
-    cfg = load(args.config, args.overrides)
+    cfg = parse_config(__doc__, HERE / "dagger.yaml")
     run = load_run(cfg["run"])
     env = dict(run["config"].data.env)
     target = Path(cfg["out"]) / cfg["ability"]

@@ -28,12 +28,17 @@ def load(path: Path, overrides: list[str]) -> dict:
     return cfg
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--config", type=Path, default=HERE / "expert.yaml")
+def parse_config(doc: str, default: Path) -> dict:
+    """The program's config: ``--config`` (default ``default``) with the command line's KEY=VALUE overrides."""
+    p = argparse.ArgumentParser(description=doc.split("\n")[0])
+    p.add_argument("--config", type=Path, default=default)
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
     args = p.parse_args()
-    cfg = load(args.config, args.overrides)
+    return load(args.config, args.overrides)
+
+
+def main() -> int:
+    cfg = parse_config(__doc__, HERE / "expert.yaml")
     for ability in cfg["abilities"]:
         frames = cfg["frames"] or max(cfg["min_frames"], task_frames(ability, cfg["scale"]))
         st = collect_task(ability, frames, cfg["out"], workers=cfg["workers"], seed=cfg["seed"],

@@ -132,7 +132,7 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
     per batch and starts its next batch as soon as the main process has taken the last one (the
     synchronous ``MultiSyncCollector`` holds every worker until the slowest is done and the
     main process has stacked their batches: 849 against 928 env steps/s with 2 workers of 8
-    sub-envs on 2 cores, Merge, 12000 frames).
+    sub-envs on 2 cores, Merge, 12000 frames, in a one-off comparison script).
     The single-process collector returns its own buffer (``return_same_td``): the caller copies
     what it keeps before asking for the next batch.
     """

@@ -148,8 +148,9 @@ class EnvFactory:
     Calling it returns ``GymWrapper(SyncVectorEnv(...))`` with gymnasium's
     ``AutoresetMode.DISABLED``: TorchRL resets exactly the sub-envs that are done (a
     ``reset_mask``), so no step is spent on gymnasium's next-step autoreset. One TorchRL step
-    then serves ``envs`` env steps, which spreads TorchRL's per-call cost (about 0.4 ms, a
-    third of an env step) over the batch.
+    then serves ``envs`` env steps: on Merge (2-core machine) the TorchRL ``Collector`` over one
+    env ran 40 % below the raw gymnasium loop, over 8 envs 20-24 % below
+    (``benchmarks/collect.py``'s ``collector_only``).
     """
 
     def __init__(self, ability: str, env_config: Mapping | None = None, route_start: int = 0,
