@@ -55,7 +55,7 @@ def synthetic_batch(batch: int, device: torch.device, seed: int = 0) -> TensorDi
     td = TensorDict({}, batch_size=[batch])
     for key in (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.AUX_BOXES):
         td.set(key, torch.rand(batch, *shapes[key], generator=g))
-    td.set(keys.EXPERT_TARGET_SPEED, torch.randint(0, keys.NUM_SPEED_CLASSES, (batch,), generator=g))
+    td.set(keys.EXPERT_TARGET_SPEED, 30.0 * torch.rand(batch, generator=g))
     td.set(keys.AUX_BEV_SEMANTIC, torch.randint(0, len(keys.BEV_SEMANTIC_CLASSES),
                                                 shapes[keys.AUX_BEV_SEMANTIC], generator=g).expand(batch, -1, -1).clone())
     td.set(keys.AUX_BOXES_MASK, torch.rand(batch, spec.max_objects, generator=g) < 0.3)

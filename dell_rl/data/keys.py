@@ -15,6 +15,8 @@ Example:
     'Merge'
     >>> float(keys.TARGET_SPEED_CLASSES[keys.speed_to_class(7.9)])
     9.0
+    >>> keys.speed_two_hot(7.5)[2:4].tolist()  # 7.5 m/s: halfway between the 6 and 9 m/s bins
+    [0.5, 0.5]
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CONTRACT_VERSION = 2  # 2: obs/bev and aux/bev_semantic are uint8
+CONTRACT_VERSION = 3  # 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float)
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -155,7 +157,10 @@ EGO_FEATURES: tuple[str, ...] = (
 NUM_WAYPOINTS = 10
 WAYPOINT_DT = 0.25  # seconds between consecutive waypoints (horizon 2.5 s)
 
-#: target-speed classes in m/s: the one table every producer and consumer uses
+#: bins (m/s) of the speed head's logits. The label ``expert/target_speed`` is the expert's
+#: continuous target in m/s (since contract v3); a model predicts a distribution over these bins
+#: and drives the probability-weighted speed, trained on the two-hot encoding of the label
+#: (:func:`speed_two_hot`, as TransFuser++ does), whose weighted speed is the label itself.
 TARGET_SPEED_CLASSES = np.array(
     [0.0, 3.0, 6.0, 9.0, 12.0, 15.0, 18.0, 21.0, 25.0, 30.0], dtype=np.float32
 )
@@ -163,8 +168,30 @@ NUM_SPEED_CLASSES = len(TARGET_SPEED_CLASSES)
 
 
 def speed_to_class(speed: float) -> int:
-    """Nearest target-speed class of ``speed`` (m/s)."""
+    """Nearest bin of :data:`TARGET_SPEED_CLASSES` to ``speed`` (m/s)."""
     return int(np.abs(TARGET_SPEED_CLASSES - float(speed)).argmin())
+
+
+def speed_two_hot(speed) -> np.ndarray:
+    """Two-hot weights ``[..., S]`` over :data:`TARGET_SPEED_CLASSES` of speeds in m/s.
+
+    The two bins around each speed share its mass linearly, so ``weights @ TARGET_SPEED_CLASSES``
+    is the speed itself (clipped to the bins' range).
+
+    Example:
+        >>> w = speed_two_hot([0.0, 10.0, 40.0])
+        >>> (w @ TARGET_SPEED_CLASSES).tolist()
+        [0.0, 10.0, 30.0]
+    """
+    bins = TARGET_SPEED_CLASSES.astype(np.float64)
+    v = np.clip(np.asarray(speed, dtype=np.float64), bins[0], bins[-1])
+    hi = np.clip(np.searchsorted(bins, v, side="right"), 1, len(bins) - 1)
+    lo = hi - 1
+    frac = (v - bins[lo]) / (bins[hi] - bins[lo])
+    out = np.zeros(v.shape + (len(bins),), dtype=np.float32)
+    np.put_along_axis(out, lo[..., None], (1.0 - frac)[..., None], axis=-1)
+    np.put_along_axis(out, hi[..., None], frac[..., None], axis=-1)
+    return out
 
 
 @dataclass(frozen=True)
@@ -202,7 +229,50 @@ class ObservationSpec:
         """numpy dtype of every key in :meth:`shapes`."""
         out = {k: np.dtype(np.float32) for k in self.shapes()}
         out[OBS_BEV] = np.dtype(np.uint8)
-        out[EXPERT_TARGET_SPEED] = np.dtype(np.int64)
         out[AUX_BEV_SEMANTIC] = np.dtype(np.uint8)
         out[AUX_BOXES_MASK] = np.dtype(bool)
         return out
+
+
+def name_of(key: tuple[str, ...] | str) -> str:
+    """The ``/``-joined name of a (nested) key, as the file formats spell it.
+
+    Example:
+        >>> name_of(("expert", "target_speed")), name_of("task")
+        ('expert/target_speed', 'task')
+    """
+    return "/".join(key) if isinstance(key, tuple) else key
+
+
+#: numpy dtype of every stored key by its ``/``-joined name: the one table the converters read
+STORED_DTYPES: dict[str, np.dtype] = {
+    **{name_of(k): v for k, v in ObservationSpec().dtypes().items()},
+    ACTION: np.dtype(np.float32),
+    "next/reward": np.dtype(np.float32),
+    "next/done": np.dtype(bool),
+    "next/terminated": np.dtype(bool),
+    "next/truncated": np.dtype(bool),
+    TASK: np.dtype(np.int64),
+    EPISODE: np.dtype(np.int64),
+    STEP: np.dtype(np.int64),
+    SOURCE: np.dtype(np.int64),
+    ROUND: np.dtype(np.int64),
+}
+
+
+def check_target_speed(values: np.ndarray) -> None:
+    """Refuse ``expert/target_speed`` values that are not speeds in m/s (contract v3).
+
+    Raises:
+        ValueError: integer values (v2 class indices), negative or non-finite speeds, with the
+            fix; the caller adds where they came from.
+    """
+    a = np.asarray(values)
+    if a.dtype.kind in "iub":
+        raise ValueError(
+            f"expert/target_speed is {a.dtype}; since key contract v3 it holds the "
+            "expert's target speed in m/s (float32), not a class index. Store the continuous "
+            "target, or collect the data again"
+        )
+    if a.size and (not np.all(np.isfinite(a)) or float(a.min()) < 0.0):
+        raise ValueError("expert/target_speed must hold finite speeds >= 0 m/s")

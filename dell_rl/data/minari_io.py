@@ -14,7 +14,7 @@ since Minari 0.5, ``data/metadata.json``). The HDF5 file has one group per episo
         truncations               bool    [T]                    -> next/truncated    [T, 1]
         infos/                    a group like observations, [T+1, ...] or [T, ...]
             expert/waypoints      float32 [., 10, 2]             -> expert/waypoints   (required)
-            expert/target_speed   int     [.]                    -> expert/target_speed (required)
+            expert/target_speed   float   [.] (m/s)              -> expert/target_speed (required)
             expert/action         float32 [., 2]                 -> expert/action      (optional)
             aux/bev_semantic, aux/boxes, aux/boxes_mask          -> aux/*              (optional)
             source, round, step   int     [.]                    -> the same keys      (optional)
@@ -70,7 +70,7 @@ Example (an episode of ``T = 3`` steps, written with h5py the way Minari does):
     ...     ep["terminations"] = np.array([False, False, True])
     ...     ep["truncations"] = np.zeros(T, bool)
     ...     ep["infos/expert/waypoints"] = np.zeros((T + 1, 10, 2), np.float32)
-    ...     ep["infos/expert/target_speed"] = np.full(T + 1, 3)
+    ...     ep["infos/expert/target_speed"] = np.full(T + 1, 7.5)
     >>> st = import_minari(root, root + "/storage/Merge", "Merge")
     >>> len(st), st.episode_ids, st[:]["next", "done"].flatten().tolist()
     (3, [0], [False, False, True])
@@ -136,10 +136,7 @@ DEFAULT_KEY_MAP: dict[str, str] = {
 REQUIRED = ("obs/bev", "obs/objects", "obs/ego", "expert/waypoints", "expert/target_speed")
 _STEP_KEYS = ("action", "next/reward", "next/terminated", "next/truncated")  # exactly T entries
 _NEXT = {"next/reward": "rewards", "next/terminated": "terminations", "next/truncated": "truncations"}
-_DTYPES = {**{k: np.float32 for k in DEFAULT_KEY_MAP}, "obs/bev": np.uint8, "expert/target_speed": np.int64,
-           "aux/bev_semantic": np.uint8, "aux/boxes_mask": np.bool_, "next/terminated": np.bool_,
-           "next/truncated": np.bool_, "next/done": np.bool_, keys.SOURCE: np.int64, keys.ROUND: np.int64,
-           keys.STEP: np.int64}
+_DTYPES = keys.STORED_DTYPES
 #: fixed per-frame dimensions of the contract (None: set by the observation config)
 _FRAME_SHAPES = {"obs/bev": (len(keys.BEV_CHANNELS), None, None), "obs/objects": (None, len(keys.OBJECT_FEATURES)),
                  "obs/ego": (len(keys.EGO_FEATURES),), "expert/waypoints": (keys.NUM_WAYPOINTS, 2),
@@ -349,17 +346,18 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
     for k, (hp, data) in ep.sources.items():
         a = np.asarray(data[:n])
         dtype = _DTYPES.get(k)
-        if k == "obs/bev":
+        if k in ("obs/bev", "expert/target_speed"):
             try:
-                a = keys.encode_bev(a)
+                if k == "obs/bev":
+                    a = keys.encode_bev(a)
+                else:
+                    keys.check_target_speed(a)
             except ValueError as err:
                 raise StorageError(f"{path}: {ep.name}: '{hp}' ({k}): {err}") from None
         elif dtype is not None and np.dtype(dtype).kind in "iub" and a.dtype.kind == "f":
             if not np.all(np.isfinite(a)) or not np.array_equal(a, np.round(a)):
-                hint = " (a class index into keys.TARGET_SPEED_CLASSES: use keys.speed_to_class)" \
-                    if k == "expert/target_speed" else ""
                 raise StorageError(f"{path}: {ep.name}: '{hp}' ({k}) holds non-integer values; it must be "
-                                   f"{np.dtype(dtype).name}{hint}")
+                                   f"{np.dtype(dtype).name}")
         if dtype is not None:
             a = a.astype(dtype, copy=False)
         if k in _NEXT or k == "next/done":

@@ -9,7 +9,7 @@ its first dimension::
         obs/objects          float32 [T, 16, 10]
         obs/ego              float32 [T, 12]
         expert/waypoints     float32 [T, 10, 2]
-        expert/target_speed  int64   [T]
+        expert/target_speed  float32 [T]             (m/s, the expert's continuous target)
         expert/action        float32 [T, 2]          (optional, like every aux/* key)
         aux/bev_semantic     uint8   [T, 32, 32]     (optional: class indices)
         action               float32 [T, 2]          (optional: what was executed)
@@ -26,7 +26,7 @@ Example:
     >>> np.savez(d + "/ep0.npz", **{"obs/bev": np.zeros((T, 7, 64, 64), np.float32),
     ...     "obs/objects": np.zeros((T, 16, 10), np.float32), "obs/ego": np.zeros((T, 12), np.float32),
     ...     "expert/waypoints": np.zeros((T, 10, 2), np.float32),
-    ...     "expert/target_speed": np.zeros(T, np.int64)})
+    ...     "expert/target_speed": np.full(T, 7.5, np.float32)})
     >>> st = import_npz(d, d + "/storage/Merge", "Merge")
     >>> len(st), st.episode_ids
     (5, [0])
@@ -49,8 +49,7 @@ _SEP = "/"
 REQUIRED = (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.EXPERT_TARGET_SPEED)
 OPTIONAL = (keys.EXPERT_ACTION, keys.AUX_BEV_SEMANTIC, keys.AUX_BOXES, keys.AUX_BOXES_MASK, keys.ACTION)
 _NAMES = {_SEP.join(k) if isinstance(k, tuple) else k: k for k in REQUIRED + OPTIONAL}
-_DTYPES = {**{k: np.float32 for k in _NAMES}, "obs/bev": np.uint8, "expert/target_speed": np.int64,
-           "aux/bev_semantic": np.uint8, "aux/boxes_mask": np.bool_}
+_DTYPES = {name: keys.STORED_DTYPES[name] for name in _NAMES}
 
 
 def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, ability: str) -> TaskStorage:
@@ -80,6 +79,7 @@ def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, abili
         n = next(iter(lengths.values()))
         try:
             arrays["obs/bev"] = keys.encode_bev(arrays["obs/bev"])
+            keys.check_target_speed(arrays["expert/target_speed"])
         except ValueError as err:
             raise StorageError(f"{path}: {err}") from None
         fields = {_NAMES[name]: torch.from_numpy(np.ascontiguousarray(a, dtype=_DTYPES[name])) for name, a in arrays.items()}

@@ -37,18 +37,21 @@ ACTION_LOW = np.array([ACCELERATION_RANGE[0], STEERING_RANGE[0]], dtype=np.float
 ACTION_HIGH = np.array([ACCELERATION_RANGE[1], STEERING_RANGE[1]], dtype=np.float32)
 
 
-def observation_space(spec: keys.ObservationSpec) -> spaces.Dict:
-    """The nested gymnasium space of the contract: ``{"obs": ..., "expert": ..., "aux": ...}``."""
+def observation_space(spec: keys.ObservationSpec, expert_labels: bool = True) -> spaces.Dict:
+    """The nested gymnasium space of the contract: ``{"obs": ..., "expert": ..., "aux": ...}``
+    (without the ``expert`` group when ``expert_labels`` is off)."""
     shapes, dtypes = spec.shapes(), spec.dtypes()
     bounds = {
         keys.OBS_BEV: (0, keys.BEV_SCALE),
-        keys.EXPERT_TARGET_SPEED: (0, keys.NUM_SPEED_CLASSES - 1),
+        keys.EXPERT_TARGET_SPEED: (0.0, np.inf),
         keys.EXPERT_ACTION: (ACTION_LOW, ACTION_HIGH),
         keys.AUX_BEV_SEMANTIC: (0, len(keys.BEV_SEMANTIC_CLASSES) - 1),
         keys.AUX_BOXES_MASK: (0, 1),
     }
     groups: dict[str, dict[str, spaces.Space]] = {}
     for key, shape in shapes.items():
+        if key[0] == "expert" and not expert_labels:
+            continue
         low, high = bounds.get(key, (-np.inf, np.inf))
         groups.setdefault(key[0], {})[key[1]] = spaces.Box(low, high, shape=shape, dtype=dtypes[key])
     return spaces.Dict({g: spaces.Dict(v) for g, v in groups.items()})
@@ -92,7 +95,7 @@ class DrivingEnv(AbstractEnv):
             self.observation_type = observation_factory(self, self.config["observation"])
             self.observation_space = self.observation_type.space()
         else:
-            self.observation_space = observation_space(self.env_config.observation)
+            self.observation_space = observation_space(self.env_config.observation, self.env_config.expert_labels)
 
     # --- scenario ----------------------------------------------------------------------------
     def build_world(self, rng: np.random.Generator) -> World:
@@ -152,10 +155,11 @@ class DrivingEnv(AbstractEnv):
         if self.env_config.reference_observation:
             return self.observation_type.observe()
         obs = self.obs_builder.build(self.world)
-        self.plan = self.expert.plan(self.world)
-        obs[keys.EXPERT_WAYPOINTS] = self.plan.waypoints
-        obs[keys.EXPERT_TARGET_SPEED] = np.asarray(self.plan.speed_class, dtype=np.int64)
-        obs[keys.EXPERT_ACTION] = self.plan.action
+        if self.env_config.expert_labels:
+            self.plan = self.expert.plan(self.world)
+            obs[keys.EXPERT_WAYPOINTS] = self.plan.waypoints
+            obs[keys.EXPERT_TARGET_SPEED] = np.asarray(self.plan.target_speed, dtype=np.float32)
+            obs[keys.EXPERT_ACTION] = self.plan.action
         obs = self.confounders.apply(obs)
         nested: dict[str, dict[str, np.ndarray]] = {}
         for (group, name), value in obs.items():

@@ -11,7 +11,7 @@ Example:
     >>> EnvConfig.from_dict("Merge", {"polcy_frequency": 5})
     Traceback (most recent call last):
     ...
-    ValueError: unknown env config key 'polcy_frequency'; valid keys: policy_frequency, simulation_frequency, observation, confounders, reference_observation, scenario
+    ValueError: unknown env config key 'polcy_frequency'; valid keys: policy_frequency, simulation_frequency, observation, confounders, reference_observation, expert_labels, scenario
 """
 
 from __future__ import annotations
@@ -64,6 +64,9 @@ class EnvConfig:
         confounders: optional sensor noise (:class:`Confounders`).
         reference_observation: observe with highway-env's default ``Kinematics`` observation
             and skip our observation and expert (only for the speed benchmark).
+        expert_labels: plan with the expert at every step and put its labels (the ``expert``
+            group) into the observation. Closed-loop evaluation of a learned policy, which
+            never sees them, turns this off: the expert is about a third of a step's cost.
         scenario: the ability's own knobs (see its scenario module).
     """
 
@@ -72,6 +75,7 @@ class EnvConfig:
     observation: ObservationSpec = field(default_factory=ObservationSpec)
     confounders: Confounders = field(default_factory=Confounders)
     reference_observation: bool = False
+    expert_labels: bool = True
     scenario: Any = None
 
     @classmethod

@@ -17,10 +17,17 @@ from dell_rl.evaluation.policies import (
     expected_speed,
     make_policy,
     policy_action,
+    policy_actions,
     register_policy,
 )
 from dell_rl.evaluation.records import RouteRecord, format_table, summarize
-from dell_rl.evaluation.rollout import make_eval_env, observation_tensordict, run_route
+from dell_rl.evaluation.rollout import (
+    LockstepRoutes,
+    make_eval_env,
+    observation_batch,
+    observation_tensordict,
+    run_route,
+)
 
 __all__ = [
     "EvaluationResult",
@@ -35,11 +42,14 @@ __all__ = [
     "expected_speed",
     "make_policy",
     "policy_action",
+    "policy_actions",
     "register_policy",
     "RouteRecord",
     "format_table",
     "summarize",
+    "LockstepRoutes",
     "make_eval_env",
+    "observation_batch",
     "observation_tensordict",
     "run_route",
 ]

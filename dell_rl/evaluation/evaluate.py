@@ -2,10 +2,17 @@
 
 Routes come from :func:`dell_rl.envs.seeds.eval_seeds`, disjoint from every training seed by
 construction. ``workers > 1`` runs the routes in a ``spawn`` process pool: the policy (and the
-env factory) are pickled to each worker once, every worker keeps one env per ability, and routes
-are dealt out one at a time so the progress bar and the load stay even. Every route seeds the
-global RNGs with its route seed and the workers run torch on one thread (the in-process run too,
-for its duration), so the records are identical whatever ``workers`` is — ``wall_time`` aside.
+env factory) are pickled to each worker once, worker ``w`` drives routes ``w, w + workers, ...``
+and sends every record back as its route ends (the progress bar). Each worker drives
+``envs_per_worker`` routes in lockstep with one policy call per step for all of them
+(:class:`~dell_rl.evaluation.rollout.LockstepRoutes`; 8 for a ``batched`` policy, such as every
+model policy of this package). Every route seeds the global RNGs with its route seed and the
+workers run torch on one thread (the in-process run too, for its duration), so the records are
+a function of the policy, the routes and the layout (``workers``, ``envs_per_worker``) —
+``wall_time`` aside; with one env per worker they are identical whatever ``workers`` is, and a
+deterministic policy gives the same records for any layout up to the float rounding of a
+batched forward. A policy that is not ``privileged`` drives envs made without the expert's
+labels (``expert_labels: false``), a third cheaper per step.
 
 Example:
     >>> from dell_rl.evaluation import evaluate
@@ -21,6 +28,7 @@ import contextlib
 import multiprocessing as mp
 import os
 import pickle
+import queue
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -28,12 +36,11 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
-from dell_rl.control import WaypointController
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.envs.seeds import eval_seeds
 from dell_rl.evaluation.policies import Policy, make_policy
 from dell_rl.evaluation.records import RouteRecord, format_table, summarize
-from dell_rl.evaluation.rollout import EnvFactory, make_eval_env, run_route
+from dell_rl.evaluation.rollout import EnvFactory, LockstepRoutes, make_eval_env
 
 __all__ = ["evaluate", "EvaluationResult", "route_jobs"]
 
@@ -104,38 +111,8 @@ def route_jobs(abilities: Sequence[str], routes_per_ability: int, seed: int) -> 
     ]
 
 
-class _Runner:
-    """Runs routes with one cached env per ability (one per worker process)."""
-
-    def __init__(self, policy: Policy, env_config: Mapping | None, make_env: EnvFactory):
-        self.policy = policy
-        self.env_config = dict(env_config or {})
-        self.make_env = make_env
-        self.controller = WaypointController()
-        self.envs: dict = {}
-
-    def __call__(self, job: tuple) -> RouteRecord:
-        ability, index, seed = job
-        try:
-            if ability not in self.envs:
-                self.envs[ability] = self.make_env(ability, self.env_config)
-            return run_route(
-                self.policy, self.envs[ability], ability, seed, index=index,
-                controller=self.controller,
-            )
-        except Exception as err:
-            raise RuntimeError(
-                f"evaluation route {ability} #{index} (seed {seed}) failed: "
-                f"{type(err).__name__}: {err}"
-            ) from err
-
-    def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-        self.envs.clear()
-
-
-_WORKER: _Runner | None = None
+#: routes a worker drives in lockstep for a ``batched`` policy when ``envs_per_worker`` is None
+DEFAULT_ENVS_PER_WORKER = 8
 #: thread-pool sizes of the numeric libraries, read when a spawned worker imports them
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -160,20 +137,34 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
-def _init_worker(payload: bytes) -> None:
-    global _WORKER
+_WORKER: dict = {}
+
+
+def _init_worker(payload: bytes, results) -> None:
     torch.set_num_threads(1)
     import dell_rl  # noqa: F401  (registers the envs in the spawned process)
 
-    policy, env_config, make_env = pickle.loads(payload)
+    policy, env_config, make_env, envs = pickle.loads(payload)
     if isinstance(policy, torch.nn.Module):
         policy.eval()
-    _WORKER = _Runner(policy, env_config, make_env)
+    _WORKER.update(runner=LockstepRoutes(policy, make_env, env_config, envs), results=results)
 
 
-def _run_job(job: tuple) -> tuple[int, RouteRecord]:
-    assert _WORKER is not None, "worker not initialised"
-    return job[-1], _WORKER(job[:-1])
+def _run_jobs(indexed: list[tuple]) -> int:
+    """Drive one worker's share of the routes, sending each record as it ends."""
+    runner, results = _WORKER["runner"], _WORKER["results"]
+    for position, record in _drive(runner, [job[:-1] for job in indexed]):
+        results.put((indexed[position][-1], record))
+    return len(indexed)
+
+
+def _drive(runner: LockstepRoutes, jobs: list[tuple]):
+    """``runner.run(jobs)`` with errors that name the route set."""
+    try:
+        yield from runner.run(jobs)
+    except Exception as err:
+        raise RuntimeError(f"evaluation of {len(jobs)} routes ({jobs[0][0]} seed {jobs[0][2]}, ...) failed: "
+                           f"{type(err).__name__}: {err}") from err
 
 
 def evaluate(
@@ -186,6 +177,7 @@ def evaluate(
     progress: bool = True,
     *,
     make_env: EnvFactory = make_eval_env,
+    envs_per_worker: int | None = None,
 ) -> EvaluationResult:
     """Run ``policy`` closed-loop on ``routes_per_ability`` evaluation routes of each ability.
 
@@ -199,7 +191,11 @@ def evaluate(
         env_config: config dict handed to every env (the env rejects unknown keys).
         progress: show a tqdm progress bar.
         make_env: picklable ``(ability, env_config) -> env``; the registered dell env by
-            default.
+            default (for a policy that is not ``privileged`` it is made without the expert's
+            labels, which such a policy never sees: ``expert_labels: false``).
+        envs_per_worker: routes each worker drives in lockstep, one policy call per step for
+            all of them (:class:`~dell_rl.evaluation.rollout.LockstepRoutes`); default
+            :data:`DEFAULT_ENVS_PER_WORKER` for a ``batched`` policy, 1 otherwise.
 
     Returns:
         :class:`EvaluationResult` with the per-route records, the summary (percent values,
@@ -220,18 +216,27 @@ def evaluate(
     routes_per_ability = _check_int("routes_per_ability", routes_per_ability, 1)
     seed = _check_int("seed", seed, 0, _NUM_EVAL_SEEDS)
     workers = _check_int("workers", workers, 1)
+    batched = bool(getattr(policy, "batched", False))
+    if envs_per_worker is None:
+        envs_per_worker = DEFAULT_ENVS_PER_WORKER if batched else 1
+    envs_per_worker = _check_int("envs_per_worker", envs_per_worker, 1)
     if env_config is not None and not isinstance(env_config, Mapping):
         raise ValueError(f"env_config must be a dict or None, got {type(env_config).__name__}")
     env_config = dict(env_config or {})
+    run_config = dict(env_config)
+    if make_env is make_eval_env and not getattr(policy, "privileged", False):
+        run_config.setdefault("expert_labels", False)
 
     jobs = route_jobs(abilities, routes_per_ability, seed)
     workers = min(workers, len(jobs))
+    envs_per_worker = min(envs_per_worker, -(-len(jobs) // workers))
     config = {
         "policy": policy_name,
         "abilities": abilities,
         "routes_per_ability": routes_per_ability,
         "seed": seed,
         "workers": workers,
+        "envs_per_worker": envs_per_worker,
         "env_config": env_config,
     }
     start = time.perf_counter()
@@ -249,41 +254,61 @@ def evaluate(
 
     try:
         if workers == 1:
-            _evaluate_in_process(policy, env_config, make_env, jobs, done)
+            _evaluate_in_process(LockstepRoutes(policy, make_env, run_config, envs_per_worker), jobs, done)
         else:
-            try:
-                payload = pickle.dumps((policy, env_config, make_env))
-            except Exception as err:
-                raise ValueError(
-                    f"workers={workers} needs a picklable policy and make_env (no lambdas or "
-                    f"local functions); pickling failed: {err}. Use workers=1 instead."
-                ) from err
-            ctx = mp.get_context("spawn")
-            with _single_threaded_children():
-                pool = ctx.Pool(workers, initializer=_init_worker, initargs=(payload,))
-            with pool:
-                indexed = [(*job, i) for i, job in enumerate(jobs)]
-                for i, record in pool.imap_unordered(_run_job, indexed, chunksize=1):
-                    done(i, record)
+            _evaluate_in_workers(policy, run_config, make_env, envs_per_worker, workers, jobs, done)
     finally:
         bar.close()
     config["wall_time"] = time.perf_counter() - start
     return EvaluationResult(records=list(records), summary=summarize(records), config=config)
 
 
-def _evaluate_in_process(policy, env_config, make_env, jobs, done) -> None:
-    runner = _Runner(policy, env_config, make_env)
+def _evaluate_in_process(runner: LockstepRoutes, jobs, done) -> None:
     threads = torch.get_num_threads()
-    module = policy if isinstance(policy, torch.nn.Module) else None
+    module = runner.policy if isinstance(runner.policy, torch.nn.Module) else None
     was_training = module.training if module is not None else False
     torch.set_num_threads(1)
     if module is not None:
         module.eval()
     try:
-        for i, job in enumerate(jobs):
-            done(i, runner(job))
+        for i, record in _drive(runner, list(jobs)):
+            done(i, record)
     finally:
         runner.close()
         torch.set_num_threads(threads)
         if module is not None:
             module.train(was_training)
+
+
+def _evaluate_in_workers(policy, env_config, make_env, envs, workers, jobs, done) -> None:
+    """Worker ``w`` drives routes ``w, w + workers, ...`` in list order (a fixed share, so the
+    lockstep batches, and with them the records, do not depend on timing) and sends each
+    record as its route ends."""
+    try:
+        payload = pickle.dumps((policy, env_config, make_env, envs))
+    except Exception as err:
+        raise ValueError(
+            f"workers={workers} needs a picklable policy and make_env (no lambdas or "
+            f"local functions); pickling failed: {err}. Use workers=1 instead."
+        ) from err
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    indexed = [(*job, i) for i, job in enumerate(jobs)]
+    shares = [indexed[w::workers] for w in range(workers)]
+    with _single_threaded_children():
+        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(payload, results))
+    with pool:
+        finished = pool.map_async(_run_jobs, shares, chunksize=1)
+        received = 0
+        while received < len(jobs):
+            try:
+                i, record = results.get(timeout=0.2)
+            except queue.Empty:
+                if finished.ready():
+                    finished.get()  # re-raises a worker's error
+                    if results.empty():
+                        raise RuntimeError("an evaluation worker ended without sending all its routes") from None
+                continue
+            done(i, record)
+            received += 1
+        finished.get()

@@ -17,7 +17,12 @@ A *policy* is any callable that takes the observation TensorDict of one frame (b
 - ``privileged`` (bool, default False): only a privileged policy sees the ``"expert"`` and
   ``"aux"`` entries; every other policy gets ``"obs"``, ``"task"`` and ``"step"`` only, so a
   learned policy cannot read the expert's labels by accident.
-- ``reset()``: called before every route (for policies with memory).
+- ``batched`` (bool, default False): the policy also takes a batch ``[B]`` of frames of
+  different routes and returns ``[B]`` outputs, row by row (no memory across calls), so the
+  evaluation drives several routes in lockstep with one call per step
+  (:class:`~dell_rl.evaluation.rollout.LockstepRoutes`). Every policy of this package is.
+- ``reset()``: called before every route (for policies with memory; such a policy is not
+  ``batched`` and drives one route at a time).
 
 Policies with names are built by :func:`make_policy`; a later component adds its own with
 :func:`register_policy` (e.g. a checkpoint loader).
@@ -58,6 +63,7 @@ __all__ = [
     "ExpertPolicy",
     "ExpertPlanPolicy",
     "policy_action",
+    "policy_actions",
     "expected_speed",
     "register_policy",
     "make_policy",
@@ -84,16 +90,17 @@ class ExpertPolicy:
     """
 
     privileged = True
+    batched = True
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        return TensorDict({keys.ACTION: td[keys.EXPERT_ACTION]}, batch_size=[])
+        return TensorDict({keys.ACTION: td[keys.EXPERT_ACTION]}, batch_size=td.batch_size)
 
     def __repr__(self) -> str:
         return "ExpertPolicy()"
 
 
 class ExpertPlanPolicy:
-    """The expert's plan instead of its action: expert waypoints + its target-speed class.
+    """The expert's labels as a plan: its waypoints and its target speed (m/s).
 
     The plan goes through the same controller as a learned policy's plan, so this policy is the
     ceiling a learner that imitates the labels perfectly can reach.
@@ -102,19 +109,19 @@ class ExpertPlanPolicy:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> td = TensorDict({"expert": {"waypoints": torch.zeros(10, 2),
-        ...                             "target_speed": torch.tensor(3)}}, batch_size=[])
+        ...                             "target_speed": torch.tensor(7.5)}}, batch_size=[])
         >>> float(ExpertPlanPolicy()(td)["model", "target_speed"])
-        9.0
+        7.5
     """
 
     privileged = True
+    batched = True
 
     def __call__(self, td: TensorDictBase) -> TensorDictBase:
-        cls = int(td[keys.EXPERT_TARGET_SPEED])
-        speed = torch.tensor(float(keys.TARGET_SPEED_CLASSES[cls]))
         return TensorDict(
-            {keys.MODEL_WAYPOINTS: td[keys.EXPERT_WAYPOINTS], MODEL_TARGET_SPEED: speed},
-            batch_size=[],
+            {keys.MODEL_WAYPOINTS: td[keys.EXPERT_WAYPOINTS],
+             MODEL_TARGET_SPEED: td[keys.EXPERT_TARGET_SPEED].to(torch.float32)},
+            batch_size=td.batch_size,
         )
 
     def __repr__(self) -> str:
@@ -143,7 +150,7 @@ def expected_speed(logits: torch.Tensor) -> float:
 def policy_action(
     output: TensorDictBase, speed: float, controller: WaypointController | None = None
 ) -> np.ndarray:
-    """The env action ``[acceleration, steering]`` (float32) of a policy's output.
+    """The env action ``[acceleration, steering]`` (float32) of a policy's output for one frame.
 
     Args:
         output: what the policy returned (see the module docstring for the accepted keys).
@@ -158,26 +165,52 @@ def policy_action(
             f"a policy must return a TensorDict, got {type(output).__name__}; "
             "see dell_rl.evaluation.policies for the accepted keys"
         )
+    return policy_actions(output.unsqueeze(0), np.array([speed]), controller)[0]
+
+
+def policy_actions(
+    output: TensorDictBase, speeds, controller: WaypointController | None = None
+) -> np.ndarray:
+    """The env actions ``[B, 2]`` (float32) of a policy's output for a batch ``[B]`` of frames.
+
+    Args:
+        output: the policy's output, batch size ``[B]``.
+        speeds: ``[B]`` ego speeds (m/s), used by the controller for a plan.
+        controller: turns a plan into an action; a default :class:`WaypointController` if None.
+
+    Raises:
+        ValueError: the output has neither an action nor a complete plan, or wrong shapes.
+    """
+    if not isinstance(output, TensorDictBase):
+        raise ValueError(
+            f"a policy must return a TensorDict, got {type(output).__name__}; "
+            "see dell_rl.evaluation.policies for the accepted keys"
+        )
+    speeds = np.asarray(speeds, dtype=np.float64).reshape(-1)
+    n = len(speeds)
     present = set(output.keys(include_nested=True))
+
+    def values(key, per_frame: tuple[int, ...], what: str) -> np.ndarray:
+        val = output[key].detach().to(torch.float32).cpu()
+        if val.numel() != n * int(np.prod(per_frame)):
+            raise ValueError(f"policy {key!r} must have shape {per_frame} = {what}, got "
+                             f"{tuple(val.shape[output.batch_dims:])}")
+        return val.reshape(n, *per_frame).numpy()
+
     if keys.ACTION in present:
-        action = output[keys.ACTION].detach().to(torch.float32).cpu().numpy()
-        if action.shape != (2,):
-            raise ValueError(
-                f"policy 'action' must have shape (2,) = (acceleration, steering), "
-                f"got {action.shape}"
-            )
-        return action
+        return values(keys.ACTION, (2,), "(acceleration, steering)").astype(np.float32)
     if keys.MODEL_WAYPOINTS in present:
-        waypoints = output[keys.MODEL_WAYPOINTS].detach().to(torch.float32).cpu().numpy()
-        if waypoints.shape != (keys.NUM_WAYPOINTS, 2):
-            raise ValueError(
-                f"policy {keys.MODEL_WAYPOINTS} must have shape ({keys.NUM_WAYPOINTS}, 2), "
-                f"got {waypoints.shape}"
-            )
+        waypoints = values(keys.MODEL_WAYPOINTS, (keys.NUM_WAYPOINTS, 2), "waypoints")
         if MODEL_TARGET_SPEED in present:
-            target_speed = float(output[MODEL_TARGET_SPEED].detach().reshape(()))
+            target = values(MODEL_TARGET_SPEED, (), "a speed in m/s")
         elif keys.MODEL_TARGET_SPEED_LOGITS in present:
-            target_speed = expected_speed(output[keys.MODEL_TARGET_SPEED_LOGITS].detach().cpu())
+            logits = output[keys.MODEL_TARGET_SPEED_LOGITS].detach().to(torch.float32).cpu()
+            if logits.shape[-1] != keys.NUM_SPEED_CLASSES:
+                raise ValueError(
+                    f"{keys.MODEL_TARGET_SPEED_LOGITS} must have {keys.NUM_SPEED_CLASSES} entries "
+                    f"(one per keys.TARGET_SPEED_CLASSES), got shape {tuple(logits.shape)}"
+                )
+            target = np.array([expected_speed(row) for row in logits.reshape(n, -1)])
         else:
             raise ValueError(
                 f"policy returned {keys.MODEL_WAYPOINTS} without a target speed: add "
@@ -185,7 +218,8 @@ def policy_action(
                 f"{MODEL_TARGET_SPEED} (float, m/s)"
             )
         controller = controller if controller is not None else WaypointController()
-        return controller(waypoints, target_speed=target_speed, speed=float(speed))
+        return np.stack([controller(waypoints[i], target_speed=float(target[i]), speed=float(speeds[i]))
+                         for i in range(n)]).astype(np.float32).reshape(n, 2)
     raise ValueError(
         "policy output has neither 'action' nor a plan "
         f"({keys.MODEL_WAYPOINTS} + {keys.MODEL_TARGET_SPEED_LOGITS} or {MODEL_TARGET_SPEED}); "

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dell_rl.control import ACCELERATION_RANGE, WaypointController
-from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_DT, speed_to_class
+from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_DT
 from dell_rl.world.agents import IDM, idm_acceleration
 from dell_rl.world.regulations import STOP_SIGN, YELLOW
 from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
@@ -53,8 +53,7 @@ class ExpertPlan:
     """The expert's output for one state."""
 
     waypoints: np.ndarray  # [10, 2] float32, ego frame
-    target_speed: float  # m/s
-    speed_class: int  # index into keys.TARGET_SPEED_CLASSES
+    target_speed: float  # m/s: speed + acceleration / speed_gain, so the controller reproduces the action
     action: np.ndarray  # [2] float32: acceleration, steering
     lane: int  # index of the chosen ego path
 
@@ -160,7 +159,6 @@ class ExpertPlanner:
         return ExpertPlan(
             waypoints=waypoints.astype(np.float32),
             target_speed=float(target_speed),
-            speed_class=speed_to_class(target_speed),
             action=action,
             lane=target.index,
         )

@@ -49,6 +49,8 @@ class DrivingPolicy(TensorDictModuleBase):
     """
 
     privileged = False
+    #: takes a batch of frames of different routes (the evaluation drives them in lockstep)
+    batched = True
 
     def __init__(self, model: BaselineModel, controller: WaypointController | None = None) -> None:
         super().__init__()

@@ -8,7 +8,10 @@
 * :func:`detection_loss`: the penalty-reduced focal loss on the heatmap (CenterNet, α = 2,
   β = 4, normalised by the number of boxes) plus L1 on offset, size (in units of
   :data:`SIZE_SCALE_M`) and (sin, cos) heading at the boxes' centre cells.
-* :func:`speed_loss`: cross-entropy over :data:`dell_rl.data.keys.TARGET_SPEED_CLASSES`;
+* :func:`speed_loss`: cross-entropy of the speed logits against the two-hot encoding
+  (:func:`~dell_rl.data.keys.speed_two_hot`) of the expert's continuous target speed in m/s
+  over :data:`dell_rl.data.keys.TARGET_SPEED_CLASSES`, so the probability-weighted speed the
+  controller tracks is trained towards the label itself (TransFuser++'s two-hot target);
   accepts targets shaped ``[B]`` or ``[B, 1]`` (what torchrl's GymWrapper gives a scalar).
 
 Example:
@@ -37,6 +40,7 @@ __all__ = [
     "focal_heatmap_loss",
     "semantic_loss",
     "speed_loss",
+    "speed_two_hot",
 ]
 
 #: box sizes enter the L1 loss divided by this (metres)
@@ -54,9 +58,35 @@ def semantic_loss(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return F.cross_entropy(logits, labels.long())
 
 
+def speed_two_hot(target: torch.Tensor, classes: torch.Tensor | None = None) -> torch.Tensor:
+    """Two-hot weights ``[..., S]`` of target speeds ``[...]`` (m/s) over the speed bins
+    (torch twin of :func:`dell_rl.data.keys.speed_two_hot`: same weights, on the target's device).
+
+    Example:
+        >>> speed_two_hot(torch.tensor([7.5]))[0, 2:4].tolist()
+        [0.5, 0.5]
+    """
+    if classes is None:
+        classes = torch.as_tensor(keys.TARGET_SPEED_CLASSES, device=target.device)
+    classes = classes.to(torch.float32)
+    v = target.to(torch.float32).clamp(float(classes[0]), float(classes[-1]))
+    hi = torch.searchsorted(classes, v.contiguous(), right=True).clamp(1, len(classes) - 1)
+    lo = hi - 1
+    frac = (v - classes[lo]) / (classes[hi] - classes[lo])
+    out = torch.zeros(*v.shape, len(classes), dtype=torch.float32, device=v.device)
+    out.scatter_(-1, lo.unsqueeze(-1), (1.0 - frac).unsqueeze(-1))
+    out.scatter_add_(-1, hi.unsqueeze(-1), frac.unsqueeze(-1))
+    return out
+
+
 def speed_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean cross-entropy of speed logits ``[B, S]`` against class indices ``[B]`` or ``[B, 1]``."""
-    target = target.long()
+    """Mean cross-entropy of speed logits ``[B, S]`` against the two-hot encoding of target
+    speeds in m/s, shaped ``[B]`` or ``[B, 1]``.
+
+    Raises:
+        ValueError: wrong shape, an integer target (a class index of contract v2: collect the
+            data again), or a negative or non-finite speed.
+    """
     if target.ndim == logits.ndim and target.shape[-1] == 1:
         target = target.squeeze(-1)
     if target.shape != logits.shape[:-1]:
@@ -64,12 +94,15 @@ def speed_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
             f"{keys.EXPERT_TARGET_SPEED} has shape {tuple(target.shape)}, expected "
             f"{tuple(logits.shape[:-1])} or {tuple(logits.shape[:-1]) + (1,)}"
         )
-    if (target < 0).any() or (target >= logits.shape[-1]).any():
+    if not target.is_floating_point():
         raise ValueError(
-            f"{keys.EXPERT_TARGET_SPEED} holds class indices outside [0, {logits.shape[-1]}) "
-            "(keys.TARGET_SPEED_CLASSES); store keys.speed_to_class(speed), not m/s"
+            f"{keys.EXPERT_TARGET_SPEED} is {target.dtype}: since key contract v3 it holds the "
+            "expert's target speed in m/s (float), not a class index; collect the data again"
         )
-    return F.cross_entropy(logits, target)
+    if not bool(torch.isfinite(target).all()) or bool((target < 0).any()):
+        raise ValueError(f"{keys.EXPERT_TARGET_SPEED} must hold finite speeds >= 0 m/s")
+    weights = speed_two_hot(target)
+    return -(weights * F.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
 
 
 @torch.no_grad()

@@ -10,7 +10,7 @@ The output TensorDict holds the four terms ``loss_sem``, ``loss_det``, ``loss_tr
 trainers do, gives ``L``) and detached diagnostics that do *not* start with ``loss``, so they
 are never summed twice: ``det_heatmap``, ``det_offset``, ``det_size``, ``det_yaw``,
 ``traj_prob``, ``traj_best``, ``traj_weighted`` (DeLL), ``ade`` (waypoint ADE, m) and
-``speed_accuracy``.
+``speed_mae`` (mean absolute error of the probability-weighted target speed, m/s).
 
 The paper's first stage trains with the auxiliary losses only: set ``traj_coef`` and
 ``speed_coef`` to 0 (those terms are then not computed) or use ``aux_only=True``.
@@ -53,7 +53,7 @@ class _DrivingLoss(LossModule):
 
         Attributes:
             waypoints: expert waypoints ``[10, 2]``. Defaults to ``("expert", "waypoints")``.
-            target_speed: expert target-speed class ``[]`` or ``[1]``.
+            target_speed: expert target speed in m/s ``[]`` or ``[1]``.
                 Defaults to ``("expert", "target_speed")``.
             bev_semantic: BEV semantic labels. Defaults to ``("aux", "bev_semantic")``.
             boxes: agent boxes ``[M, 7]``. Defaults to ``("aux", "boxes")``.
@@ -182,8 +182,8 @@ class _DrivingLoss(LossModule):
             out["loss_speed"] = self.speed_coef * speed_loss(logits, speed_target)
         with torch.no_grad():
             out["ade"] = average_displacement_error(td.get(keys.MODEL_WAYPOINTS), target)
-            st = speed_target.long().reshape(logits.shape[:-1])
-            out["speed_accuracy"] = (logits.argmax(-1) == st).float().mean()
+            st = speed_target.float().reshape(logits.shape[:-1])
+            out["speed_mae"] = (td.get(outputs.MODEL_TARGET_SPEED).float() - st).abs().mean()
         td_out = TensorDict(out, batch_size=[])
         self._clear_weakrefs(tensordict, td_out, "model_params")
         return td_out
@@ -213,7 +213,7 @@ class BaselineLoss(_DrivingLoss):
         >>> data = TensorDict({
         ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
         ...     keys.OBS_EGO: torch.zeros(b, 12), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
-        ...     keys.EXPERT_TARGET_SPEED: torch.zeros(b, dtype=torch.long),
+        ...     keys.EXPERT_TARGET_SPEED: torch.full((b,), 7.5),
         ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
         ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),
         ...     keys.AUX_BOXES_MASK: torch.zeros(b, 16, dtype=torch.bool)}, [b])
@@ -249,7 +249,7 @@ class DeLLLoss(_DrivingLoss):
         >>> data = TensorDict({
         ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
         ...     keys.OBS_EGO: torch.zeros(b, 12), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
-        ...     keys.EXPERT_TARGET_SPEED: torch.zeros(b, 1, dtype=torch.long),
+        ...     keys.EXPERT_TARGET_SPEED: torch.full((b, 1), 7.5),
         ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
         ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),
         ...     keys.AUX_BOXES_MASK: torch.zeros(b, 16, dtype=torch.bool)}, [b])

@@ -45,8 +45,9 @@ class TestEnvFactory:
         check_env_specs(env)
         td = env.rollout(3)
         assert td.shape == (2, 3)
-        for key in (keys.EXPERT_TARGET_SPEED, keys.TASK, keys.EPISODE, keys.STEP):
+        for key in (keys.TASK, keys.EPISODE, keys.STEP):
             assert td[key].shape == (2, 3) and td[key].dtype == torch.int64, key
+        assert td[keys.EXPERT_TARGET_SPEED].shape == (2, 3) and td[keys.EXPERT_TARGET_SPEED].dtype == torch.float32
         assert td[keys.STEP].tolist() == [[0, 1, 2]] * 2 and int(td[keys.TASK][0, 0]) == keys.task_id("TSign")
         assert td[keys.OBS_BEV].shape == (2, 3, 7, 16, 16)
         env.close()
@@ -187,7 +188,7 @@ class TestCli:
         assert "GiveWay:" in out and "frames/s" in out
         assert main(["data", "info", str(tmp_path)]) == 0
         out = capsys.readouterr().out
-        assert "GiveWay:" in out and "expert/target_speed  int64    []" in out and "on disk" in out
+        assert "GiveWay:" in out and "expert/target_speed  float32  []" in out and "on disk" in out
         assert main(["data", "info", str(tmp_path / "GiveWay"), "--json"]) == 0
         data = json.loads(capsys.readouterr().out)
         assert data["ability"] == "GiveWay" and data["frames"] >= 20

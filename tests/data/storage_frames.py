@@ -14,7 +14,7 @@ def episode(ep: int, length: int, task: int = 2) -> TensorDict:
     done[-1] = True
     return TensorDict({
         "obs": {"bev": torch.rand(length, 3, 8, 8, generator=g), "ego": torch.rand(length, 12, generator=g)},
-        "expert": {"target_speed": torch.randint(0, 10, (length,), generator=g),
+        "expert": {"target_speed": 30.0 * torch.rand(length, generator=g),
                    "waypoints": torch.rand(length, 10, 2, generator=g)},
         "aux": {"boxes_mask": torch.rand(length, 4, generator=g) > 0.5},
         keys.TASK: torch.full((length,), task), keys.EPISODE: torch.full((length,), ep),

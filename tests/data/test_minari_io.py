@@ -58,7 +58,7 @@ def write_episode(f, i, t=4, seed=None, names=None, infos_len=None, skip=(), **o
         "terminations": np.arange(t) == t - 1,
         "truncations": np.zeros(t, bool),
         "infos/expert/waypoints": np.arange(n_info * 20, dtype=np.float32).reshape(n_info, 10, 2) + base,
-        "infos/expert/target_speed": np.arange(n_info) % keys.NUM_SPEED_CLASSES,
+        "infos/expert/target_speed": (np.arange(n_info) % 10 * 1.5).astype(np.float32),
         "infos/expert/action": np.ones((n_info, 2), np.float32),
         "infos/speed": np.arange(n_info, dtype=np.float64),  # a highway-env info the converter ignores
         "infos/crashed": np.zeros(n_info, bool),
@@ -118,7 +118,7 @@ class TestRoundTrip:
                 assert g["actions"].shape == (t, 2) and g["rewards"].shape == (t,)
                 assert g["terminations"].dtype == bool and g["truncations"].shape == (t,)
                 assert g["infos/expert/waypoints"].shape == (t + 1, 10, 2)
-                assert g["infos/expert/target_speed"].dtype == np.int64
+                assert g["infos/expert/target_speed"].dtype == np.float32
                 assert bool(g["terminations"][-1] or g["truncations"][-1])
             # the spaces deserialise as Minari does it, and hold the data
             obs_space = json.loads(meta["observation_space"])
@@ -138,7 +138,7 @@ class TestRoundTrip:
                                           "obs/objects": np.zeros((t, 4, 10), np.float32),
                                           "obs/ego": np.zeros((t, 12), np.float32),
                                           "expert/waypoints": np.zeros((t, 10, 2), np.float32),
-                                          "expert/target_speed": np.arange(t)})
+                                          "expert/target_speed": np.arange(t, dtype=np.float32)})
         st = import_npz(tmp_path, tmp_path / "npz" / "GiveWay", "GiveWay")
         path = export_minari(st, tmp_path / "minari")
         with h5py.File(path / "data" / MAIN_FILE, "r") as f:
@@ -172,7 +172,7 @@ class TestImport:
                                           f["episode_1/infos/expert/waypoints"][:3])
             np.testing.assert_allclose(td["next", "reward"][:4, 0].numpy(), ep0["rewards"][:])
         assert td["obs", "objects"].dtype == torch.float32  # cast from float64 to the contract's dtype
-        assert td["expert", "target_speed"].dtype == torch.int64 and td["next", "reward"].shape == (7, 1)
+        assert td["expert", "target_speed"].dtype == torch.float32 and td["next", "reward"].shape == (7, 1)
         assert td["next", "done"].flatten().tolist() == [False, False, False, True, False, False, True]
         assert td["step"].tolist() == [0, 1, 2, 3, 0, 1, 2] and td["episode"].tolist() == [0] * 4 + [1] * 3
         assert (td["task"] == keys.task_id("Overtake")).all() and (td["source"] == 0).all()
@@ -180,15 +180,15 @@ class TestImport:
     def test_infos_of_length_t(self, tmp_path):
         ds = minari_dataset(tmp_path, infos_len=None, episodes=((0, 4, None),), **{
             "infos/expert/waypoints": np.arange(80, dtype=np.float32).reshape(4, 10, 2),
-            "infos/expert/target_speed": np.arange(4)})
+            "infos/expert/target_speed": np.arange(4, dtype=np.float32)})
         st = import_minari(ds, tmp_path / "st" / "Merge", "Merge")
-        assert st[:]["expert", "target_speed"].tolist() == [0, 1, 2, 3]
+        assert st[:]["expert", "target_speed"].tolist() == [0.0, 1.0, 2.0, 3.0]
         assert st[:]["expert", "waypoints"][3, 9].tolist() == [78.0, 79.0]
 
     def test_json_string_infos(self, tmp_path):
         """Recent Minari stores infos as one JSON string per step; those are read too."""
         t = 3
-        rows = [json.dumps({"expert": {"waypoints": np.full((10, 2), k).tolist(), "target_speed": k},
+        rows = [json.dumps({"expert": {"waypoints": np.full((10, 2), k).tolist(), "target_speed": k + 0.5},
                             "speed": 1.0}) for k in range(t + 1)]
         ds = minari_dataset(tmp_path, episodes=((0, t, None),),
                             skip=("infos/expert/waypoints", "infos/expert/target_speed", "infos/expert/action",
@@ -196,7 +196,7 @@ class TestImport:
         with h5py.File(ds / "data" / MAIN_FILE, "a") as f:
             f["episode_0"].create_dataset("infos", data=rows, dtype=h5py.string_dtype())
         td = import_minari(ds, tmp_path / "st" / "Merge", "Merge")[:]
-        assert td["expert", "target_speed"].tolist() == [0, 1, 2]
+        assert td["expert", "target_speed"].tolist() == [0.5, 1.5, 2.5]
         assert td["expert", "waypoints"].dtype == torch.float32 and td["expert", "waypoints"][2, 0, 0] == 2.0
         assert ("expert", "action") not in td.keys(True)
 
@@ -291,9 +291,19 @@ class TestErrors:
         ds = minari_dataset(tmp_path, **{"observations/ego": np.zeros((5, 8), np.float32)}, episodes=((0, 4, None),))
         self.import_fails(ds, tmp_path, r"'observations/ego' \(obs/ego\) has per-step shape \[8\], the contract needs \[12\]")
 
-    def test_non_integer_target_speed(self, tmp_path):
-        ds = minari_dataset(tmp_path, **{"infos/expert/target_speed": np.full(5, 7.9)}, episodes=((0, 4, None),))
-        self.import_fails(ds, tmp_path, "holds non-integer values.*speed_to_class")
+    def test_class_index_target_speed_of_contract_v2(self, tmp_path):
+        ds = minari_dataset(tmp_path, **{"infos/expert/target_speed": np.full(5, 3, np.int64)}, episodes=((0, 4, None),))
+        self.import_fails(ds, tmp_path, r"episode_0: 'infos/expert/target_speed' \(expert/target_speed\): "
+                          r"expert/target_speed is int64; since key contract v3 it holds the expert's target "
+                          r"speed in m/s")
+
+    def test_negative_target_speed(self, tmp_path):
+        ds = minari_dataset(tmp_path, **{"infos/expert/target_speed": np.full(5, -1.0)}, episodes=((0, 4, None),))
+        self.import_fails(ds, tmp_path, "finite speeds >= 0 m/s")
+
+    def test_non_integer_step(self, tmp_path):
+        ds = minari_dataset(tmp_path, **{"infos/step": np.full(5, 0.5)}, episodes=((0, 4, None),))
+        self.import_fails(ds, tmp_path, r"'infos/step' \(step\) holds non-integer values; it must be int64")
 
     def test_unknown_ability_and_existing_storage(self, tmp_path, storage):
         ds = minari_dataset(tmp_path / "src")

@@ -34,7 +34,7 @@ def test_round_trip_keeps_contract_keys(storage, tmp_path):
 def _episode(path, t=4, **override):
     arrays = {"obs/bev": np.zeros((t, 7, 8, 8), np.float32), "obs/objects": np.zeros((t, 4, 10), np.float32),
               "obs/ego": np.zeros((t, 12), np.float32), "expert/waypoints": np.zeros((t, 10, 2), np.float32),
-              "expert/target_speed": np.zeros(t, np.int64)}
+              "expert/target_speed": np.zeros(t, np.float32)}
     arrays.update(override)
     arrays = {k: v for k, v in arrays.items() if v is not None}
     np.savez(path, **arrays)
@@ -58,6 +58,13 @@ class TestBadInput:
             import_npz(tmp_path, tmp_path / "st" / "Merge", "Merge")
         assert not (tmp_path / "st" / "Merge").exists()
 
+
+    def test_class_index_target_speed_of_contract_v2_is_refused(self, tmp_path):
+        _episode(tmp_path / "a.npz", **{"expert/target_speed": np.full(4, 3, np.int64)})
+        with pytest.raises(StorageError, match=r"a\.npz: expert/target_speed is int64; "
+                                               r"since key contract v3 it holds the expert's target speed in m/s"):
+            import_npz(tmp_path, tmp_path / "st" / "Merge", "Merge")
+        assert not (tmp_path / "st" / "Merge").exists()
 
     def test_unknown_and_missing_arrays(self, tmp_path):
         _episode(tmp_path / "a.npz", **{"obs/lidar": np.zeros((4, 3)), "obs/ego": None})

@@ -85,7 +85,7 @@ class TestMeta:
         assert meta["config_hash"] == "abc" and meta["env_config"] == {"a": 1}
         assert meta["capacity"] == 200 and meta["target_frames"] == 150
         assert meta["keys"]["obs/bev"] == {"shape": [3, 8, 8], "dtype": "float32"}
-        assert meta["keys"]["expert/target_speed"] == {"shape": [], "dtype": "int64"}
+        assert meta["keys"]["expert/target_speed"] == {"shape": [], "dtype": "float32"}
         assert "package_version" in meta
 
     def test_no_temp_files_left(self, stored):

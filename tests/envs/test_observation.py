@@ -52,7 +52,7 @@ class TestLayout:
             assert bev.min() >= 0.0 and bev.max() <= 1.0
             sem = obs[keys.AUX_BEV_SEMANTIC]
             assert sem.min() >= 0 and sem.max() < len(keys.BEV_SEMANTIC_CLASSES)
-            assert 0 <= int(obs[keys.EXPERT_TARGET_SPEED]) < keys.NUM_SPEED_CLASSES
+            assert obs[keys.EXPERT_TARGET_SPEED].dtype == np.float32 and float(obs[keys.EXPERT_TARGET_SPEED]) >= 0.0
             for key in (keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.AUX_BOXES):
                 assert np.isfinite(obs[key]).all(), key
 

@@ -84,7 +84,7 @@ class TestExpertPolicies:
     def obs(self):
         return TensorDict({"expert": {"action": torch.tensor([-3.0, 0.1]),
                                       "waypoints": straight(),
-                                      "target_speed": torch.tensor(keys.speed_to_class(15.0))}}, [])
+                                      "target_speed": torch.tensor(15.0)}}, [])
 
     def test_expert(self):
         p = ExpertPolicy()

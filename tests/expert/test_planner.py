@@ -70,9 +70,11 @@ class TestPlan:
         assert isinstance(plan, ExpertPlan)
         assert plan.waypoints.shape == (keys.NUM_WAYPOINTS, 2) and plan.waypoints.dtype == np.float32
         assert plan.action.shape == (2,) and plan.action.dtype == np.float32
-        assert isinstance(plan.speed_class, int) and 0 <= plan.speed_class < keys.NUM_SPEED_CLASSES
-        assert plan.speed_class == keys.speed_to_class(plan.target_speed)
-        assert plan.target_speed >= 0.0
+        assert isinstance(plan.target_speed, float) and plan.target_speed >= 0.0
+        # the target speed is the one the controller turns back into the plan's acceleration
+        speed = env.unwrapped.world.ego.speed
+        ctrl = env.unwrapped.expert.controller
+        assert ctrl.acceleration(plan.target_speed, speed) == pytest.approx(float(plan.action[0]), abs=1e-5)
         assert 0 <= plan.lane < len(env.unwrapped.world.ego_paths)
         assert ACCELERATION_RANGE[0] <= plan.action[0] <= ACCELERATION_RANGE[1]
         assert STEERING_RANGE[0] <= plan.action[1] <= STEERING_RANGE[1]
@@ -86,7 +88,8 @@ class TestPlan:
             plan = ExpertPlanner().plan(env.unwrapped.world)
             np.testing.assert_array_equal(obs["expert"]["waypoints"], plan.waypoints)
             np.testing.assert_array_equal(obs["expert"]["action"], plan.action)
-            assert int(obs["expert"]["target_speed"]) == plan.speed_class
+            assert obs["expert"]["target_speed"].dtype == np.float32
+            assert float(obs["expert"]["target_speed"]) == pytest.approx(plan.target_speed, rel=1e-6)
 
     def test_waypoints_ahead_and_spaced_by_speed(self):
         """On a free straight road the waypoints run forward at about the ego speed."""
@@ -120,7 +123,7 @@ class TestStateless:
         assert_same_state(before, world_state(world))
         for field in ("waypoints", "action"):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
-        assert (a.target_speed, a.speed_class, a.lane) == (b.target_speed, b.speed_class, b.lane)
+        assert (a.target_speed, a.lane) == (b.target_speed, b.lane)
         # a fresh planner and the env's own give the same plan: nothing is remembered
         c = env.unwrapped.expert.plan(world)
         np.testing.assert_array_equal(a.waypoints, c.waypoints)

@@ -25,7 +25,7 @@ def make_frames(n: int, task: int, seed: int = 0) -> TensorDict:
     for key in (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO):
         td.set(key, torch.rand(n, *shapes[key], generator=g))
     td.set(keys.EXPERT_WAYPOINTS, torch.cumsum(torch.rand(n, keys.NUM_WAYPOINTS, 2, generator=g), 1))
-    td.set(keys.EXPERT_TARGET_SPEED, torch.randint(keys.NUM_SPEED_CLASSES, (n,), generator=g))
+    td.set(keys.EXPERT_TARGET_SPEED, 30.0 * torch.rand(n, generator=g))
     h = semantic_grid_size(spec)
     td.set(keys.AUX_BEV_SEMANTIC, torch.randint(len(keys.BEV_SEMANTIC_CLASSES), (n, h, h), generator=g))
     td.set(keys.AUX_BOXES, torch.zeros(n, spec.max_objects, len(keys.BOX_FEATURES)))

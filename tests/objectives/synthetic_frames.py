@@ -44,7 +44,7 @@ def make_frames(n: int = 256, seed: int = 0, spec: keys.ObservationSpec | None =
     wx, wy = _arc(kappa[:, None], s)
     waypoints = np.stack([wx, wy], -1).astype(np.float32)
     v_end = np.maximum(v + acc * t[-1], 0.0)
-    target_speed = np.array([keys.speed_to_class(x) for x in v_end], dtype=np.int64)
+    target_speed = v_end.astype(np.float32)
 
     ego = np.zeros((n, len(keys.EGO_FEATURES)), np.float32)
     tx, ty = _arc(kappa, np.full(n, 30.0))

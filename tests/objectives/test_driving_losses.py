@@ -28,7 +28,7 @@ def test_dell_loss_terms_are_separate_and_sum_to_l():
         out["loss_traj"], out["traj_prob"] + out["traj_best"] + out["traj_weighted"])
     torch.testing.assert_close(
         out["loss_det"], out["det_heatmap"] + out["det_offset"] + out["det_size"] + out["det_yaw"])
-    for k in ("traj_prob", "det_heatmap", "ade", "speed_accuracy"):
+    for k in ("traj_prob", "det_heatmap", "ade", "speed_mae"):
         assert not out[k].requires_grad
     total = total_loss(out)
     total.backward()

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -15,18 +16,49 @@ from dell_rl.objectives import (
     semantic_loss,
     speed_loss,
 )
+from dell_rl.objectives.aux import speed_two_hot
+from dell_rl.modules import expected_speed
 
 SPEC = keys.ObservationSpec()
 
 
 def test_speed_loss_accepts_b_and_b1_targets():
     logits = torch.randn(4, keys.NUM_SPEED_CLASSES)
-    t = torch.tensor([0, 3, 9, 2])
+    t = torch.tensor([0.0, 3.5, 29.0, 2.0])
     torch.testing.assert_close(speed_loss(logits, t), speed_loss(logits, t[:, None]))
-    with pytest.raises(ValueError, match="class indices"):
-        speed_loss(logits, torch.tensor([0, 3, 12, 2]))
     with pytest.raises(ValueError, match="shape"):
-        speed_loss(logits, torch.zeros(4, 2, dtype=torch.long))
+        speed_loss(logits, torch.zeros(4, 2))
+
+
+def test_speed_loss_refuses_class_indices_and_negative_speeds():
+    logits = torch.randn(3, keys.NUM_SPEED_CLASSES)
+    with pytest.raises(ValueError, match="since key contract v3 it holds the expert's target speed in m/s"):
+        speed_loss(logits, torch.tensor([0, 3, 9]))
+    with pytest.raises(ValueError, match=">= 0 m/s"):
+        speed_loss(logits, torch.tensor([1.0, -0.5, 3.0]))
+
+
+def test_two_hot_weights_give_the_speed_back():
+    speeds = torch.tensor([0.0, 0.4, 7.5, 12.0, 22.9, 30.0, 33.0])
+    w = speed_two_hot(speeds)
+    assert torch.allclose(w.sum(-1), torch.ones(len(speeds)))
+    assert ((w > 0).sum(-1) <= 2).all()
+    classes = torch.from_numpy(keys.TARGET_SPEED_CLASSES)
+    torch.testing.assert_close(w @ classes, speeds.clamp(max=30.0))
+    np.testing.assert_allclose(w.numpy(), keys.speed_two_hot(speeds.numpy()), atol=1e-6)
+
+
+def test_speed_loss_is_minimal_where_the_expected_speed_is_the_target():
+    """The two-hot cross-entropy is minimised by the two-hot distribution itself, whose
+    probability-weighted speed (what the controller tracks) is the continuous label."""
+    target = torch.tensor([4.2, 16.5])
+    logits = torch.zeros(2, keys.NUM_SPEED_CLASSES, requires_grad=True)
+    opt = torch.optim.Adam([logits], lr=0.1)
+    for _ in range(500):
+        opt.zero_grad()
+        speed_loss(logits, target).backward()
+        opt.step()
+    torch.testing.assert_close(expected_speed(logits.detach()), target, atol=0.05, rtol=0)
 
 
 def test_semantic_loss_checks_resolution():

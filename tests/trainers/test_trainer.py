@@ -26,7 +26,7 @@ def frames(n: int, task: int) -> TensorDict:
     wp[: n // 2, :, 1] += 0.8 * steps  # half the plans turn left
     wp += 0.1 * torch.randn(n, keys.NUM_WAYPOINTS, 2, generator=g)
     td.set(keys.EXPERT_WAYPOINTS, wp)
-    td.set(keys.EXPERT_TARGET_SPEED, torch.randint(keys.NUM_SPEED_CLASSES, (n,), generator=g))
+    td.set(keys.EXPERT_TARGET_SPEED, 30.0 * torch.rand(n, generator=g))
     h = semantic_grid_size(SPEC)
     td.set(keys.AUX_BEV_SEMANTIC, torch.randint(len(keys.BEV_SEMANTIC_CLASSES), (n, h, h), generator=g))
     td.set(keys.AUX_BOXES, torch.zeros(n, SPEC.max_objects, len(keys.BOX_FEATURES)))
