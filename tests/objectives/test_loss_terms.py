@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from dell_rl.data import keys
-from dell_rl.modules import bev_cell_of
+from dell_rl.modules import bev_cell_of, expected_speed
 from dell_rl.objectives import (
     anchor_trajectory_loss,
     centernet_targets,
@@ -17,7 +17,6 @@ from dell_rl.objectives import (
     speed_loss,
 )
 from dell_rl.objectives.aux import speed_two_hot
-from dell_rl.modules import expected_speed
 
 SPEC = keys.ObservationSpec()
 
