@@ -167,6 +167,14 @@ TARGET_SPEED_CLASSES = np.array(
 NUM_SPEED_CLASSES = len(TARGET_SPEED_CLASSES)
 
 
+#: bins (m/s) of a *relative* speed head (``model.speed_head: relative``): the target speed
+#: minus the ego speed, i.e. half the expert's acceleration (the controller's gain is 2 /s);
+#: from -4 (−8 m/s², full braking) to +2 (+4 m/s²), finest near 0 where most driving is
+SPEED_CHANGE_BINS = np.array(
+    [-4.0, -3.0, -2.0, -1.5, -1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 1.0, 2.0], dtype=np.float32
+)
+
+
 def speed_to_class(speed: float) -> int:
     """Nearest bin of :data:`TARGET_SPEED_CLASSES` to ``speed`` (m/s)."""
     return int(np.abs(TARGET_SPEED_CLASSES - float(speed)).argmin())

@@ -185,6 +185,10 @@ class BackboneOutput(NamedTuple):
     stage_maps: tuple[torch.Tensor, torch.Tensor]
     #: ``[B, 64, 1 + N]`` attention of the 8×8 BEV tokens over the objects (first: "none")
     fusion_attention: torch.Tensor
+    #: ``[B, 1 + N, D]`` object tokens after the fusion (first: the "no object" token)
+    object_tokens: torch.Tensor
+    #: ``[B, 1 + N]`` True where an object token is padding (an absent object)
+    object_padding: torch.Tensor
 
 
 class PerceptionBackbone(nn.Module):
@@ -209,16 +213,18 @@ class PerceptionBackbone(nn.Module):
         n0, n1, n2 = cfg.bev_blocks
         d = cfg.dim
         self.in_channels = len(keys.BEV_CHANNELS)
+        stem = cfg.bev_stem_stride  # stage maps at 1/stem, 1/4 and 1/8 of the raster
         self.stem = nn.Sequential(
-            nn.Conv2d(self.in_channels, c0, 3, 2, 1, bias=False), nn.BatchNorm2d(c0),
-            nn.ReLU(inplace=True),
+            nn.Conv2d(self.in_channels, c0, 3, 2, 1, bias=False) if stem == 2
+            else nn.Conv2d(self.in_channels, c0, 4, 4, bias=False),
+            nn.BatchNorm2d(c0), nn.ReLU(inplace=True),
         )
         self.stage0 = _stage(c0, c0, n0, 1)
-        self.stage1 = _stage(c0, c1, n1, 2)
+        self.stage1 = _stage(c0, c1, n1, 4 // stem)
         self.stage2 = _stage(c1, c2, n2, 2)
         self.objects = _ObjectEncoder(d, cfg.fusion_heads, cfg.object_layers, cfg.ffn_ratio)
         s = spec.bev_size
-        self.fuse1 = _CrossModalFusion(c1, d, cfg.fusion_heads, s // 4)
+        self.fuse1 = _CrossModalFusion(c1, d, cfg.fusion_heads, s // 4) if cfg.fusion_scales == 2 else None
         self.fuse2 = _CrossModalFusion(c2, d, cfg.fusion_heads, s // 8)
         self.to_map = nn.Sequential(nn.Conv2d(c2, d, 1), nn.BatchNorm2d(d), nn.ReLU(inplace=True))
         self.pool = nn.Identity() if s == 64 else nn.AdaptiveAvgPool2d(8)
@@ -234,7 +240,8 @@ class PerceptionBackbone(nn.Module):
         obj, pad = self.objects(objects)
         x0 = self.stage0(self.stem(bev))
         x1 = self.stage1(x0)
-        x1, obj, _ = self.fuse1(x1, obj, pad)
+        if self.fuse1 is not None:
+            x1, obj, _ = self.fuse1(x1, obj, pad)
         x2 = self.stage2(x1)
         x2, obj, attn = self.fuse2(x2, obj, pad)
-        return BackboneOutput(self.pool(self.to_map(x2)), (x0, x1), attn)
+        return BackboneOutput(self.pool(self.to_map(x2)), (x0, x1), attn, obj, pad)

@@ -51,6 +51,17 @@ class ModelConfig:
         bev_channels: widths of the three BEV CNN stages (strides 2 each after a stride-2 stem,
             so a 64×64 raster gives 32×32, 16×16 and 8×8 maps).
         bev_blocks: residual blocks per stage.
+        bev_stem_stride: 2 (a 3×3 stride-2 stem, as in ResNet-style backbones) or 4 (a 4×4
+            patchify stem: the first stage then runs at 1/4 of the raster, 16×16 for 64×64,
+            and the second keeps its resolution; about 3× cheaper on a CPU).
+        fusion_scales: BEV ↔ object cross-attention at both the 1/4 and 1/8 maps (2) or at the
+            1/8 map only (1; the 256-token attention at 1/4 is a quarter of a small model's
+            forward on a CPU).
+        decoder_objects: the scene decoder's memory also holds the object tokens (after the
+            fusion), not only the 8×8 BEV tokens and the ego token: a leader's gap then reaches
+            the queries at the object list's precision instead of through an 8 m BEV cell.
+        speed_head: ``"absolute"`` (bins are target speeds, TransFuser++) or ``"relative"``
+            (bins are changes of the ego speed; :class:`~dell_rl.modules.SpeedHead`).
         object_layers: self-attention layers of the object-set encoder.
         fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
         decoder_layers / decoder_heads: the 11-query transformer decoder.
@@ -79,6 +90,10 @@ class ModelConfig:
     dim: int = 128
     bev_channels: tuple[int, int, int] = (32, 64, 128)
     bev_blocks: tuple[int, int, int] = (1, 1, 2)
+    bev_stem_stride: int = 2
+    fusion_scales: int = 2
+    decoder_objects: bool = False
+    speed_head: str = "absolute"
     object_layers: int = 1
     fusion_heads: int = 4
     decoder_layers: int = 3
@@ -117,6 +132,12 @@ class ModelConfig:
                 raise ValueError(
                     f"model.{name}={heads} must divide model.dim={self.dim}; pick a divisor"
                 )
+        if self.bev_stem_stride not in (2, 4):
+            raise ValueError(f"model.bev_stem_stride must be 2 or 4, got {self.bev_stem_stride!r}")
+        if self.speed_head not in ("absolute", "relative"):
+            raise ValueError(f"model.speed_head must be 'absolute' or 'relative', got {self.speed_head!r}")
+        if self.fusion_scales not in (1, 2):
+            raise ValueError(f"model.fusion_scales must be 1 or 2, got {self.fusion_scales!r}")
         if len(self.bev_channels) != 3 or len(self.bev_blocks) != 3:
             raise ValueError(
                 "model.bev_channels and model.bev_blocks need three entries (one per stage), "

@@ -3,8 +3,14 @@
 * :class:`WaypointHead`: one linear readout per trajectory token (10 tokens → 10 points),
   in metres (outputs scaled by :data:`WAYPOINT_SCALE_M`). The baseline plans with it, and so
   does DeLL with ``evolutionary_decoder=False``.
-* :class:`SpeedHead`: the speed token → logits over :data:`dell_rl.data.keys.TARGET_SPEED_CLASSES`;
-  :func:`expected_speed` is the probability-weighted speed the controller tracks.
+* :class:`SpeedHead`: the speed token → logits over speed bins. ``absolute`` (TransFuser++):
+  the bins are target speeds, :data:`dell_rl.data.keys.TARGET_SPEED_CLASSES`, and
+  :func:`expected_speed` is the probability-weighted speed the controller tracks. ``relative``:
+  the bins are changes of the ego speed, :data:`dell_rl.data.keys.SPEED_CHANGE_BINS` (the target
+  is the ego speed plus the expected change), so the head need not reproduce the current speed
+  through its bins: an absolute head that copies the ego speed is the "inertia" shortcut of
+  behaviour cloning, and its bins 3 m/s apart blur the small differences (creeping at 1.5 m/s
+  or holding at 0) that decide a stop.
 
 Example:
     >>> import torch
@@ -41,14 +47,41 @@ class WaypointHead(nn.Module):
 
 
 class SpeedHead(nn.Module):
-    """``forward(token [B, D]) -> logits [B, S]`` over ``keys.TARGET_SPEED_CLASSES``."""
+    """``forward(token [B, D]) -> logits [B, S]`` over :attr:`bins`.
 
-    def __init__(self, dim: int) -> None:
+    Args:
+        dim: token width.
+        relative: bins are changes of the ego speed (``keys.SPEED_CHANGE_BINS``) instead of
+            target speeds (``keys.TARGET_SPEED_CLASSES``).
+
+    Example:
+        >>> head = SpeedHead(32, relative=True)
+        >>> logits = torch.full((1, len(keys.SPEED_CHANGE_BINS)), -1e9); logits[0, 0] = 0.0  # -4 m/s
+        >>> head.decode(logits, torch.tensor([10.0])).tolist(), head.decode(logits, torch.tensor([1.0])).tolist()
+        ([6.0], [0.0])
+        >>> head.encode(torch.tensor([6.0]), torch.tensor([10.0])).tolist()
+        [-4.0]
+    """
+
+    def __init__(self, dim: int, relative: bool = False) -> None:
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, keys.NUM_SPEED_CLASSES))
+        self.relative = bool(relative)
+        bins = keys.SPEED_CHANGE_BINS if self.relative else keys.TARGET_SPEED_CLASSES
+        self.register_buffer("bins", torch.as_tensor(bins, dtype=torch.float32), persistent=False)
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, len(bins)))
 
     def forward(self, token: torch.Tensor) -> torch.Tensor:
         return self.mlp(token)
+
+    def decode(self, logits: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
+        """Target speed (m/s, >= 0) of logits ``[..., S]`` at ego speeds ``[...]``."""
+        value = (logits.softmax(-1) * self.bins.to(logits.dtype)).sum(-1)
+        return (value + ego_speed.to(value.dtype)).clamp(min=0.0) if self.relative else value
+
+    def encode(self, target_speed: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
+        """The label in bin units: the target speed, or its difference to the ego speed."""
+        target_speed = target_speed.float()
+        return target_speed - ego_speed.float().reshape(target_speed.shape) if self.relative else target_speed
 
 
 def expected_speed(logits: torch.Tensor) -> torch.Tensor:

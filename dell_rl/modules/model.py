@@ -56,7 +56,7 @@ from dell_rl.modules.aux_heads import AuxiliaryHeads
 from dell_rl.modules.backbone import PerceptionBackbone
 from dell_rl.modules.config import ModelConfig
 from dell_rl.modules.enhancement import FFEM, TFEM
-from dell_rl.modules.heads import SpeedHead, WaypointHead, expected_speed
+from dell_rl.modules.heads import SpeedHead, WaypointHead
 from dell_rl.modules.knowledge_space import FeatureKnowledgeSpace, TrajectoryKnowledgeSpace
 from dell_rl.modules.scene_decoder import SceneDecoder
 from dell_rl.modules.trajectory_decoder import EvolutionaryTrajectoryDecoder
@@ -92,7 +92,7 @@ class BaselineModel(TensorDictModuleBase):
         self.aux_heads = AuxiliaryHeads(cfg, self.spec)
         self.scene_decoder = SceneDecoder(cfg)
         self.waypoint_head = WaypointHead(cfg.dim)
-        self.speed_head = SpeedHead(cfg.dim)
+        self.speed_head = SpeedHead(cfg.dim, relative=cfg.speed_head == "relative")
         #: compute the auxiliary heads (turn off for driving: the plan does not need them)
         self.compute_aux = True
         self.out_keys = self._out_keys()
@@ -149,22 +149,24 @@ class BaselineModel(TensorDictModuleBase):
         if self.compute_aux:
             for name, val in self.aux_heads(feats.bev_map, feats.stage_maps).items():
                 writes[AUX_OUT_KEYS[name]] = val
-        fused = self.scene_decoder(feats.bev_map, ego)
+        fused = self.scene_decoder(feats.bev_map, ego, feats.object_tokens, feats.object_padding)
         writes[keys.MODEL_FUSED] = fused
         return lead, fused, writes
 
-    def plan(self, fused: torch.Tensor) -> dict:
-        """Plan from the fused tokens: waypoint head on ``[:10]``, speed head on ``[10]``."""
+    def plan(self, fused: torch.Tensor, ego_speed: torch.Tensor) -> dict:
+        """Plan from the fused tokens ``[N, 11, D]`` and ego speeds ``[N]``: waypoint head on
+        ``[:10]``, speed head on ``[10]``."""
         logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
         return {
             keys.MODEL_WAYPOINTS: self.waypoint_head(fused[:, : keys.NUM_WAYPOINTS]),
             keys.MODEL_TARGET_SPEED_LOGITS: logits,
-            outputs.MODEL_TARGET_SPEED: expected_speed(logits),
+            outputs.MODEL_TARGET_SPEED: self.speed_head.decode(logits, ego_speed),
         }
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         lead, fused, writes = self.perceive(tensordict)
-        writes.update(self.plan(fused))
+        speed = tensordict.get(keys.OBS_EGO)[..., keys.EGO_FEATURES.index("speed")].reshape(-1)
+        writes.update(self.plan(fused, speed))
         for key, val in writes.items():
             tensordict.set(key, val.reshape(tuple(lead) + tuple(val.shape[1:])))
         return tensordict
@@ -223,7 +225,7 @@ class DeLLModel(BaselineModel):
             ]
         return out
 
-    def plan(self, fused: torch.Tensor) -> dict:
+    def plan(self, fused: torch.Tensor, ego_speed: torch.Tensor) -> dict:
         writes = {}
         n = fused.shape[0]
         if self.ffem is not None:
@@ -239,7 +241,7 @@ class DeLLModel(BaselineModel):
             writes[outputs.MODEL_TFEM_ATTENTION] = attn
         logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
         writes[keys.MODEL_TARGET_SPEED_LOGITS] = logits
-        writes[outputs.MODEL_TARGET_SPEED] = expected_speed(logits)
+        writes[outputs.MODEL_TARGET_SPEED] = self.speed_head.decode(logits, ego_speed)
         if self.trajectory_decoder is None:
             writes[keys.MODEL_WAYPOINTS] = self.waypoint_head(traj)
             return writes

@@ -7,7 +7,9 @@ positional embedding, one more token encodes the ego state (speed, target point 
 them into the fused scene representation. The ego embedding is also added to every query
 (a small departure from TF++: the ego speed and target point decide most of a highway plan, and
 conditioning the queries on them makes that information available from the first step on
-instead of only through attention to one memory token among 65).
+instead of only through attention to one memory token among 65). With
+``ModelConfig.decoder_objects`` the memory also holds the backbone's object tokens (padding
+masked).
 
 Example:
     >>> import torch
@@ -30,7 +32,7 @@ __all__ = ["SceneDecoder"]
 
 
 class SceneDecoder(nn.Module):
-    """``forward(bev_map [B, D, 8, 8], ego [B, E]) -> fused [B, 11, D]``."""
+    """``forward(bev_map [B, D, 8, 8], ego [B, E], objects=None, padding=None) -> fused [B, 11, D]``."""
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -46,9 +48,18 @@ class SceneDecoder(nn.Module):
             batch_first=True, norm_first=True,
         )
         self.decoder = nn.TransformerDecoder(layer, cfg.decoder_layers, norm=nn.LayerNorm(d))
+        self.object_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02) if cfg.decoder_objects else None
 
-    def forward(self, bev_map: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+    def forward(self, bev_map: torch.Tensor, ego: torch.Tensor, objects: torch.Tensor | None = None,
+                padding: torch.Tensor | None = None) -> torch.Tensor:
         tokens = bev_map.flatten(2).transpose(1, 2) + self.bev_pos
         ego_emb = self.ego(normalize_ego(ego)).unsqueeze(1)
-        memory = torch.cat([tokens, ego_emb + self.ego_pos], dim=1)
-        return self.decoder(self.queries + ego_emb, memory)
+        memory = [tokens, ego_emb + self.ego_pos]
+        mask = None
+        if self.object_pos is not None:
+            if objects is None:
+                raise ValueError("this scene decoder reads the object tokens (model.decoder_objects); pass them")
+            memory.append(objects + self.object_pos)
+            fixed = padding.new_zeros(padding.shape[0], tokens.shape[1] + 1)
+            mask = torch.cat([fixed, padding], dim=1)
+        return self.decoder(self.queries + ego_emb, torch.cat(memory, dim=1), memory_key_padding_mask=mask)

@@ -79,9 +79,14 @@ def speed_two_hot(target: torch.Tensor, classes: torch.Tensor | None = None) -> 
     return out
 
 
-def speed_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def speed_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor | None = None,
+               ego_speed: torch.Tensor | None = None) -> torch.Tensor:
     """Mean cross-entropy of speed logits ``[B, S]`` against the two-hot encoding of target
     speeds in m/s, shaped ``[B]`` or ``[B, 1]``.
+
+    ``bins`` are the logits' bins (default :data:`~dell_rl.data.keys.TARGET_SPEED_CLASSES`);
+    with ``ego_speed`` ``[B]`` they are changes of the ego speed (a relative
+    :class:`~dell_rl.modules.SpeedHead`) and the label is ``target - ego_speed``.
 
     Raises:
         ValueError: wrong shape, an integer target (a class index of contract v2: collect the
@@ -101,7 +106,9 @@ def speed_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         )
     if not bool(torch.isfinite(target).all()) or bool((target < 0).any()):
         raise ValueError(f"{keys.EXPERT_TARGET_SPEED} must hold finite speeds >= 0 m/s")
-    weights = speed_two_hot(target)
+    if ego_speed is not None:
+        target = target.float() - ego_speed.float().reshape(target.shape)
+    weights = speed_two_hot(target, bins)
     return -(weights * F.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
 
 

@@ -179,7 +179,9 @@ class _DrivingLoss(LossModule):
         logits = td.get(keys.MODEL_TARGET_SPEED_LOGITS)
         speed_target = self._need(td, t.target_speed)
         if self.speed_coef:
-            out["loss_speed"] = self.speed_coef * speed_loss(logits, speed_target)
+            head = self.model.speed_head
+            ego_speed = td.get(keys.OBS_EGO)[..., keys.EGO_FEATURES.index("speed")] if head.relative else None
+            out["loss_speed"] = self.speed_coef * speed_loss(logits, speed_target, head.bins, ego_speed)
         with torch.no_grad():
             out["ade"] = average_displacement_error(td.get(keys.MODEL_WAYPOINTS), target)
             st = speed_target.float().reshape(logits.shape[:-1])
