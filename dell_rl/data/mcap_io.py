@@ -2,21 +2,27 @@
 
 :func:`export_mcap` writes one MCAP file per episode (or one per task) with these channels:
 
-============================  ======================  =============================================
-topic                         schema                  content
-============================  ======================  =============================================
-``/dell/frame``               ``dell.Frame``          the whole frame as ``.npz`` bytes (exact)
-``/ego``                      ``dell.EgoState``       ego features by name (JSON), for plots
-``/objects``                  ``foxglove.SceneUpdate``  agent boxes as cubes in the ``ego`` frame
-``/expert/plan``              ``foxglove.PosesInFrame``  the expert's 10 waypoints
-``/model/plan``               ``foxglove.PosesInFrame``  the model's waypoints, when frames have them
-``/infractions``              ``dell.Infractions``    infraction names, when frames have them
-============================  ======================  =============================================
+=================  ===========================  ===========  ==========================================
+topic              schema                       encoding     content
+=================  ===========================  ===========  ==========================================
+``/dell/frame``    ``dell.Frame``               ``dell-npz`` the whole frame as ``.npz`` bytes (exact)
+``/ego``           ``dell.EgoState``            ``json``     ego features by name, for plots
+``/objects``       ``foxglove.SceneUpdate``     ``protobuf`` agent boxes as cubes in the ``ego`` frame
+``/expert/plan``   ``foxglove.PosesInFrame``    ``protobuf`` the expert's 10 waypoints
+``/model/plan``    ``foxglove.PosesInFrame``    ``protobuf`` the model's waypoints, when frames have them
+=================  ===========================  ===========  ==========================================
+
+The Foxglove channels carry the official message definitions (the ``foxglove-schemas-protobuf``
+package): each schema record holds the protobuf ``FileDescriptorSet`` of its message, so any MCAP
+reader decodes them without knowing Foxglove's names (``mcap_protobuf.decoder.DecoderFactory`` in
+Python). ``/ego`` has a JSON Schema listing the :data:`~dell_rl.data.keys.EGO_FEATURES`. A cube is
+centred on the box (``x``, ``y``, height 0.75 m), turned by its ``yaw`` about z, sized
+``length × width × 1.5`` m and orange (green for ``static`` boxes); masked-out boxes are left out.
 
 Log time is ``10 Hz × step`` from the episode's start (episodes follow each other in a task
-file). The storage's ``meta.json`` travels as the MCAP metadata record ``dell.meta``.
-:func:`import_mcap` reads ``/dell/frame`` (and ``dell.meta``) back into a task storage, identical
-in keys, shapes, dtypes and values.
+file); message timestamps are the log times. The storage's ``meta.json`` travels as the MCAP
+metadata record ``dell.meta``. :func:`import_mcap` reads ``/dell/frame`` (and ``dell.meta``) back
+into a task storage, identical in keys, shapes, dtypes and values.
 
 Example:
     >>> import tempfile, torch
@@ -25,12 +31,21 @@ Example:
     >>> from dell_rl.data.mcap_io import export_mcap, import_mcap
     >>> tmp = tempfile.mkdtemp()
     >>> st = TaskStorage.create(tmp + "/Merge", "Merge", capacity=10)
-    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, 12)}, "episode": torch.full((4,), 3),
-    ...                       "step": torch.arange(4)}, [4]), episodes=[(3, 99, 4)])
+    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, 12)}, "expert": {"waypoints": torch.rand(4, 10, 2)},
+    ...                       "episode": torch.full((4,), 3), "step": torch.arange(4)}, [4]), episodes=[(3, 99, 4)])
     >>> files = export_mcap(tmp + "/Merge", tmp + "/mcap")
     >>> back = import_mcap(tmp + "/mcap", tmp + "/again/Merge")
     >>> bool((back[:]["obs", "ego"] == st[:]["obs", "ego"]).all()), back.episode_ids
     (True, [3])
+
+Any MCAP reader decodes the Foxglove channels from the schemas in the file:
+    >>> from mcap.reader import make_reader
+    >>> from mcap_protobuf.decoder import DecoderFactory
+    >>> with open(files[0], "rb") as f:
+    ...     reader = make_reader(f, decoder_factories=[DecoderFactory()])
+    ...     plans = [m for *_, m in reader.iter_decoded_messages(topics=["/expert/plan"])]
+    >>> len(plans), plans[1].DESCRIPTOR.full_name, len(plans[1].poses), plans[1].timestamp.ToNanoseconds()
+    (4, 'foxglove.PosesInFrame', 10, 100000000)
 """
 
 from __future__ import annotations
@@ -43,6 +58,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap_protobuf.schema import register_schema
 from tensordict import TensorDict
 
 from dell_rl.data import keys
@@ -53,8 +78,9 @@ FRAME_TOPIC = "/dell/frame"
 META_NAME = "dell.meta"
 _SEP = "/"
 _STEP_NS = 100_000_000  # 10 Hz
-_POSES = {"title": "foxglove.PosesInFrame", "type": "object"}
-_SCENE = {"title": "foxglove.SceneUpdate", "type": "object"}
+_EGO_SCHEMA = {"title": "dell.EgoState", "description": "obs/ego by feature name (dell_rl.data.keys.EGO_FEATURES)",
+               "type": "object", "properties": {name: {"type": "number"} for name in keys.EGO_FEATURES},
+               "required": list(keys.EGO_FEATURES)}
 
 
 def _schema_bytes(obj: dict) -> bytes:
@@ -67,28 +93,28 @@ def _frame_bytes(row: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def _quaternion(yaw: float) -> dict:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)}
+def _pose(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> Pose:
+    return Pose(position=Vector3(x=x, y=y, z=z),
+                orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2.0), w=math.cos(yaw / 2.0)))
 
 
-def _poses(waypoints: np.ndarray, stamp: dict) -> bytes:
-    poses = [{"position": {"x": float(x), "y": float(y), "z": 0.0}, "orientation": _quaternion(0.0)} for x, y in waypoints]
-    return json.dumps({"timestamp": stamp, "frame_id": "ego", "poses": poses}).encode()
+def _poses(waypoints: np.ndarray, t: int) -> bytes:
+    """``foxglove.PosesInFrame`` of ``[N, 2]`` waypoints (ego frame)."""
+    msg = PosesInFrame(frame_id="ego", poses=[_pose(float(x), float(y)) for x, y in waypoints])
+    msg.timestamp.FromNanoseconds(t)
+    return msg.SerializeToString()
 
 
-def _scene(boxes: np.ndarray, mask: np.ndarray, stamp: dict) -> bytes:
-    cubes = [
-        {
-            "pose": {"position": {"x": float(b[0]), "y": float(b[1]), "z": 0.75}, "orientation": _quaternion(float(b[4]))},
-            "size": {"x": float(b[2]), "y": float(b[3]), "z": 1.5},
-            "color": {"r": 0.9, "g": 0.6 if b[6] else 0.2, "b": 0.2, "a": 0.8},
-        }
-        for b, m in zip(boxes, mask, strict=True)
-        if m
-    ]
-    entity = {"timestamp": stamp, "frame_id": "ego", "id": "agents", "lifetime": {"sec": 0, "nsec": 0},
-              "frame_locked": True, "cubes": cubes}
-    return json.dumps({"deletions": [], "entities": [entity]}).encode()
+def _scene(boxes: np.ndarray, mask: np.ndarray, t: int) -> bytes:
+    """``foxglove.SceneUpdate``: one entity ``agents`` with a cube per unmasked ``aux/boxes`` row."""
+    x, y, length, width, yaw, static = (keys.BOX_FEATURES.index(n) for n in ("x", "y", "length", "width", "yaw", "static"))
+    cubes = [CubePrimitive(pose=_pose(float(b[x]), float(b[y]), 0.75, float(b[yaw])),
+                           size=Vector3(x=float(b[length]), y=float(b[width]), z=1.5),
+                           color=Color(r=0.9, g=0.6 if b[static] else 0.2, b=0.2, a=0.8))
+             for b, m in zip(boxes, mask, strict=True) if m]
+    entity = SceneEntity(frame_id="ego", id="agents", frame_locked=True, cubes=cubes)
+    entity.timestamp.FromNanoseconds(t)
+    return SceneUpdate(entities=[entity]).SerializeToString()
 
 
 def export_mcap(storage_dir: str | os.PathLike, out_dir: str | os.PathLike, per: str = "episode") -> list[Path]:
@@ -120,21 +146,19 @@ def _write_file(f, frames, group, meta: dict) -> None:
     w = Writer(f)
     w.start(profile="", library="dell-rl")
     key_names = [] if frames is None else sorted(frames.flatten_keys(_SEP).keys())
-    frame_schema = w.register_schema("dell.Frame", "jsonschema", _schema_bytes(
+    frame_schema = w.register_schema("dell.Frame", SchemaEncoding.JSONSchema, _schema_bytes(
         {"title": "dell.Frame", "description": "npz of one frame; keys joined by '/'",
          "type": "object", "keys": key_names, "contract_version": keys.CONTRACT_VERSION}))
-
-    def json_channel(topic: str, schema: str, body: dict):
-        return w.register_channel(topic, "json", w.register_schema(schema, "jsonschema", _schema_bytes(body)))
-
+    scene_schema, poses_schema = register_schema(w, SceneUpdate), register_schema(w, PosesInFrame)
     channels = {
         FRAME_TOPIC: w.register_channel(FRAME_TOPIC, "dell-npz", frame_schema),
-        "/ego": json_channel("/ego", "dell.EgoState", {"title": "dell.EgoState", "type": "object"}),
-        "/objects": json_channel("/objects", "foxglove.SceneUpdate", _SCENE),
-        "/expert/plan": json_channel("/expert/plan", "foxglove.PosesInFrame", _POSES),
+        "/ego": w.register_channel("/ego", MessageEncoding.JSON,
+                                   w.register_schema("dell.EgoState", SchemaEncoding.JSONSchema, _schema_bytes(_EGO_SCHEMA))),
+        "/objects": w.register_channel("/objects", MessageEncoding.Protobuf, scene_schema),
+        "/expert/plan": w.register_channel("/expert/plan", MessageEncoding.Protobuf, poses_schema),
     }
     if frames is not None and keys.MODEL_WAYPOINTS in frames.keys(True):
-        channels["/model/plan"] = json_channel("/model/plan", "foxglove.PosesInFrame", _POSES)
+        channels["/model/plan"] = w.register_channel("/model/plan", MessageEncoding.Protobuf, poses_schema)
     w.add_metadata(META_NAME, meta)
     t0 = 0
     for _, start, end in group:
@@ -149,7 +173,6 @@ def _write_episode(w, channels: dict, frames: TensorDict, t0: int) -> None:
     has = set(arrays)
     for i in range(frames.shape[0]):
         t = t0 + i * _STEP_NS
-        stamp = {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
         row = {k: v[i] for k, v in arrays.items()}
         w.add_message(channels[FRAME_TOPIC], log_time=t, publish_time=t, data=_frame_bytes(row), sequence=i)
         ego = _SEP.join(keys.OBS_EGO)
@@ -158,13 +181,13 @@ def _write_episode(w, channels: dict, frames: TensorDict, t0: int) -> None:
                           data=json.dumps(dict(zip(keys.EGO_FEATURES, map(float, row[ego]), strict=True))).encode())
         boxes, mask = _SEP.join(keys.AUX_BOXES), _SEP.join(keys.AUX_BOXES_MASK)
         if boxes in has and mask in has:
-            w.add_message(channels["/objects"], log_time=t, publish_time=t, data=_scene(row[boxes], row[mask], stamp))
+            w.add_message(channels["/objects"], log_time=t, publish_time=t, data=_scene(row[boxes], row[mask], t))
         plan = _SEP.join(keys.EXPERT_WAYPOINTS)
         if plan in has:
-            w.add_message(channels["/expert/plan"], log_time=t, publish_time=t, data=_poses(row[plan], stamp))
+            w.add_message(channels["/expert/plan"], log_time=t, publish_time=t, data=_poses(row[plan], t))
         model = _SEP.join(keys.MODEL_WAYPOINTS)
         if model in has:
-            w.add_message(channels["/model/plan"], log_time=t, publish_time=t, data=_poses(row[model], stamp))
+            w.add_message(channels["/model/plan"], log_time=t, publish_time=t, data=_poses(row[model], t))
 
 
 def _mcap_files(src: str | os.PathLike) -> list[Path]:

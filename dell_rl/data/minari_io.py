@@ -18,42 +18,51 @@ since Minari 0.5, ``data/metadata.json``). The HDF5 file has one group per episo
             expert/action         float32 [., 2]                 -> expert/action      (optional)
             aux/bev_semantic, aux/boxes, aux/boxes_mask          -> aux/*              (optional)
             source, round, step   int     [.]                    -> the same keys      (optional)
+            episode               int     [.] (constant)         -> episode            (optional)
 
 :data:`DEFAULT_KEY_MAP` is this table (contract key → path inside the episode group); the
 ``key_map`` argument of :func:`import_minari` overrides entries (a path, or ``None`` to skip an
 optional key), so data under other names converts without renaming it. Infos stored by recent
-Minari as one JSON string per step (a string dataset ``infos``) are read too.
+Minari as one JSON string per step (a string dataset ``infos``) are read too. A dataset recorded
+with ``minari.DataCollector`` around a dell env (``gym.make("dell/Merge-v0")``, whose observation
+is the whole contract ``{"obs": ..., "expert": ..., "aux": ...}``) is recognised by its
+``observations/obs`` group and read with :data:`COLLECTOR_KEY_MAP` (``observations/obs/bev``,
+``observations/expert/waypoints``, ...) instead.
 
 :func:`import_minari` drops the final observation (and the final info when infos have ``T + 1``
 entries: entry ``t`` belongs to observation ``t``), casts to the contract dtypes, fills ``task``
-(from the ability), ``episode`` (the Minari episode id; an export's ``dell_episode``), ``step``
-(``0..T-1``) and ``source`` (0 = expert drove) unless the file has them, and sets ``next/done =
+(from the ability), ``episode`` (``infos/episode`` where the file has it, else the Minari
+episode id), ``step`` (``0..T-1``) and ``source`` (0 = expert drove) unless the file has them, and sets ``next/done =
 terminated | truncated``. It reads and checks every episode before it writes anything and builds
 the storage in a temporary directory renamed into place, so a failed import leaves no storage
 behind.
 
 :func:`export_minari` writes a storage in this layout under ``OUT_DIR/<dataset_id>/data/``:
-episodes renumbered ``episode_0 .. episode_{N-1}`` as Minari's loader requires (the storage's
-episode id is kept in the group attribute ``dell_episode``, its route seed in ``seed``), the
-final observation and info as a copy of the last stored frame (a storage does not keep the
-observation after the last step), every other stored key under ``infos/``, and the key map it
-used in the root attribute ``dell_rl``, so that :func:`import_minari` rebuilds the storage exactly
-(keys, shapes, dtypes, values; and, from ``metadata.json``, the ``meta.json`` fields config hash,
-env config, rounds).
+episodes numbered ``episode_0 .. episode_{N-1}`` as Minari's loader requires (the storage's
+episode id travels per step in ``infos/episode``, its route seed in the group attribute
+``seed``), the final observation and info as a copy of the last stored frame (a storage does not
+keep the observation after the last step) and every other stored key under ``infos/``. Minari
+reads all of it (``minari.load_dataset``, ``EpisodeData``) and writes it back unchanged
+(``minari.create_dataset_from_buffers`` with the episodes it read), so those data survive a
+rewrite by Minari and import exactly. ``metadata.json`` also records under ``dell_rl`` the key map
+the export used and the storage's ``meta.json``: :func:`import_minari` then restores keys outside
+:data:`DEFAULT_KEY_MAP` and the meta fields config hash, env config and rounds (a copy made with
+Minari keeps them if it carries that entry: ``copy.storage.update_metadata({"dell_rl": ...})``).
 
-What the export writes for Minari: the root attributes ``dataset_id``, ``total_episodes``,
-``total_steps`` (where Minari < 0.5 kept them) and ``metadata.json`` with ``dataset_id``,
-``total_episodes``, ``total_steps``, ``data_format`` (``"hdf5"``), ``observation_space`` and
-``action_space`` (Minari's JSON serialisation of gymnasium Box / Dict spaces),
-``minari_version`` (``"~=0.5"``), ``dataset_size`` (MB) and ``description``. What it does not
-write: ``env_spec`` / ``eval_env_spec`` (the envs are dell-rl's, registered by
-:mod:`dell_rl.envs`, not a gymnasium id Minari could ``gym.make``), reference scores, author and
-code permalink. The layout follows Minari's documentation and source (HDF5 storage of Minari
-0.5); it was not checked against an installed ``minari``. A storage without ``action`` or
-``next/*`` keys gets Minari's required members anyway: NaN actions, zero rewards, no
-terminations, a truncation at the last step; they are not read back.
+``metadata.json`` is Minari 0.5's: ``dataset_id``, ``total_episodes``, ``total_steps``,
+``data_format`` (``"hdf5"``), ``observation_space`` and ``action_space`` (Minari's JSON form of
+gymnasium Box / Dict spaces; a Box keeps full ``low`` / ``high`` arrays, which Minari needs, in
+its dtype and compact JSON: about 175 KB for a 7×64×64 BEV), ``jpeg_encoding`` (``false``: the
+data are stored raw), ``minari_version`` (:data:`MINARI_VERSION`, the release whose format this
+is and which the tests load it with; Minari refuses a dataset whose version it does not list as
+supported), ``dataset_size`` (MB) and ``description``. Not written: ``env_spec`` / ``eval_env_spec`` (the registered envs
+``dell/<Ability>-v0`` observe the whole contract, not the ``obs`` group the dataset keeps, so a
+recovered env would not match the dataset's observation space), reference scores, author and code
+permalink. A storage without ``action`` or ``next/*`` keys gets Minari's required members anyway:
+NaN actions, zero rewards, no terminations, a truncation at the last step; they are not read back.
 
-Needs ``h5py``: ``pip install 'dell-rl[minari]'``.
+Reading and writing need ``h5py`` only; ``pip install 'dell-rl[minari]'`` also installs
+``minari`` (0.5.4 tested; it needs Python >= 3.11) to load the datasets with Minari itself.
 
 Example (an episode of ``T = 3`` steps, written with h5py the way Minari does):
     >>> import tempfile, h5py, numpy as np
@@ -102,16 +111,19 @@ from tensordict import TensorDict
 from dell_rl.data import keys
 from dell_rl.data.storage import StorageError, TaskStorage, building
 
-__all__ = ["import_minari", "export_minari", "DEFAULT_KEY_MAP", "REQUIRED", "MAIN_FILE", "METADATA_FILE"]
+__all__ = ["import_minari", "export_minari", "DEFAULT_KEY_MAP", "COLLECTOR_KEY_MAP", "REQUIRED", "MAIN_FILE",
+           "METADATA_FILE", "MINARI_VERSION"]
 
 MAIN_FILE = "main_data.hdf5"
 METADATA_FILE = "metadata.json"
-MINARI_VERSION = "~=0.5"
-RECORD_ATTR = "dell_rl"  # root attribute of an export: the key map, ability, contract version
+#: the Minari release whose dataset format the export writes (``metadata.json``'s ``minari_version``)
+MINARI_VERSION = "0.5.4"
+RECORD_ATTR = "dell_rl"  # metadata.json entry of an export: the key map, ability, contract version, meta
 _RECORD_FORMAT = "dell-rl minari export"
 _SEP = "/"
+_COMPACT = (",", ":")  # JSON separators of the serialised spaces (a 7x64x64 BEV's bounds are 57k numbers)
 _EPISODE = re.compile(r"episode_(\d+)$")
-_DATASET_ID = re.compile(r"[\w.:-]+(/[\w.:-]+)*-v\d+")
+_DATASET_ID = re.compile(r"(?:[-\w][-\w/]*[-\w]/)?[-\w]+?-v\d+")  # Minari's DATASET_ID_RE, version required
 
 #: contract key → path inside an episode group, read by :func:`import_minari`
 DEFAULT_KEY_MAP: dict[str, str] = {
@@ -131,6 +143,12 @@ DEFAULT_KEY_MAP: dict[str, str] = {
     keys.SOURCE: "infos/source",
     keys.ROUND: "infos/round",
     keys.STEP: "infos/step",
+    keys.EPISODE: "infos/episode",
+}
+#: the key map of a dataset recorded by ``minari.DataCollector`` around a dell env: its
+#: observation is the whole contract, so every obs/expert/aux key lies under ``observations/``
+COLLECTOR_KEY_MAP: dict[str, str] = {
+    k: "observations/" + k if k.split(_SEP)[0] in ("obs", "expert", "aux") else v for k, v in DEFAULT_KEY_MAP.items()
 }
 #: keys every episode must have (as in :mod:`dell_rl.data.npz_io`)
 REQUIRED = ("obs/bev", "obs/objects", "obs/ego", "expert/waypoints", "expert/target_speed")
@@ -142,8 +160,8 @@ _FRAME_SHAPES = {"obs/bev": (len(keys.BEV_CHANNELS), None, None), "obs/objects":
                  "obs/ego": (len(keys.EGO_FEATURES),), "expert/waypoints": (keys.NUM_WAYPOINTS, 2),
                  "expert/target_speed": (), "expert/action": (2,), "action": (2,),
                  "aux/boxes": (None, len(keys.BOX_FEATURES)), "aux/boxes_mask": (None,), "aux/bev_semantic": (None, None),
-                 keys.SOURCE: (), keys.ROUND: (), keys.STEP: ()}
-_FILLED = (keys.TASK, keys.EPISODE)  # never read: from the ability and the episode group
+                 keys.SOURCE: (), keys.ROUND: (), keys.STEP: (), keys.EPISODE: ()}
+_FILLED = (keys.TASK,)  # never read: from the ability
 _META_KEPT_BY_CREATE = ("env_config", "config_hash", "target_frames")
 _META_NOT_RESTORED = {"format", "contract_version", "package_version", "torchrl_version", "ability", "task",
                       "capacity", "frames", "episodes", "episode_ids", "episode_lengths", "seeds", "keys",
@@ -242,15 +260,9 @@ class _Episode:
     sources: dict = field(default_factory=dict)  # contract key -> (hdf5 path, dataset or array)
 
 
-def _record(f, path: Path) -> dict | None:
-    raw = f.attrs.get(RECORD_ATTR)
-    if raw is None:
-        return None
-    try:
-        record = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
-    except ValueError:
-        raise StorageError(f"{path}: the root attribute '{RECORD_ATTR}' is not valid JSON; "
-                           f"export the storage again with `dell data export-minari`") from None
+def _record(minari_meta: dict, path: Path) -> dict | None:
+    """The ``dell_rl`` entry of an export's ``metadata.json`` (None for any other dataset)."""
+    record = minari_meta.get(RECORD_ATTR)
     if not isinstance(record, dict) or record.get("format") != _RECORD_FORMAT:
         return None
     if record.get("contract_version") != keys.CONTRACT_VERSION:
@@ -259,9 +271,9 @@ def _record(f, path: Path) -> dict | None:
     return record
 
 
-def _key_map(key_map: Mapping | None, record: dict | None) -> dict[str, str]:
-    """The key map of an import: the export's own (or the default), updated with ``key_map``."""
-    mapping = dict(record["key_map"]) if record else dict(DEFAULT_KEY_MAP)
+def _key_map(key_map: Mapping | None, record: dict | None, base: dict[str, str]) -> dict[str, str]:
+    """The key map of an import: the export's own (or ``base``), updated with ``key_map``."""
+    mapping = dict(record["key_map"]) if record else dict(base)
     if not key_map:
         return mapping
     unknown = sorted(set(key_map) - set(DEFAULT_KEY_MAP) - set(mapping))
@@ -291,7 +303,7 @@ def _int_attr(value, default: int) -> int:
 
 
 def _check_episode(path: Path, name: str, group, mapping: dict[str, str], record: dict | None) -> _Episode:
-    """Find every mapped key of one episode group and check the lengths (no data is read)."""
+    """Find every mapped key of one episode group and check the lengths (reads episode ids only)."""
     where = f"{path}: {name}"
     cache: dict = {}
     found = {k: (hp, _lookup(group, hp, cache)) for k, hp in mapping.items()}
@@ -332,10 +344,16 @@ def _check_episode(path: Path, name: str, group, mapping: dict[str, str], record
             shown = tuple("*" if w is None else w for w in want)
             raise StorageError(f"{where}: '{hp}' ({k}) has per-step shape {list(have)}, the contract needs "
                                f"{list(shown)} (see dell_rl.data.keys); map {k} to the right path with key_map")
-    match = _EPISODE.match(name)
-    episode = int(match.group(1))
-    if record is not None:
-        episode = _int_attr(group.attrs.get("dell_episode"), episode)
+    episode = int(_EPISODE.match(name).group(1))
+    if keys.EPISODE in found:
+        hp, data = found[keys.EPISODE]
+        ids = np.unique(np.asarray(data[:length]))
+        if len(ids) != 1 or ids.dtype.kind not in "iuf" or not np.isfinite(ids[0]) or ids[0] != np.round(ids[0]):
+            raise StorageError(f"{where}: '{hp}' (episode) must hold the same integer episode id at every step, "
+                               f"found {ids[:5].tolist()}; fix it or skip it with key_map {{\"episode\": null}}")
+        episode = int(ids[0])
+    elif record is not None:
+        episode = _int_attr(group.attrs.get("dell_episode"), episode)  # exports of dell-rl before infos/episode
     return _Episode(name, episode, _int_attr(group.attrs.get("seed"), -1), length, found)
 
 
@@ -421,21 +439,23 @@ def import_minari(src: str | os.PathLike, storage_dir: str | os.PathLike, abilit
     if not h5py.is_hdf5(path):
         raise StorageError(f"{path} is not an HDF5 file; a Minari dataset keeps its episodes in "
                            f"data/{MAIN_FILE} (export one with `dell data export-minari`)")
+    minari_meta = _metadata(path)
+    record = _record(minari_meta, path)
+    if record is not None and record.get("ability") != ability:
+        raise StorageError(f"{path} was exported from a {record.get('ability')!r} task storage; "
+                           f"import it with ability {record.get('ability')!r}, not {ability!r}")
     try:
         f = h5py.File(path, "r")
     except OSError as err:
         raise StorageError(f"{path} is not a readable HDF5 file ({err})") from None
     with f:
-        record = _record(f, path)
-        if record is not None and record.get("ability") != ability:
-            raise StorageError(f"{path} was exported from a {record.get('ability')!r} task storage; "
-                               f"import it with ability {record.get('ability')!r}, not {ability!r}")
-        mapping = _key_map(key_map, record)
         names = sorted((n for n in f if _EPISODE.match(n) and isinstance(f[n], h5py.Group)),
                        key=lambda n: int(_EPISODE.match(n).group(1)))
         if not names:
             raise StorageError(f"{path} holds no episode groups (episode_<id>); it is not a Minari dataset "
                                f"(top-level members: {sorted(f)[:10]})")
+        recorded_env = isinstance(f[names[0]].get("observations/obs"), h5py.Group)  # DataCollector(dell env)
+        mapping = _key_map(key_map, record, COLLECTOR_KEY_MAP if recorded_env else DEFAULT_KEY_MAP)
         episodes = [_check_episode(path, n, f[n], mapping, record) for n in names]
         first = _schema(episodes[0])
         for ep in episodes[1:]:
@@ -450,8 +470,7 @@ def import_minari(src: str | os.PathLike, storage_dir: str | os.PathLike, abilit
         ids = [ep.episode for ep in episodes]
         if len(set(ids)) != len(ids):
             raise StorageError(f"{path}: episode ids repeat ({sorted(ids)[:10]}...)")
-        minari_meta = _metadata(path)
-        dell_meta = (minari_meta.get(RECORD_ATTR) or {}).get("meta", {}) if record else {}
+        dell_meta = record.get("meta", {}) if record else {}
         dataset_id = minari_meta.get("dataset_id") or _text_attr(f.attrs.get("dataset_id"))
         total = sum(ep.length for ep in episodes)
         with building(storage_dir) as tmp:
@@ -492,10 +511,16 @@ def _placement(names: list[str]) -> dict[str, str]:
 
 
 def _box(low, high, shape, dtype) -> dict:
-    """Minari's JSON form of a gymnasium ``Box`` (full ``low`` / ``high`` arrays)."""
-    return {"type": "Box", "dtype": str(np.dtype(dtype)), "shape": list(shape),
-            "low": np.broadcast_to(np.asarray(low, dtype=np.float64), shape).tolist(),
-            "high": np.broadcast_to(np.asarray(high, dtype=np.float64), shape).tolist()}
+    """Minari's JSON form of a gymnasium ``Box``: full ``low`` / ``high`` arrays in the Box's dtype.
+
+    Minari 0.5.4 rebuilds a Box as ``Box(np.array(low, dtype), ...)`` and gymnasium (1.x) refuses a
+    0-d ``low`` for a shaped Box, so scalar bounds would not load; integer dtypes keep the arrays
+    short (``0`` rather than ``0.0``).
+    """
+    dtype = np.dtype(dtype)
+    return {"type": "Box", "dtype": str(dtype), "shape": list(shape),
+            "low": np.broadcast_to(np.asarray(low, dtype=dtype), shape).tolist(),
+            "high": np.broadcast_to(np.asarray(high, dtype=dtype), shape).tolist()}
 
 
 def _spaces(schema: dict) -> tuple[str, str]:
@@ -510,7 +535,7 @@ def _spaces(schema: dict) -> tuple[str, str]:
     else:
         low, high = -math.inf, math.inf
     action = _box(low, high, spec["shape"], spec["dtype"])
-    return json.dumps({"type": "Dict", "subspaces": obs}), json.dumps(action)
+    return json.dumps({"type": "Dict", "subspaces": obs}, separators=_COMPACT), json.dumps(action, separators=_COMPACT)
 
 
 def export_minari(storage: str | os.PathLike | TaskStorage, out_dir: str | os.PathLike,
@@ -525,9 +550,9 @@ def export_minari(storage: str | os.PathLike | TaskStorage, out_dir: str | os.Pa
     h5py = _h5py()
     st = storage if isinstance(storage, TaskStorage) else TaskStorage.open(storage)
     dataset_id = dataset_id or f"dell-{st.ability.lower()}-v0"
-    if not _DATASET_ID.fullmatch(dataset_id) or ".." in dataset_id.split("/"):
-        raise ValueError(f"dataset id {dataset_id!r} is not a Minari id: use letters, digits, '_', '-', '.', "
-                         f"'/' between namespaces, and end in -v<version>, e.g. 'dell-merge-v0'")
+    if not _DATASET_ID.fullmatch(dataset_id):
+        raise ValueError(f"dataset id {dataset_id!r} is not a Minari id: use letters, digits, '_' and '-', "
+                         f"'/' after a namespace, and end in -v<version>, e.g. 'dell-merge-v0' or 'dell/merge-v0'")
     if len(st) == 0:
         raise StorageError(f"{st.root} holds no frames; collect the task first")
     schema = st.meta["keys"]
@@ -545,17 +570,13 @@ def export_minari(storage: str | os.PathLike | TaskStorage, out_dir: str | os.Pa
                   "key_map": placement}
         spans = st.episode_spans()
         with h5py.File(data / MAIN_FILE, "w", track_order=True) as f:
-            f.attrs["dataset_id"] = dataset_id
-            f.attrs["total_episodes"] = len(spans)
-            f.attrs["total_steps"] = len(st)
-            f.attrs[RECORD_ATTR] = json.dumps(record)
-            for i, ((episode, start, end), seed) in enumerate(zip(spans, st.meta["seeds"], strict=True)):
-                _write_episode(f.create_group(f"episode_{i}"), frames[start:end], placement, i, episode, seed)
+            for i, ((_, start, end), seed) in enumerate(zip(spans, st.meta["seeds"], strict=True)):
+                _write_episode(f.create_group(f"episode_{i}"), frames[start:end], placement, i, seed)
         observation_space, action_space = _spaces(schema)
         meta = {
             "dataset_id": dataset_id, "total_episodes": len(spans), "total_steps": len(st), "data_format": "hdf5",
-            "observation_space": observation_space, "action_space": action_space, "minari_version": MINARI_VERSION,
-            "dataset_size": round((data / MAIN_FILE).stat().st_size / 1e6, 1),
+            "jpeg_encoding": False, "observation_space": observation_space, "action_space": action_space,
+            "minari_version": MINARI_VERSION, "dataset_size": round((data / MAIN_FILE).stat().st_size / 1e6, 1),
             "description": f"dell-rl task storage {st.ability} ({len(st)} frames, {len(spans)} episodes), "
                            f"key contract v{keys.CONTRACT_VERSION}",
             RECORD_ATTR: {**record, "meta": {k: v for k, v in st.meta.items()
@@ -565,11 +586,10 @@ def export_minari(storage: str | os.PathLike | TaskStorage, out_dir: str | os.Pa
     return final
 
 
-def _write_episode(g, ep: TensorDict, placement: dict[str, str], index: int, episode: int, seed: int) -> None:
+def _write_episode(g, ep: TensorDict, placement: dict[str, str], index: int, seed: int) -> None:
     n = ep.shape[0]
     g.attrs["id"] = index
     g.attrs["total_steps"] = n
-    g.attrs["dell_episode"] = episode
     if seed >= 0:
         g.attrs["seed"] = seed
     flat = ep.flatten_keys(_SEP)

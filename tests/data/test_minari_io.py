@@ -103,15 +103,15 @@ class TestRoundTrip:
         meta = json.loads((path / "data" / METADATA_FILE).read_text())
         assert {k: meta[k] for k in ("dataset_id", "total_episodes", "total_steps", "data_format")} == {
             "dataset_id": "dell-merge-v0", "total_episodes": 2, "total_steps": len(storage), "data_format": "hdf5"}
-        assert meta["minari_version"].startswith("~=")
+        assert meta["minari_version"] == minari_io.MINARI_VERSION and meta["jpeg_encoding"] is False
+        assert meta["dell_rl"]["key_map"]["episode"] == "infos/episode"
         frames = storage[:]
         with h5py.File(path / "data" / MAIN_FILE, "r") as f:
-            assert f.attrs["total_steps"] == len(storage) and f.attrs["dataset_id"] == "dell-merge-v0"
             assert sorted(f) == ["episode_0", "episode_1"]
             for i, (episode, start, end) in enumerate(storage.episode_spans()):
                 g, t = f[f"episode_{i}"], end - start
-                assert (g.attrs["id"], g.attrs["total_steps"], g.attrs["seed"], g.attrs["dell_episode"]) == (
-                    i, t, storage.meta["seeds"][i], episode)
+                assert (g.attrs["id"], g.attrs["total_steps"], g.attrs["seed"]) == (i, t, storage.meta["seeds"][i])
+                assert (g["infos/episode"][:] == episode).all() and g["infos/episode"].shape == (t + 1,)
                 assert g["observations/bev"].shape == (t + 1, 7, 16, 16)
                 assert g["observations/ego"].shape == (t + 1, 12)
                 np.testing.assert_array_equal(g["observations/ego"][:t], frames["obs", "ego"][start:end].numpy())
@@ -124,11 +124,12 @@ class TestRoundTrip:
             obs_space = json.loads(meta["observation_space"])
             assert obs_space["type"] == "Dict" and set(obs_space["subspaces"]) == {"bev", "objects", "ego"}
             for name, sub in obs_space["subspaces"].items():
-                box = spaces.Box(low=np.array(sub["low"]), high=np.array(sub["high"]), shape=tuple(sub["shape"]),
-                                 dtype=np.dtype(sub["dtype"]))
+                box = spaces.Box(low=np.array(sub["low"], sub["dtype"]), high=np.array(sub["high"], sub["dtype"]),
+                                 shape=tuple(sub["shape"]), dtype=np.dtype(sub["dtype"]))
                 assert box.contains(f[f"episode_0/observations/{name}"][0]), name
             act = json.loads(meta["action_space"])
-            box = spaces.Box(low=np.array(act["low"]), high=np.array(act["high"]), dtype=np.dtype(act["dtype"]))
+            box = spaces.Box(low=np.array(act["low"], act["dtype"]), high=np.array(act["high"], act["dtype"]),
+                             dtype=np.dtype(act["dtype"]))
             assert box.shape == (2,) and box.contains(f["episode_0/actions"][0])
 
     def test_storage_without_actions_round_trips(self, tmp_path):
