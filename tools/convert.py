@@ -8,7 +8,7 @@ export-minari / import-minari / import-npz``::
     python tools/convert.py import-mcap logs/Merge data/copy/Merge
     python tools/convert.py import-npz my_logs/ data/mine/Merge --ability Merge
     python tools/convert.py export-minari data/highway/Merge datasets/
-    python tools/convert.py import-minari datasets/dell-Merge-v0 data/copy/Merge --ability Merge
+    python tools/convert.py import-minari datasets/dell-merge-v0 data/copy/Merge --ability Merge
 """
 
 import sys

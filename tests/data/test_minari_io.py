@@ -3,6 +3,7 @@
 import doctest
 import json
 import sys
+import warnings
 
 import h5py
 import numpy as np
@@ -151,6 +152,134 @@ class TestRoundTrip:
             assert torch.equal(ta.get(key), tb.get(key)), key
 
 
+# --- against the real minari package ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def minari():
+    """The real package, from the dev extra (minari 0.5 needs Python >= 3.11: older ones skip)."""
+    if sys.version_info < (3, 11):
+        pytest.skip("minari 0.5 needs Python >= 3.11")
+    import minari
+
+    return minari
+
+
+def episode_buffers(minari, ds):
+    """The episodes of a loaded dataset as Minari's own EpisodeBuffers (seeds from the episode metadata)."""
+    from minari.data_collector import EpisodeBuffer
+
+    metas = ds.storage.get_episode_metadata(ds.episode_indices)
+    return [EpisodeBuffer(seed=m.get("seed"), observations=ep.observations, actions=ep.actions, rewards=ep.rewards,
+                          terminations=ep.terminations, truncations=ep.truncations, infos=ep.infos)
+            for ep, m in zip(ds.iterate_episodes(), metas, strict=True)]
+
+
+def quietly(fn, *args, **kwargs):
+    """Minari warns about every unset author / env / eval env field; these tests set none of them."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return fn(*args, **kwargs)
+
+
+class TestMinariPackage:
+    """Exports loaded by ``minari.load_dataset``, datasets written by minari's own API imported."""
+
+    def test_load_dataset_reads_every_episode(self, storage, tmp_path, monkeypatch, minari):
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+        export_minari(storage, tmp_path)
+        assert minari_io.MINARI_VERSION in minari.supported_dataset_versions
+        assert list(minari.list_local_datasets()) == ["dell-merge-v0"]
+        ds = minari.load_dataset("dell-merge-v0")
+        assert (ds.id, ds.total_episodes, ds.total_steps) == ("dell-merge-v0", 2, len(storage))
+        assert ds.observation_space == spaces.Dict({
+            "bev": spaces.Box(0, 255, (7, 16, 16), np.uint8), "ego": spaces.Box(-np.inf, np.inf, (12,), np.float32),
+            "objects": spaces.Box(-np.inf, np.inf, (4, 10), np.float32)})
+        assert ds.action_space == spaces.Box(np.array([-8.0, -0.7], np.float32), np.array([4.0, 0.7], np.float32))
+        frames = storage[:]
+        episodes = list(ds.iterate_episodes())
+        metas = list(ds.storage.get_episode_metadata(ds.episode_indices))
+        assert len(episodes) == len(storage.episode_spans()) == 2
+        for ep, meta, (episode, start, end), seed in zip(episodes, metas, storage.episode_spans(),
+                                                         storage.meta["seeds"], strict=True):
+            t = end - start
+            assert len(ep) == t and meta["seed"] == seed and meta["total_steps"] == t
+            for name in ("bev", "objects", "ego"):
+                obs, stored = ep.observations[name], frames["obs", name][start:end].numpy()
+                assert obs.dtype == stored.dtype and obs.shape == (t + 1, *stored.shape[1:]), name
+                np.testing.assert_array_equal(obs[:t], stored)
+                np.testing.assert_array_equal(obs[t], stored[-1])  # the final observation: the last frame again
+            assert all(ds.observation_space.contains({k: v[i] for k, v in ep.observations.items()}) for i in (0, t))
+            np.testing.assert_array_equal(ep.actions, frames["action"][start:end].numpy())
+            np.testing.assert_array_equal(ep.rewards, frames["next", "reward"][start:end, 0].numpy())
+            np.testing.assert_array_equal(ep.terminations, frames["next", "terminated"][start:end, 0].numpy())
+            np.testing.assert_array_equal(ep.truncations, frames["next", "truncated"][start:end, 0].numpy())
+            assert ep.terminations.dtype == ep.truncations.dtype == bool and ep.rewards.dtype == np.float32
+            assert (ep.infos["episode"] == episode).all()
+            np.testing.assert_array_equal(ep.infos["expert"]["target_speed"][:t],
+                                          frames["expert", "target_speed"][start:end].numpy())
+            np.testing.assert_array_equal(ep.infos["aux"]["boxes"][:t], frames["aux", "boxes"][start:end].numpy())
+
+    def test_round_trip_through_minari_is_exact(self, storage, tmp_path, monkeypatch, minari):
+        """storage → export → minari.load_dataset → minari.create_dataset_from_buffers → import."""
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+        ds = minari.load_dataset(export_minari(storage, tmp_path).name)
+        copy = quietly(minari.create_dataset_from_buffers, "dell/merge-copy-v1", episode_buffers(minari, ds),
+                       observation_space=ds.observation_space, action_space=ds.action_space)
+        assert copy.storage.metadata["minari_version"] == minari.__version__ and "dell_rl" not in copy.storage.metadata
+        # every frame, key, dtype, episode id and seed survives Minari's own rewrite ...
+        data_only = import_minari(tmp_path / "dell" / "merge-copy-v1", tmp_path / "st1" / "Merge", "Merge")
+        assert_storages_identical(storage, data_only, ("ability", "frames", "episodes", "episode_ids",
+                                                       "episode_lengths", "seeds", "keys"))
+        # ... and the storage's meta.json with the export's metadata entry carried along
+        copy.storage.update_metadata({"dell_rl": ds.storage.metadata["dell_rl"]})
+        assert_identical(storage, import_minari(tmp_path / "dell" / "merge-copy-v1", tmp_path / "st2" / "Merge", "Merge"))
+
+    def test_import_a_data_collector_recording(self, tmp_path, monkeypatch, minari):
+        """minari.DataCollector around a dell env; the import needs no key map."""
+        import gymnasium as gym
+
+        from dell_rl.envs import env_id
+
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+        env = minari.DataCollector(gym.make(env_id("Merge"), config=SMALL))
+        recorded = []
+        for seed, steps in ((5, 6), (6, 4)):
+            obs, _ = env.reset(seed=seed)
+            frames = []
+            for _ in range(steps):
+                action = obs["expert"]["action"]
+                nxt, reward, terminated, truncated, _ = env.step(action)
+                frames.append((obs, action, reward, terminated))
+                obs = nxt
+            recorded.append(frames)
+        quietly(env.create_dataset, "dell-recorded-v0", algorithm_name="dell-rl expert", description="test")
+        env.close()
+        st = import_minari(tmp_path / "dell-recorded-v0", tmp_path / "st" / "Merge", "Merge")
+        assert st.episode_ids == [0, 1] and st.meta["seeds"] == [5, 6] and st.meta["episode_lengths"] == [6, 4]
+        td = st[:]
+        contract = [k for k in minari_io.COLLECTOR_KEY_MAP if k.split("/")[0] in ("obs", "expert", "aux")]
+        assert {k for k in contract if tuple(k.split("/")) in td.keys(True, True)} == set(contract)
+        rows = [f for frames in recorded for f in frames]
+        for i, (obs, action, reward, terminated) in enumerate(rows):
+            for key in contract:
+                group, name = key.split("/")
+                np.testing.assert_array_equal(td[group, name][i].numpy(), obs[group][name], err_msg=key)
+            np.testing.assert_array_equal(td["action"][i].numpy(), action)
+            assert td["next", "reward"][i, 0].item() == pytest.approx(reward)
+            assert td["next", "terminated"][i, 0].item() == terminated
+        assert td["next", "truncated"].flatten().tolist() == [False] * 5 + [True] + [False] * 3 + [True]
+        assert td["next", "done"].flatten().tolist() == td["next", "truncated"].flatten().tolist()
+        assert td["step"].tolist() == [*range(6), *range(4)] and (td["task"] == keys.task_id("Merge")).all()
+        assert td["obs", "bev"].dtype == torch.uint8 and td["expert", "target_speed"].dtype == torch.float32
+
+    def test_scalar_bounds_do_not_load(self, minari):
+        """Why the export writes full low / high arrays: Minari rebuilds a Box from np.array(low) and
+        gymnasium refuses a 0-d low for a shaped Box. If this starts to pass, scalar bounds would do."""
+        from minari.serialization import deserialize_space
+
+        with pytest.raises(ValueError, match="low.shape"):
+            deserialize_space(json.dumps({"type": "Box", "dtype": "uint8", "shape": [7, 4, 4], "low": 0, "high": 255}))
+
+
 class TestImport:
     @pytest.mark.parametrize("where", ["dataset", "data", "file"])
     def test_hand_written_dataset(self, tmp_path, where):
@@ -177,6 +306,16 @@ class TestImport:
         assert td["next", "done"].flatten().tolist() == [False, False, False, True, False, False, True]
         assert td["step"].tolist() == [0, 1, 2, 3, 0, 1, 2] and td["episode"].tolist() == [0] * 4 + [1] * 3
         assert (td["task"] == keys.task_id("Overtake")).all() and (td["source"] == 0).all()
+
+    def test_episode_ids_from_infos(self, tmp_path):
+        ds = minari_dataset(tmp_path, infos_len=None, episodes=((0, 4, None), (1, 3, None)))
+        with h5py.File(ds / "data" / MAIN_FILE, "a") as f:
+            f["episode_0/infos/episode"] = np.full(5, 41)
+            f["episode_1/infos/episode"] = np.full(4, 17.0)  # whole numbers as floats are read too
+        st = import_minari(ds, tmp_path / "st" / "Merge", "Merge")
+        assert st.episode_ids == [41, 17] and st[:]["episode"].tolist() == [41] * 4 + [17] * 3
+        skipped = import_minari(ds, tmp_path / "st2" / "Merge", "Merge", key_map={"episode": None})
+        assert skipped.episode_ids == [0, 1]
 
     def test_infos_of_length_t(self, tmp_path):
         ds = minari_dataset(tmp_path, infos_len=None, episodes=((0, 4, None),), **{
@@ -301,6 +440,11 @@ class TestErrors:
     def test_negative_target_speed(self, tmp_path):
         ds = minari_dataset(tmp_path, **{"infos/expert/target_speed": np.full(5, -1.0)}, episodes=((0, 4, None),))
         self.import_fails(ds, tmp_path, "finite speeds >= 0 m/s")
+
+    def test_episode_id_changes_within_an_episode(self, tmp_path):
+        ds = minari_dataset(tmp_path, **{"infos/episode": np.array([3, 3, 4, 4, 4])}, episodes=((0, 4, None),))
+        self.import_fails(ds, tmp_path, r"episode_0: 'infos/episode' \(episode\) must hold the same integer episode "
+                          r"id at every step, found \[3, 4\]; fix it or skip it with key_map")
 
     def test_non_integer_step(self, tmp_path):
         ds = minari_dataset(tmp_path, **{"infos/step": np.full(5, 0.5)}, episodes=((0, 4, None),))
