@@ -32,10 +32,10 @@ is the whole contract ``{"obs": ..., "expert": ..., "aux": ...}``) is recognised
 :func:`import_minari` drops the final observation (and the final info when infos have ``T + 1``
 entries: entry ``t`` belongs to observation ``t``), casts to the contract dtypes, fills ``task``
 (from the ability), ``episode`` (``infos/episode`` where the file has it, else the Minari
-episode id), ``step`` (``0..T-1``) and ``source`` (0 = expert drove) unless the file has them, and sets ``next/done =
-terminated | truncated``. It reads and checks every episode before it writes anything and builds
-the storage in a temporary directory renamed into place, so a failed import leaves no storage
-behind.
+episode id), ``step`` (``0..T-1``) and ``source`` (0 = expert drove) unless the file has them,
+and sets ``next/done = terminated | truncated``. It reads and checks every episode before it
+writes anything and builds the storage in a temporary directory renamed into place, so a failed
+import leaves no storage behind.
 
 :func:`export_minari` writes a storage in this layout under ``OUT_DIR/<dataset_id>/data/``:
 episodes numbered ``episode_0 .. episode_{N-1}`` as Minari's loader requires (the storage's
@@ -55,11 +55,12 @@ gymnasium Box / Dict spaces; a Box keeps full ``low`` / ``high`` arrays, which M
 its dtype and compact JSON: about 175 KB for a 7×64×64 BEV), ``jpeg_encoding`` (``false``: the
 data are stored raw), ``minari_version`` (:data:`MINARI_VERSION`, the release whose format this
 is and which the tests load it with; Minari refuses a dataset whose version it does not list as
-supported), ``dataset_size`` (MB) and ``description``. Not written: ``env_spec`` / ``eval_env_spec`` (the registered envs
-``dell/<Ability>-v0`` observe the whole contract, not the ``obs`` group the dataset keeps, so a
-recovered env would not match the dataset's observation space), reference scores, author and code
-permalink. A storage without ``action`` or ``next/*`` keys gets Minari's required members anyway:
-NaN actions, zero rewards, no terminations, a truncation at the last step; they are not read back.
+supported), ``dataset_size`` (MB) and ``description``. Not written: ``env_spec`` /
+``eval_env_spec`` (the registered envs ``dell/<Ability>-v0`` observe the whole contract, not the
+``obs`` group the dataset keeps, so a recovered env would not match the dataset's observation
+space), reference scores, author and code permalink. A storage without ``action`` or ``next/*``
+keys gets Minari's required members anyway: NaN actions, zero rewards, no terminations, a
+truncation at the last step; they are not read back.
 
 Reading and writing need ``h5py`` only; ``pip install 'dell-rl[minari]'`` also installs
 ``minari`` (0.5.4 tested; it needs Python >= 3.11) to load the datasets with Minari itself.
@@ -92,6 +93,13 @@ With a storage on disk (``dell data export-minari`` / ``import-minari`` do the s
     PosixPath('minari_datasets/dell-merge-v0')
     >>> import_minari("logs/my-drives-v0", "data/mine/Merge", "Merge",
     ...               key_map={"obs/bev": "observations/camera_bev"})  # doctest: +SKIP
+
+And read by Minari itself (``pip install 'dell-rl[minari]'``):
+    >>> import os, minari  # doctest: +SKIP
+    >>> os.environ["MINARI_DATASETS_PATH"] = "minari_datasets"  # doctest: +SKIP
+    >>> episode = minari.load_dataset("dell-merge-v0")[0]  # doctest: +SKIP
+    >>> episode.observations["bev"].shape, episode.actions.shape  # doctest: +SKIP
+    ((207, 7, 64, 64), (206, 2))
 """
 
 from __future__ import annotations
