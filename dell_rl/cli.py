@@ -165,6 +165,9 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
                    help="evaluation seed in [0, 64): selects the fixed route set (default 0)")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
                    help="worker processes; 1 runs in this process (default 1)")
+    p.add_argument("--envs-per-worker", type=_positive_int, default=None, metavar="N",
+                   help="routes each worker drives in lockstep, one batched policy call per step "
+                        "(default 8 for a model policy, 1 for a policy that takes one frame)")
     p.add_argument("--abilities", default=None, metavar="A,B",
                    help=f"comma-separated abilities (default all: {','.join(ABILITIES)})")
     p.add_argument("--env-config", default=None, metavar="JSON|FILE",
@@ -200,6 +203,7 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
             workers=args.workers,
             env_config=env_config,
             progress=not args.no_progress,
+            envs_per_worker=args.envs_per_worker,
         )
         result.config["policy"] = name
         result.config["argv"] = args.argv

@@ -216,6 +216,9 @@ class ObservationSpec:
     bev_behind: float = 16.0  # metres of the raster behind the ego
     semantic_stride: int = 2
     max_objects: int = 16
+    #: metres (centre to centre) within which agents are perceived: the ``max_objects`` nearest
+    #: of them fill ``obs/objects``, and the expert plans with the same agents only
+    object_range: float = 100.0
 
     def shapes(self) -> dict[tuple[str, ...] | str, tuple[int, ...]]:
         """Per-frame shape of every observation, label and aux key."""

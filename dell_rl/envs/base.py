@@ -71,7 +71,8 @@ class DrivingEnv(AbstractEnv):
     def __init__(self, config: dict | None = None, render_mode: str | None = None):
         self.env_config = EnvConfig.from_dict(self.ability, config)
         self.obs_builder = ObservationBuilder(self.env_config.observation)
-        self.expert = ExpertPlanner()
+        spec = self.env_config.observation
+        self.expert = ExpertPlanner(perception=(spec.object_range, spec.max_objects))
         self.confounders = ConfounderSampler(self.env_config.confounders, self.env_config.observation.bev_resolution)
         self.world: World | None = None
         self.monitor: InfractionMonitor | None = None

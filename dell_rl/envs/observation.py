@@ -31,7 +31,6 @@ _SPEED_SCALE = 30.0  # m/s that maps to 1.0 in the speed layers
 _CLIP = 100.0  # m, the clip of distances in the ego features
 _C = {name: i for i, name in enumerate(keys.BEV_CHANNELS)}
 _SEM = {name: i for i, name in enumerate(keys.BEV_SEMANTIC_CLASSES)}
-_OBJECT_RANGE = 60.0
 
 
 class StaticRaster:
@@ -197,8 +196,7 @@ class ObservationBuilder:
             return objects, boxes, mask
         pos = np.array([a.position for a in world.agents])
         local = self.to_ego(world, pos)
-        dist = np.linalg.norm(local, axis=1)
-        order = [i for i in np.argsort(dist, kind="stable") if dist[i] < _OBJECT_RANGE][:m]
+        order = world.nearest_agents(self.spec.object_range, m)
         ego_h = world.ego.heading
         for row, i in enumerate(order):
             a = world.agents[i]

@@ -22,6 +22,11 @@ How it plans:
 * **Waypoints**: the IDM rolled out for the horizon along the chosen lane, with the lateral
   offset decaying exponentially to the lane centre (memoryless, so re-planning from any state is
   consistent).
+* **Perception**: with ``perception=(radius, count)`` the planner sees only the agents the
+  observation lists (:meth:`World.nearest_agents`, the ``obs/objects`` rule), so a learner can
+  tell from its input everything the expert reacted to; the env sets it from its
+  :class:`~dell_rl.data.keys.ObservationSpec`. Lights, stop signs, lanes and speed limits
+  stay known, as the observation shows them too.
 
 Example:
     >>> import gymnasium as gym
@@ -114,6 +119,8 @@ class ExpertPlanner:
         keep_right_bias: advantage credited to the preferred lane.
         pass_margin: seconds of margin between the end of a pass and the oncoming traffic.
         cross_margin: seconds between the ego's and a priority vehicle's use of a conflict.
+        perception: ``(radius m, count)``: plan with only the ``count`` agents nearest to the
+            ego within ``radius`` (None: every agent of the world).
     """
 
     idm: IDM = IDM(a_max=2.0, b_comf=3.0, headway=1.2, min_gap=3.0)
@@ -136,15 +143,18 @@ class ExpertPlanner:
     mandatory_decel: float = 3.0
     emergency_decel: float = 2.0
     priority_decel: float = 2.5  # below the 3 m/s² that counts as not yielding
+    perception: tuple[float, int] | None = None
 
     def __post_init__(self) -> None:
         if self.controller is None:
             self.controller = WaypointController()
         self._route_stop_cache = None
+        self._visible = None  # (world, mask): the agents perceived in the state being planned
 
     # --- entry point -------------------------------------------------------------------------
     def plan(self, world: World) -> ExpertPlan:
         ego = world.ego
+        self._visible = (world, self._perceived(world))
         lanes = self._lanes(world)
         current = min(lanes, key=lambda ln: abs(ln.lat_ego))
         target = self._choose_lane(world, lanes, current)
@@ -164,6 +174,21 @@ class ExpertPlanner:
         )
 
     # --- geometry ----------------------------------------------------------------------------
+    def _seen(self, world: World) -> np.ndarray:
+        """The perception mask of the state :meth:`plan` is planning (computed if called alone)."""
+        cached = self._visible
+        if cached is not None and cached[0] is world and len(cached[1]) == len(world.agents):
+            return cached[1]
+        return self._perceived(world)
+
+    def _perceived(self, world: World) -> np.ndarray:
+        """Mask over ``world.agents`` of the agents the planner may react to."""
+        if self.perception is None:
+            return np.ones(len(world.agents), dtype=bool)
+        mask = np.zeros(len(world.agents), dtype=bool)
+        mask[world.nearest_agents(*self.perception)] = True
+        return mask
+
     def _lanes(self, world: World) -> list[_Lane]:
         pos = world.positions()
         head = world.headings()
@@ -172,6 +197,7 @@ class ExpertPlanner:
         out = []
         for i, spec in enumerate(world.ego_paths):
             s, lat = spec.path.project(pos)
+            lat = np.where(np.concatenate([[True], self._seen(world)]), lat, np.inf)  # unseen: in no lane
             along = speed * np.cos(head - spec.path.heading(s))
             out.append(_Lane(i, spec, float(s[0]), float(lat[0]), s[1:], lat[1:], along[1:], length[1:], float(along[0])))
         return out
@@ -472,8 +498,8 @@ class ExpertPlanner:
         for c in gw.conflicts if conflicts is None else conflicts:
             t_in, t_out = self._travel_times(ego.speed, v_go, (c.s_in - s_front, c.s_out + ego.LENGTH - s_front))
             t_out += self.occupancy_slack
-            for agent in world.agents:
-                if agent.path is not c.path or agent.static:
+            for agent, seen in zip(world.agents, self._seen(world), strict=True):
+                if not seen or agent.path is not c.path or agent.static:
                     continue
                 front, rear = agent.s + agent.LENGTH / 2.0, agent.s - agent.LENGTH / 2.0
                 if rear > c.p_out:

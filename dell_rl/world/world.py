@@ -174,6 +174,16 @@ class World:
     def lengths(self) -> np.ndarray:
         return np.array([self.ego.LENGTH] + [a.LENGTH for a in self.agents], dtype=np.float64)
 
+    def nearest_agents(self, radius: float, count: int) -> list[int]:
+        """Indices into :attr:`agents` of the ``count`` agents nearest to the ego (centre to
+        centre) within ``radius`` metres, nearest first: what the ego perceives. The
+        observation's object list and the expert read the same set, so every label is a
+        function of what the learner sees."""
+        if not self.agents:
+            return []
+        dist = np.linalg.norm(self.positions()[1:] - self.ego.position, axis=1)
+        return [int(i) for i in np.argsort(dist, kind="stable") if dist[i] < radius][:count]
+
     def timed_out(self) -> bool:
         return self.time >= self.time_limit
 

@@ -92,7 +92,8 @@ class TestObjects:
             local = env.obs_builder.to_ego(world, np.array([a.position for a in world.agents]).reshape(-1, 2))
             dist = np.linalg.norm(local, axis=1)
             # the nearest agents, nearest first
-            assert len(objects) == min(keys.ObservationSpec().max_objects, int((dist < 60.0).sum()))
+            spec = keys.ObservationSpec()
+            assert len(objects) == min(spec.max_objects, int((dist < spec.object_range).sum()))
             np.testing.assert_allclose(np.linalg.norm(objects[:, 1:3], axis=1), np.sort(dist)[: len(objects)], atol=1e-4)
             for row in objects:
                 i = int(np.argmin(np.linalg.norm(local - row[1:3], axis=1)))

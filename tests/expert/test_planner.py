@@ -118,7 +118,7 @@ class TestStateless:
             obs, *_ = env.step(obs["expert"]["action"])
         world = env.unwrapped.world
         before = world_state(world)
-        planner = ExpertPlanner()
+        planner = ExpertPlanner(perception=env.unwrapped.expert.perception)
         a, b = planner.plan(world), planner.plan(world)
         assert_same_state(before, world_state(world))
         for field in ("waypoints", "action"):
@@ -170,3 +170,34 @@ class TestRecovery:
             assert max(lateral) > 0.3, "the wobble did not move the ego off its lane centre"
             outcomes.append(info.get("route_completion") == 100.0 and not info["infraction_counts"])
         assert any(outcomes), outcomes
+
+
+class TestPerception:
+    def test_the_env_expert_perceives_what_the_observation_lists(self):
+        env = gym.make(env_id("EmgBrake"))
+        env.reset(seed=0)
+        spec = env.unwrapped.env_config.observation
+        assert env.unwrapped.expert.perception == (spec.object_range, spec.max_objects)
+
+    def test_an_obstacle_beyond_the_range_is_ignored_until_it_is_seen(self):
+        """A road-works obstacle ahead of an ego at 22 m/s: the all-seeing planner starts to
+        brake for it while it is more than 100 m away; the perceiving one (100 m, the
+        observation's range) keeps its speed until the obstacle is within range."""
+        env = gym.make(env_id("EmgBrake"), config={"scenario": {"blocked_probability": 1.0,
+                                                                "obstacle_distance": [170.0, 170.0],
+                                                                "ego_speed": [22.0, 22.0]}})
+        obs, _ = env.reset(seed=3)
+        (obstacle,) = [a for a in env.unwrapped.world.agents if a.static]
+        seeing, blind = ExpertPlanner(), ExpertPlanner(perception=(100.0, 16))
+        first_brake = None
+        for _ in range(100):
+            world = env.unwrapped.world
+            dist = float(np.linalg.norm(obstacle.position - world.ego.position))
+            if first_brake is None and seeing.plan(world).action[0] < -0.5:
+                first_brake = dist
+                assert blind.plan(world).action[0] > -0.5
+            if dist < 95.0:
+                assert blind.plan(world).action[0] < -0.5
+                break
+            obs, *_ = env.step(seeing.plan(world).action)
+        assert first_brake is not None and first_brake > 100.0

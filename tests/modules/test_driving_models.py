@@ -203,3 +203,63 @@ def test_policy_drives_with_the_world_controller(factory):
     assert model.training and model.compute_aux  # restored
     batch = policy(random_obs(4))
     assert batch[keys.ACTION].shape == (4, 2)
+
+
+CPU_SHAPE = {"bev_stem_stride": 4, "fusion_scales": 1, "decoder_objects": True, "speed_head": "relative"}
+
+
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_cpu_shape_options_keep_the_key_contract(arch):
+    """The patchify stem, the single fusion scale, object tokens in the decoder memory and the
+    relative speed head change the computation, not the outputs' shapes."""
+    model = make_model(TINY.replace(architecture=arch, **CPU_SHAPE))
+    if arch == "dell":
+        model.trajectory_space.set_anchors(torch.randn(5, 10, 2) * 5)
+    assert model.backbone.fuse1 is None and model.backbone.stem[0].stride == (4, 4)
+    out = model(random_obs(3))
+    _check(out, {**COMMON, keys.MODEL_TARGET_SPEED_LOGITS: (len(keys.SPEED_CHANGE_BINS),)}, (3,))
+
+
+def test_decoder_objects_reads_the_objects():
+    """With the object tokens in the decoder memory, moving one present object changes the
+    plan through the decoder even when the BEV raster and the fusion are the same."""
+    model = BaselineModel(TINY.replace(decoder_objects=True)).eval()
+    td = random_obs(1)
+    td[keys.OBS_OBJECTS][0, 0, 0] = 1.0
+    moved = td.clone()
+    moved[keys.OBS_OBJECTS][0, 0, 1] += 10.0
+    with torch.no_grad():
+        a, b = model(td)[keys.MODEL_FUSED], model(moved)[keys.MODEL_FUSED]
+    assert not torch.allclose(a, b)
+    absent = td.clone()
+    absent[keys.OBS_OBJECTS][..., 0] = 0.0  # padding everywhere: still finite
+    with torch.no_grad():
+        assert torch.isfinite(model(absent)[keys.MODEL_FUSED]).all()
+
+
+def test_relative_speed_head_is_the_ego_speed_plus_the_expected_change():
+    model = BaselineModel(TINY.replace(speed_head="relative")).eval()
+    td = random_obs(4)
+    with torch.no_grad():
+        out = model(td)
+    logits = out[keys.MODEL_TARGET_SPEED_LOGITS]
+    change = (logits.softmax(-1) * torch.from_numpy(keys.SPEED_CHANGE_BINS)).sum(-1)
+    want = (td[keys.OBS_EGO][:, 0] + change).clamp(min=0.0)
+    torch.testing.assert_close(out[outputs.MODEL_TARGET_SPEED], want)
+
+
+def test_relative_speed_loss_trains_the_change_of_the_ego_speed():
+    """A relative head's loss is the two-hot cross-entropy of ``target - ego speed`` over
+    ``keys.SPEED_CHANGE_BINS``: its minimiser drives exactly the expert's target."""
+    from dell_rl.objectives.aux import speed_loss
+
+    bins = torch.from_numpy(keys.SPEED_CHANGE_BINS)
+    ego, target = torch.tensor([10.0, 1.0]), torch.tensor([8.5, 0.0])
+    logits = torch.zeros(2, len(bins), requires_grad=True)
+    opt = torch.optim.Adam([logits], lr=0.1)
+    for _ in range(500):
+        opt.zero_grad()
+        speed_loss(logits, target, bins, ego).backward()
+        opt.step()
+    head = BaselineModel(TINY.replace(speed_head="relative")).speed_head
+    torch.testing.assert_close(head.decode(logits.detach(), ego), target, atol=0.05, rtol=0)
