@@ -55,7 +55,8 @@ from dell_rl.trainers.config import TrainConfig
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 from dell_rl.trainers.refit import KnowledgeSpaceRefit
 
-__all__ = ["LifelongTrainer", "make_loss", "protocol_stages", "resolve_device"]
+__all__ = ["CosineSchedule", "LifelongTrainer", "PrefetchedBatches", "make_loss", "protocol_stages",
+           "resolve_device"]
 
 logger = logging.getLogger(__name__)
 
@@ -200,13 +201,10 @@ class LifelongTrainer:
             self._configure(stage)
             params = [p for p in self.model.parameters() if p.requires_grad]
             opt = make_optimizer(params, self.cfg)
+            sched = CosineSchedule(opt, self.cfg.lr, self.cfg.lr_min, stage.epochs)
             resuming_stage = resume is not None and s_idx == prog["stage"] and prog["stage_state"]
-            t_max = (prog["stage_state"]["t_max"] if resuming_stage else
-                     max(1, stage.epochs * _num_batches(len(ctx.data), self.cfg.batch_size)))
-            sched = torch.optim.lr_scheduler.LambdaLR(opt, _Cosine(t_max, self.cfg.lr_min / self.cfg.lr))
             if resuming_stage:
                 opt.load_state_dict(prog["stage_state"]["optimizer"])
-                sched.load_state_dict(prog["stage_state"]["scheduler"])
                 first_epoch = prog["epoch"]
             else:
                 self.strategy.before_stage(ctx, stage)
@@ -224,9 +222,7 @@ class LifelongTrainer:
                 last = epoch + 1 == stage.epochs
                 prog.update(stage=s_idx + 1 if last else s_idx, epoch=0 if last else epoch + 1,
                             wall_time_s=time.perf_counter() - t_start,
-                            stage_state=None if last else {"optimizer": opt.state_dict(),
-                                                           "scheduler": sched.state_dict(),
-                                                           "t_max": t_max})
+                            stage_state=None if last else {"optimizer": opt.state_dict()})
                 if not (last and s_idx + 1 == len(stages)):
                     self._checkpoint(ctx, prog)
         self.strategy.after_task(ctx)
@@ -276,10 +272,10 @@ class LifelongTrainer:
         t0 = time.perf_counter()
         bar = tqdm(total=n_batches, desc=f"{ctx.ability} {stage.name} {epoch + 1}/{stage.epochs}",
                    unit="batch", disable=not self.progress, dynamic_ncols=True, leave=False)
+        batches = PrefetchedBatches(ctx.data, [perm[b * bs:(b + 1) * bs] for b in range(n_batches)], wanted)
         try:
-            for b in range(n_batches):
-                idx = perm[b * bs:(b + 1) * bs]
-                batch = ctx.data[idx].select(*wanted, strict=False).to(self.device)
+            for b, batch in enumerate(batches):
+                batch = batch.to(self.device)
                 batch = self.strategy.process_batch(ctx, batch, step0 + steps)
                 losses = self.loss(batch)
                 extra = self.strategy.penalty(ctx, batch, losses)
@@ -295,8 +291,8 @@ class LifelongTrainer:
                 self.strategy.after_backward(ctx)
                 if self.cfg.grad_clip:
                     torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+                sched.set(epoch + b / n_batches)
                 opt.step()
-                sched.step()
                 steps += 1
                 frames += batch.numel()
                 self.global_step += 1
@@ -307,11 +303,12 @@ class LifelongTrainer:
                     for k, v in losses.items():
                         self.logger.log_scalar(f"train/{k}", float(v.detach()), step=self.global_step)
                     self.logger.log_scalar("train/loss", float(total.detach()), step=self.global_step)
-                    self.logger.log_scalar("train/lr", sched.get_last_lr()[0], step=self.global_step)
+                    self.logger.log_scalar("train/lr", sched.lr, step=self.global_step)
                 rate = frames / max(time.perf_counter() - t0, 1e-9)
                 bar.set_postfix(loss=f"{sums['loss'] / steps:.3f}", samples_s=f"{rate:.0f}", refresh=False)
                 bar.update(1)
         finally:
+            batches.close()
             bar.close()
         wall = time.perf_counter() - t0
         return {"steps": steps, "frames": frames, "wall_time_s": wall,
@@ -355,16 +352,73 @@ class LifelongTrainer:
         self.model.compute_aux = True
 
 
-class _Cosine:
-    """LR multiplier: cosine from 1 to ``floor`` over ``t_max`` steps, then ``floor`` (a stage
-    that grows its data with DAgger rounds runs past ``t_max`` at the floor)."""
+class CosineSchedule:
+    """The learning rate of a stage as a function of its progress: cosine from ``lr`` to
+    ``lr_min`` over ``epochs`` epochs, set before every optimizer step.
 
-    def __init__(self, t_max: int, floor: float) -> None:
-        self.t_max, self.floor = int(t_max), float(floor)
+    Progress is counted in epochs (``epoch + batch / batches``), not in steps, so a stage whose
+    data grows with DAgger rounds still ends its schedule at its last epoch, and a resumed stage
+    needs no scheduler state (the position in the stage fixes the rate).
 
-    def __call__(self, step: int) -> float:
-        frac = min(step / self.t_max, 1.0)
-        return self.floor + (1.0 - self.floor) * 0.5 * (1.0 + math.cos(math.pi * frac))
+    Example:
+        >>> import torch
+        >>> opt = torch.optim.SGD(torch.nn.Linear(1, 1).parameters(), lr=1.0)
+        >>> sched = CosineSchedule(opt, lr=1e-3, lr_min=1e-5, epochs=4)
+        >>> [round(sched.set(e), 6) for e in (0, 2, 4)]
+        [0.001, 0.000505, 1e-05]
+        >>> opt.param_groups[0]["lr"]
+        1e-05
+    """
+
+    def __init__(self, optimizer: torch.optim.Optimizer, lr: float, lr_min: float, epochs: int) -> None:
+        self.optimizer, self.lr_max, self.lr_min, self.epochs = optimizer, float(lr), float(lr_min), max(1, int(epochs))
+        self.lr = self.set(0.0)
+
+    def set(self, progress: float) -> float:
+        """Set (and return) the rate at ``progress`` epochs into the stage."""
+        frac = min(max(progress / self.epochs, 0.0), 1.0)
+        self.lr = self.lr_min + (self.lr_max - self.lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr
+        return self.lr
+
+
+class PrefetchedBatches:
+    """The batches of an epoch, each gathered on a worker thread while the previous one trains.
+
+    ``data[index]`` on a memmap storage (or in memory) copies rows key by key; the copies
+    release the GIL, so a thread overlaps them with the model step. Only the ``keys`` the loss
+    needs are kept. Batches come out in order, so an epoch is the same with or without the
+    thread.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> data = TensorDict({"x": torch.arange(10), "y": torch.zeros(10)}, [10])
+        >>> batches = PrefetchedBatches(data, [torch.tensor([3, 1]), torch.tensor([0])], ["x"])
+        >>> [b["x"].tolist() for b in batches], list(b.keys())
+        ([[3, 1], [0]], ['x'])
+    """
+
+    def __init__(self, data, indices: list[torch.Tensor], keys: list, depth: int = 2) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.data, self.indices, self.keys, self.depth = data, list(indices), list(keys), int(depth)
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dell-batches")
+
+    def _gather(self, index: torch.Tensor):
+        return self.data[index].select(*self.keys, strict=False)
+
+    def __iter__(self):
+        pending = [self.pool.submit(self._gather, i) for i in self.indices[: self.depth]]
+        for k in range(len(self.indices)):
+            batch = pending.pop(0).result()
+            if k + self.depth < len(self.indices):
+                pending.append(self.pool.submit(self._gather, self.indices[k + self.depth]))
+            yield batch
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _num_batches(n: int, batch_size: int) -> int:
