@@ -1,7 +1,9 @@
 """Atomic file output: a file is either complete or absent, never half-written.
 
 Every writer of results, checkpoints, storages' records and logs goes through
-:func:`atomic_write` (a temporary file in the same folder, fsync, ``os.replace``).
+:func:`atomic_write` (a temporary file in the same folder, fsync, ``os.replace``). A write that
+runs out of room (a full disk, a quota, a file-size limit) raises :class:`DiskFullError`, which
+names the file and says that its previous version is still there.
 
 Example:
     >>> import json, os, tempfile
@@ -14,6 +16,7 @@ Example:
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -22,14 +25,20 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["atomic_write", "write_json_atomic"]
+__all__ = ["DiskFullError", "atomic_write", "write_json_atomic"]
+
+_NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+class DiskFullError(OSError):
+    """No room to write a file (``ENOSPC``, ``EDQUOT`` or ``EFBIG``); the target is unchanged."""
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object], mode: int = 0o644) -> Path:
     """Call ``write(f)`` on a temporary binary file next to ``path``, then rename it to ``path``.
 
     Parent folders are created. On any error the target is left as it was and the temporary
-    file is removed.
+    file is removed; running out of room raises :class:`DiskFullError`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -41,9 +50,14 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object], m
             os.fsync(f.fileno())
         os.chmod(tmp, mode)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and err.errno in _NO_ROOM and not isinstance(err, DiskFullError):
+            kept = "its previous version is unchanged" if path.exists() else "nothing was written"
+            raise DiskFullError(err.errno, f"no room to write {path} ({os.strerror(err.errno)}); "
+                                f"{kept}: free disk space (or raise the quota / file-size limit) "
+                                "and run the command again") from err
         raise
     return path
 

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from dell_rl.data.atomic import atomic_write
+from dell_rl.data.safe_load import UnreadableFileError, UnsafeFileError, check_plain, load_tensors
 from dell_rl.dpmm.kmeans import kmeans_pp, sq_distances
 from dell_rl.dpmm.moves import Move, merge_pair_gains, restricted_split
 from dell_rl.dpmm.posterior import (
@@ -886,7 +887,7 @@ class DPMM:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the state to ``path`` atomically (temporary file in the same folder, rename)."""
-        state = self.state_dict()
+        state = check_plain(self.state_dict())  # what load() (weights_only) reads back
         path = atomic_write(path, lambda f: torch.save(state, f))
         return path
 
@@ -897,9 +898,11 @@ class DPMM:
         if not path.is_file():
             raise FileNotFoundError(f"no DPMM state at {path}")
         try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # corrupt or foreign file
-            raise ValueError(f"{path} is not a readable DPMM state: {e}") from e
+            state = load_tensors(path)  # weights_only: a crafted pickle runs no code
+        except UnsafeFileError as e:
+            raise ValueError(f"{e}: not a DPMM state file (save one with DPMM.save)") from None
+        except UnreadableFileError as e:
+            raise ValueError(f"{path} is not a readable DPMM state: {e}") from None
         if not isinstance(state, dict) or "config" not in state:
             raise ValueError(f"{path} is not a DPMM state file")
         dev = device if device is not None else state["config"].get("device", "cpu")

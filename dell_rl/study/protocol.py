@@ -186,14 +186,15 @@ class _Run:
         if n:
             g = torch.Generator().manual_seed(self.seed * 7919 + i)
             rows = sample_rows(len(data), n, g)
-            feats = fused_features(self.model, data, rows).flatten(1).numpy().astype(np.float32)
-            tasks = read_key(data, rows, keys.TASK).reshape(-1).numpy()
-            abil = np.array([self.cfg.abilities.index(keys.ABILITIES[t]) if keys.ABILITIES[t] in
-                             self.cfg.abilities else -1 for t in tasks], dtype=np.int64)
+            # tensors, not numpy arrays: the state goes into the checkpoint (weights_only)
+            feats = fused_features(self.model, data, rows).flatten(1).float().detach()
+            tasks = read_key(data, rows, keys.TASK).reshape(-1).tolist()
+            abil = torch.tensor([self.cfg.abilities.index(keys.ABILITIES[t]) if keys.ABILITIES[t] in
+                                 self.cfg.abilities else -1 for t in tasks], dtype=torch.int64)
             self.state["fks"].append({"features": feats, "ability": abil,
-                                      "stage": np.full(len(rows), i, dtype=np.int64)})
+                                      "stage": torch.full((len(rows),), i, dtype=torch.int64)})
         means = self.model.trajectory_space.anchors()["means"]
-        self.state["anchors"].append(means.reshape(-1, keys.NUM_WAYPOINTS, 2).cpu().numpy())
+        self.state["anchors"].append(means.reshape(-1, keys.NUM_WAYPOINTS, 2).cpu().clone())
 
     def _evaluate(self, i: int, ability: str) -> None:
         ev = self.cfg.eval
@@ -248,12 +249,12 @@ class _Run:
         }
         artifacts = {"fks_samples": None, "trajectory_anchors": None}
         if st["fks"]:
-            arrays = {k: np.concatenate([f[k] for f in st["fks"]]) for k in ("features", "ability", "stage")}
+            arrays = {k: torch.cat([f[k] for f in st["fks"]]).numpy() for k in ("features", "ability", "stage")}
             _write_npz(self.out / "fks_samples.npz", arrays)
             artifacts["fks_samples"] = "fks_samples.npz"
         if st["anchors"]:
             _write_npz(self.out / "trajectory_anchors.npz",
-                       {f"stage_{i}": a for i, a in enumerate(st["anchors"])})
+                       {f"stage_{i}": a.numpy() for i, a in enumerate(st["anchors"])})
             artifacts["trajectory_anchors"] = "trajectory_anchors.npz"
         return {
             "strategy": self.strategy_name,

@@ -82,7 +82,7 @@ def _save_load(state):
     buf = io.BytesIO()
     torch.save(state, buf)
     buf.seek(0)
-    return torch.load(buf, weights_only=False)
+    return torch.load(buf, weights_only=True)
 
 
 def test_state_round_trip_draws_the_same_batches():

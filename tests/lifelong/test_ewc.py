@@ -101,7 +101,7 @@ def test_state_round_trip():
     buf.seek(0)
     fresh = make_strategy("ewc", SMALL)
     fresh.setup(model)
-    fresh.load_state_dict(torch.load(buf, weights_only=False))
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
     assert fresh.penalty(ctx, None, None)["loss_ewc"].item() == s.penalty(ctx, None, None)["loss_ewc"].item()
     fresh.after_task(context(0, data[0], model, loss))  # task 0 is done already: no-op
     assert all(torch.equal(fresh.fisher[n], f) for n, f in s.fisher.items())

@@ -127,7 +127,7 @@ def test_state_round_trip_keeps_the_teacher():
     buf.seek(0)
     fresh = make_strategy("lwf")
     fresh.setup(model)
-    fresh.load_state_dict(torch.load(buf, weights_only=False))
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
     assert all(torch.equal(a, b) for a, b in zip(fresh.teacher.state_dict().values(),
                                                  s.teacher.state_dict().values(), strict=True))
     batch = data[1][torch.arange(4)]

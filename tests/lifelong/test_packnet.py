@@ -144,7 +144,7 @@ def test_after_task_zero_grads_and_state_round_trip(packed):
     buf.seek(0)
     fresh = make_strategy("packnet")
     fresh.setup(model)
-    fresh.load_state_dict(torch.load(buf, weights_only=False))
+    fresh.load_state_dict(torch.load(buf, weights_only=True))
     assert all(torch.equal(fresh.owners[n], o) for n, o in s.owners.items())
     assert fresh._pruned == [0, 1] and fresh._abilities == ABILITIES
     # the resumed phase masks the same gradients (a resumed stage gets no before_stage)

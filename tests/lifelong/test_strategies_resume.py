@@ -7,6 +7,7 @@ import pytest
 import torch
 from strategy_helpers import ABILITIES, sources, tiny_model
 
+from dell_rl.data.safe_load import check_plain
 from dell_rl.lifelong import make_strategy
 from dell_rl.trainers import LifelongTrainer, TrainConfig
 
@@ -22,12 +23,12 @@ STRATEGIES = {
 
 def _bytes(obj) -> bytes:
     buf = io.BytesIO()
-    torch.save(obj, buf)
+    torch.save(check_plain(obj), buf)  # what save_checkpoint writes: tensors and plain values
     return buf.getvalue()
 
 
 def _load(raw: bytes):
-    return torch.load(io.BytesIO(raw), weights_only=False)
+    return torch.load(io.BytesIO(raw), weights_only=True)
 
 
 def _trainer(name, checkpoints=None):

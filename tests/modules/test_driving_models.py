@@ -167,7 +167,7 @@ def test_checkpoint_with_another_anchor_count_restores_it():
     buf.seek(0)
     dst = dell(seed=2, n_traj=3, n_feat=1)
     dst.eval()
-    dst.load_state_dict(torch.load(buf, weights_only=False))
+    dst.load_state_dict(torch.load(buf, weights_only=True))
     assert dst.trajectory_space.num_active == 9 and dst.feature_space.num_active == 6
     td = random_obs(2)
     torch.testing.assert_close(dst(td.clone()).get(keys.MODEL_WAYPOINTS),

@@ -58,7 +58,7 @@ def test_refit_with_the_real_dpmm_and_serialise():
     torch.save(space.state_dict(), buf)
     buf.seek(0)
     other = TrajectoryKnowledgeSpace(max_anchors=16)
-    other.load_state_dict(torch.load(buf, weights_only=False))
+    other.load_state_dict(torch.load(buf, weights_only=True))
     torch.testing.assert_close(other.means, space.means)
     assert other.dpmm is not None and other.dpmm.n_components == space.dpmm.n_components
     # continue: end the task, refit on new data keeps old ids

@@ -93,7 +93,7 @@ def test_sigkill_during_task_2_then_resume_gives_the_same_results(tiny_config, f
         while time.time() < deadline and proc.poll() is None:
             if ckpt.exists():
                 try:
-                    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+                    state = torch.load(ckpt, map_location="cpu", weights_only=True)
                 except Exception:  # being replaced this instant
                     state = None
                 tp = state and state.get("task_progress")
