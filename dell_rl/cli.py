@@ -74,9 +74,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv
     _log_to_stderr()
+    from dell_rl.data.atomic import DiskFullError
+
     try:
         return int(args.run(args) or 0)
-    except (_CommandError, ValueError) as err:
+    except (_CommandError, ValueError, DiskFullError) as err:
         print(f"dell {args.command}: error: {err}", file=sys.stderr)
         return 2
 
@@ -375,7 +377,7 @@ def _data_info(args: argparse.Namespace) -> int:
     if not path.is_dir():
         raise _CommandError(f"{path} is not a directory")
     roots = [path] if (path / META_FILE).exists() else sorted(
-        (d for d in path.iterdir() if (d / META_FILE).exists()),
+        (d for d in path.iterdir() if (d / META_FILE).exists() and not d.name.startswith(".")),
         key=lambda d: (ABILITIES.index(d.name) if d.name in ABILITIES else len(ABILITIES), d.name),
     )
     if not roots:

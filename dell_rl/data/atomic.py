@@ -25,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["DiskFullError", "atomic_write", "write_json_atomic"]
+__all__ = ["DiskFullError", "atomic_write", "non_finite", "write_json_atomic"]
 
 _NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 
@@ -62,20 +62,28 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object], m
     return path
 
 
-def _finite(obj):
-    """Refuse NaN / inf: JSON has no spelling for them and a reader would choke or lie."""
+def non_finite(obj, where: str = "") -> str | None:
+    """The path (``"stages/0/driving_score"``) of the first NaN / inf number inside nested
+    dicts and lists, or None: JSON has no spelling for them and a reader would choke or lie.
+
+    Example:
+        >>> non_finite({"sr": [50.0, float("nan")]}), non_finite([1.0])
+        ('sr/1', None)
+    """
     if isinstance(obj, float) and not math.isfinite(obj):
-        raise ValueError(f"refusing to write a non-finite number ({obj}) to JSON")
-    if isinstance(obj, dict):
-        for v in obj.values():
-            _finite(v)
-    elif isinstance(obj, (list, tuple)):
-        for v in obj:
-            _finite(v)
+        return where or "the value"
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for key, value in items:
+        found = non_finite(value, f"{where}/{key}" if where else str(key))
+        if found:
+            return found
+    return None
 
 
 def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically; NaN / inf are refused."""
-    _finite(obj)
+    bad = non_finite(obj)
+    if bad:
+        raise ValueError(f"refusing to write a non-finite number (at {bad}) to JSON file {path}")
     text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
     atomic_write(path, lambda f: f.write(text.encode()))

@@ -276,3 +276,24 @@ def check_target_speed(values: np.ndarray) -> None:
         )
     if a.size and (not np.all(np.isfinite(a)) or float(a.min()) < 0.0):
         raise ValueError("expert/target_speed must hold finite speeds >= 0 m/s")
+
+
+def check_finite(name: str, values: np.ndarray) -> None:
+    """Refuse NaN / inf in a float array of frames (time first); integer arrays pass.
+
+    Raises:
+        ValueError: naming the key and the first step with a non-finite value; the caller adds
+            where it came from.
+
+    Example:
+        >>> check_finite("obs/ego", np.array([[0.0, 1.0], [np.nan, 2.0]]))
+        Traceback (most recent call last):
+        ...
+        ValueError: obs/ego holds NaN or inf (first at step 1); every float of a frame must be finite
+    """
+    a = np.asarray(values)
+    if a.dtype.kind != "f" or not a.size or np.isfinite(a).all():
+        return
+    rows = np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1) if a.ndim else np.array([False])
+    raise ValueError(f"{name} holds NaN or inf (first at step {int(np.argmin(rows))}); every float of "
+                     "a frame must be finite")

@@ -47,7 +47,8 @@ from tensordict import TensorDict
 
 from dell_rl.data import keys
 from dell_rl.data.atomic import atomic_write
-from dell_rl.data.storage import StorageError, TaskStorage
+from dell_rl.data.npz_io import read_npz
+from dell_rl.data.storage import StorageError, TaskStorage, building, check_new_storage
 
 FRAME_TOPIC = "/dell/frame"
 META_NAME = "dell.meta"
@@ -180,6 +181,7 @@ def import_mcap(src: str | os.PathLike, storage_dir: str | os.PathLike) -> TaskS
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
+    storage_dir = check_new_storage(storage_dir)
     episodes: dict[int, list[dict[str, np.ndarray]]] = {}
     meta: dict | None = None
     for path in _mcap_files(src):
@@ -192,27 +194,47 @@ def import_mcap(src: str | os.PathLike, storage_dir: str | os.PathLike) -> TaskS
                 for _, channel, message in reader.iter_messages(topics=[FRAME_TOPIC]):
                     if channel.message_encoding != "dell-npz":
                         raise StorageError(f"{path}: {FRAME_TOPIC} has encoding {channel.message_encoding!r}, expected 'dell-npz'")
-                    with np.load(io.BytesIO(message.data)) as z:
-                        row = {k: z[k] for k in z.files}
+                    where = f"{path}: {FRAME_TOPIC} message {message.sequence}"
+                    row = read_npz(message.data, where)
+                    for k, v in row.items():
+                        try:
+                            keys.check_finite(k, v[None])
+                        except ValueError as err:
+                            raise StorageError(f"{where}: {err}") from None
                     episodes.setdefault(int(row[keys.EPISODE]), []).append(row)
-        except (McapError, ValueError, OSError, KeyError) as err:
-            raise StorageError(f"{path} is not a readable dell-rl MCAP log ({err}); export it with `dell data export-mcap`") from None
+        except StorageError:
+            raise
+        except (McapError, ValueError, OSError, KeyError, EOFError, TypeError) as err:
+            what = "empty" if path.stat().st_size == 0 else "not a readable dell-rl MCAP log (truncated or another format)"
+            raise StorageError(f"{path} is {what} ({type(err).__name__}: {err}); export it with "
+                               "`dell data export-mcap`") from None
     if meta is None:
         raise StorageError(f"no '{META_NAME}' metadata in {src}: not written by `dell data export-mcap`")
+    lacking = [k for k in ("ability", "episode_ids", "contract_version") if k not in meta]
+    if lacking:
+        raise StorageError(f"the '{META_NAME}' metadata in {src} lacks {lacking}: not written by `dell data export-mcap`")
     if meta.get("contract_version") != keys.CONTRACT_VERSION:
         raise StorageError(f"{src} was written under key contract v{meta.get('contract_version')}, this is v{keys.CONTRACT_VERSION}")
     order = [e for e in meta["episode_ids"] if e in episodes]
     missing = [e for e in meta["episode_ids"] if e not in episodes]
     seeds = dict(zip(meta["episode_ids"], meta["seeds"], strict=True)) if meta.get("seeds") else {}
-    st = TaskStorage.create(storage_dir, meta["ability"], capacity=max(1, sum(len(episodes[e]) for e in order)),
-                            env_config=meta.get("env_config"), config_hash=meta.get("config_hash"),
-                            target_frames=meta.get("target_frames"))
+    frames = None
     if order:
         rows = [r for e in order for r in sorted(episodes[e], key=lambda r: int(r[keys.STEP]))]
-        flat = {k: torch.from_numpy(np.stack([r[k] for r in rows])) for k in rows[0]}
+        try:
+            flat = {k: torch.from_numpy(np.stack([r[k] for r in rows])) for k in rows[0]}
+        except (KeyError, ValueError) as err:
+            raise StorageError(f"{src}: the frames do not share their keys and shapes ({type(err).__name__}: "
+                               f"{err}); export the storage again with `dell data export-mcap`") from None
         frames = TensorDict(flat, batch_size=[len(rows)]).unflatten_keys(_SEP)
-        st.append(frames, [(e, int(seeds.get(e, -1)), len(episodes[e])) for e in order])
-    st.update_meta(next_route=meta.get("next_route", 0), rounds=meta.get("rounds", []),
-                   complete=bool(meta.get("complete")) and not missing,
-                   imported_from=str(src), missing_episodes=missing)
-    return st
+    with building(storage_dir) as tmp:  # complete or absent, even if the import is killed
+        st = TaskStorage.create(tmp, meta["ability"], capacity=max(1, sum(len(episodes[e]) for e in order)),
+                                env_config=meta.get("env_config"), config_hash=meta.get("config_hash"),
+                                target_frames=meta.get("target_frames"))
+        if frames is not None:
+            st.append(frames, [(e, int(seeds.get(e, -1)), len(episodes[e])) for e in order])
+        st.update_meta(next_route=meta.get("next_route", 0), rounds=meta.get("rounds", []),
+                       complete=bool(meta.get("complete")) and not missing,
+                       imported_from=str(src), missing_episodes=missing)
+        del st
+    return TaskStorage.open(storage_dir)

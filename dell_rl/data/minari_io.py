@@ -100,7 +100,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
-from dell_rl.data.storage import StorageError, TaskStorage, building
+from dell_rl.data.storage import StorageError, TaskStorage, building, check_new_storage
 
 __all__ = ["import_minari", "export_minari", "DEFAULT_KEY_MAP", "REQUIRED", "MAIN_FILE", "METADATA_FILE"]
 
@@ -345,6 +345,10 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
     fields: dict[str, torch.Tensor] = {}
     for k, (hp, data) in ep.sources.items():
         a = np.asarray(data[:n])
+        try:
+            keys.check_finite(k, a)
+        except ValueError as err:
+            raise StorageError(f"{path}: {ep.name}: '{hp}': {err}") from None
         dtype = _DTYPES.get(k)
         if k in ("obs/bev", "expert/target_speed"):
             try:
@@ -415,9 +419,7 @@ def import_minari(src: str | os.PathLike, storage_dir: str | os.PathLike, abilit
     h5py = _h5py()
     src = Path(src)
     path = _main_file(src)
-    storage_dir = Path(storage_dir)
-    if storage_dir.exists() and (not storage_dir.is_dir() or any(storage_dir.iterdir())):
-        raise StorageError(f"{storage_dir} already exists and is not empty; delete it or choose another STORAGE_DIR")
+    storage_dir = check_new_storage(storage_dir)
     if not h5py.is_hdf5(path):
         raise StorageError(f"{path} is not an HDF5 file; a Minari dataset keeps its episodes in "
                            f"data/{MAIN_FILE} (export one with `dell data export-minari`)")

@@ -34,7 +34,9 @@ Example:
 
 from __future__ import annotations
 
+import io
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +45,7 @@ from tensordict import TensorDict
 
 from dell_rl.data import keys
 from dell_rl.data.atomic import atomic_write
-from dell_rl.data.storage import StorageError, TaskStorage
+from dell_rl.data.storage import StorageError, TaskStorage, building, check_new_storage
 
 _SEP = "/"
 REQUIRED = (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.EXPERT_TARGET_SPEED)
@@ -55,13 +57,13 @@ _DTYPES = {name: keys.STORED_DTYPES[name] for name in _NAMES}
 def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, ability: str) -> TaskStorage:
     """A new task storage of ``ability`` from a directory of episode ``.npz`` files (sorted by name)."""
     keys.task_id(ability)
+    check_new_storage(storage_dir)
     files = sorted(Path(src_dir).glob("*.npz"))
     if not files:
         raise FileNotFoundError(f"no .npz episode files in {src_dir}")
     episodes, shapes = [], None
     for i, path in enumerate(files):
-        with np.load(path) as z:
-            arrays = {name: z[name] for name in z.files}
+        arrays = read_npz(path)
         unknown = sorted(set(arrays) - set(_NAMES))
         missing = [n for n in (_SEP.join(k) for k in REQUIRED) if n not in arrays]
         if unknown or missing:
@@ -78,6 +80,8 @@ def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, abili
         shapes = ep_shapes
         n = next(iter(lengths.values()))
         try:
+            for name, a in arrays.items():
+                keys.check_finite(name, a)
             arrays["obs/bev"] = keys.encode_bev(arrays["obs/bev"])
             keys.check_target_speed(arrays["expert/target_speed"])
         except ValueError as err:
@@ -92,10 +96,50 @@ def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, abili
             td.set(key, value)
         episodes.append(td)
     total = sum(e.shape[0] for e in episodes)
-    st = TaskStorage.create(storage_dir, ability, capacity=max(total, 1), target_frames=total)
-    st.append(torch.cat(episodes), [(i, -1, e.shape[0]) for i, e in enumerate(episodes)])
-    st.update_meta(complete=True, imported_from=str(src_dir))
-    return st
+    with building(storage_dir) as tmp:  # complete or absent, even if the import is killed
+        st = TaskStorage.create(tmp, ability, capacity=max(total, 1), target_frames=total)
+        st.append(torch.cat(episodes), [(i, -1, e.shape[0]) for i, e in enumerate(episodes)])
+        st.update_meta(complete=True, imported_from=str(src_dir))
+        del st
+    return TaskStorage.open(storage_dir)
+
+
+def read_npz(source: str | os.PathLike | bytes, where: str | os.PathLike | None = None) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file (or its bytes), numeric only: ``allow_pickle`` stays off,
+    so an object array (a pickle, which could run code) is refused, not loaded.
+
+    Raises:
+        StorageError: naming ``where`` (default: the file): empty, truncated or not an ``.npz``
+            file, or pickled arrays in it.
+
+    Example:
+        >>> import io, numpy as np
+        >>> buf = io.BytesIO()
+        >>> np.savez(buf, a=np.arange(3), b=np.array([{"x": 1}], dtype=object))
+        >>> read_npz(buf.getvalue(), "frame 0")
+        Traceback (most recent call last):
+        ...
+        dell_rl.data.storage.StorageError: frame 0 holds pickled (object) arrays; reading them could run code, so they are not read: save numeric arrays
+    """
+    where = where if where is not None else source
+    try:
+        z = np.load(io.BytesIO(source) if isinstance(source, bytes) else source)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise StorageError(f"{where} is a single .npy array, not an .npz file of named arrays (np.savez)")
+        with z:
+            return {name: z[name] for name in z.files}
+    except ValueError as err:
+        if "Object arrays" in str(err):
+            raise StorageError(f"{where} holds pickled (object) arrays; reading them could run code, "
+                               "so they are not read: save numeric arrays") from None
+        if "pickled (object) data" in str(err):
+            raise StorageError(f"{where} is not an .npz file (numpy would read it as a pickle, which "
+                               "could run code; it is not read): write it with np.savez") from None
+        raise StorageError(f"{where} is not a readable .npz file ({err})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as err:
+        empty = isinstance(source, bytes) and not source or not isinstance(source, bytes) and not os.path.getsize(source)
+        what = "empty" if empty else "truncated or not an .npz file"
+        raise StorageError(f"{where} is {what} ({type(err).__name__}: {err}); write it again with np.savez") from None
 
 
 def export_npz(storage_dir: str | os.PathLike, out_dir: str | os.PathLike) -> list[Path]:

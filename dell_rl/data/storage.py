@@ -16,9 +16,11 @@ killed at any point leaves a storage that opens with the episodes of its last co
 resumed collection overwrites the partial rows.
 
 Opening checks ``meta.json`` (present, valid JSON, this key-contract version, the fields it
-needs), the memmap files (present, of the size their shape needs) and that the episode ids in
-the rows agree with ``meta.json``; any failure raises :class:`StorageError` naming the file and
-what to do.
+needs), the memmap files (present, of the size their shape needs, only ``.memmap`` files and
+``meta.json`` records: a pickled field, which torchrl would unpickle, is refused before anything
+is loaded), that the loaded columns have the dtypes and shapes ``meta.json`` lists, that the
+committed rows of float columns are finite, and that the episode ids in the rows agree with
+``meta.json``; any failure raises :class:`StorageError` naming the file and what to do.
 
 Example:
     >>> import tempfile, torch
@@ -38,6 +40,7 @@ Example:
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -56,13 +59,14 @@ from dell_rl.data import keys
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import CONTRACT_VERSION
 
-__all__ = ["TaskStorage", "StorageError", "read_meta", "write_json_atomic", "disk_usage", "frames_schema",
+__all__ = ["TaskStorage", "StorageError", "building", "check_new_storage", "read_meta", "write_json_atomic", "disk_usage", "frames_schema",
            "FORMAT", "META_FILE", "STORAGE_DIR"]
 
 FORMAT = "dell-rl task storage"
 META_FILE = "meta.json"
 STORAGE_DIR = "storage"
 _TORCHRL_META = "storage_metadata.json"  # torchrl's own checkpoint record (its "len")
+_BUILD_SUFFIX = ".build"  # building(): the temporary sibling a storage is built in
 _REQUIRED = ("format", "contract_version", "ability", "task", "capacity", "frames", "episodes",
              "episode_ids", "episode_lengths", "seeds", "next_route", "rounds")
 
@@ -96,7 +100,9 @@ def _package_version() -> str | None:
 def building(root: str | os.PathLike) -> Iterator[Path]:
     """A temporary sibling directory to build a new task storage (or any directory) in: renamed
     to ``root`` when the block ends, removed when it raises, so ``root`` is complete or absent.
-    ``root`` may exist as an empty directory.
+    ``root`` may exist as an empty directory. A build killed before it ended (SIGKILL, power
+    loss) leaves its hidden ``.<name>.*.build`` sibling, which :meth:`TaskStorage.open` refuses
+    and the next build of ``root`` removes.
 
     Example:
         >>> import tempfile
@@ -109,13 +115,24 @@ def building(root: str | os.PathLike) -> Iterator[Path]:
     """
     root = Path(root)
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".build", dir=root.parent))
+    for stale in root.parent.glob(f".{glob.escape(root.name)}.*{_BUILD_SUFFIX}"):
+        shutil.rmtree(stale, ignore_errors=True)  # left by a killed build of the same root
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=_BUILD_SUFFIX, dir=root.parent))
     try:
         yield tmp
         os.replace(tmp, root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def check_new_storage(root: str | os.PathLike) -> Path:
+    """``root`` as a :class:`~pathlib.Path` if a new storage may be built there (absent or an
+    empty directory); raises :class:`StorageError` otherwise, before any input is read."""
+    root = Path(root)
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise StorageError(f"{root} already exists and is not empty; delete it or choose another STORAGE_DIR")
+    return root
 
 
 class TaskStorage:
@@ -222,6 +239,14 @@ class TaskStorage:
                     f"cannot load the memmap storage {sdir} ({type(err).__name__}: {err}); it is "
                     "corrupted: delete the task directory and collect it again"
                 ) from err
+            loaded, listed = _schema(storage.get(slice(0, 1))), meta["keys"]
+            if loaded != listed:
+                diff = "; ".join(f"{k}: stored {loaded.get(k)}, listed {listed.get(k)}"
+                                 for k in sorted(set(loaded) | set(listed)) if loaded.get(k) != listed.get(k))
+                raise StorageError(
+                    f"the columns stored in {sdir} disagree with {root / META_FILE} ({diff}); the "
+                    "storage is corrupted: delete the task directory and collect it again"
+                )
             ids = storage.get(slice(0, meta["frames"])).get(keys.EPISODE, None)
             if ids is None:
                 raise StorageError(f"{sdir} has no '{keys.EPISODE}' column; collect the task again")
@@ -431,6 +456,11 @@ def read_meta(root: str | os.PathLike) -> dict:
     """``meta.json`` of a task storage, checked; raises :class:`StorageError` with the fix."""
     root = Path(root)
     path = root / META_FILE
+    if root.name.startswith(".") and root.name.endswith(_BUILD_SUFFIX):
+        raise StorageError(
+            f"{root} is the unfinished build of a task storage (an import or copy that was killed "
+            "before it ended); delete it and run the import again"
+        )
     if not root.is_dir():
         raise StorageError(f"no task storage at {root} (not a directory); collect one with `dell collect`")
     if not path.is_file():
@@ -462,9 +492,19 @@ def read_meta(root: str | os.PathLike) -> dict:
 
 
 def _check_files(sdir: Path, meta: dict) -> None:
-    """Every memmap file of ``meta["keys"]`` exists with the size its shape needs."""
+    """Only memmap files and records below ``sdir`` (nothing that loading would unpickle);
+    every memmap file of ``meta["keys"]`` exists with the size its shape needs and holds finite
+    values in its committed rows."""
     if not (sdir / "meta.json").is_file():
         raise StorageError(f"{sdir / 'meta.json'} is missing; the storage is corrupted: collect the task again")
+    for path in sorted(sdir.rglob("*")):
+        if path.is_file() and path.suffix != ".memmap" and path.name != "meta.json" and path != sdir / _TORCHRL_META:
+            raise StorageError(
+                f"{path} is not part of a dell-rl task storage (it holds only .memmap files and "
+                "meta.json records; a pickled field there would run code when the storage is "
+                f"loaded, so it is not loaded): delete {sdir.parent} and collect the task again, or "
+                "get the storage from a source you trust"
+            )
     for name, spec in meta["keys"].items():
         path = sdir.joinpath(*name.split("/")).with_name(name.split("/")[-1] + ".memmap")
         itemsize = torch.empty((), dtype=getattr(torch, spec["dtype"])).element_size()
@@ -475,6 +515,29 @@ def _check_files(sdir: Path, meta: dict) -> None:
         if size < want:
             raise StorageError(
                 f"{path} is truncated ({size} of {want} bytes); delete {sdir.parent} and collect the task again"
+            )
+        if spec["dtype"] in _FLOATS:
+            _check_finite(path, np.dtype(spec["dtype"]), tuple(spec["shape"]), meta, sdir.parent)
+
+
+_FLOATS = ("float16", "float32", "float64")
+
+
+def _check_finite(path: Path, dtype: np.dtype, shape: tuple, meta: dict, root: Path, chunk: int = 65536) -> None:
+    """Raise :class:`StorageError` at the first committed row of ``path`` with a NaN or inf
+    (read in chunks of rows: float columns are small next to the uint8 BEV, which is skipped)."""
+    frames = int(meta["frames"])
+    if not frames:
+        return
+    data = np.memmap(path, dtype=dtype, mode="r", shape=(int(meta["capacity"]), *shape))
+    for start in range(0, frames, chunk):
+        rows = np.asarray(data[start:min(start + chunk, frames)]).reshape(-1, max(1, int(np.prod(shape))))
+        bad = ~np.isfinite(rows).all(axis=1)
+        if bad.any():
+            row = start + int(np.argmax(bad))
+            raise StorageError(
+                f"{path} holds NaN or inf values (first at row {row}); the storage is corrupted: "
+                f"delete {root} and collect the task again"
             )
 
 

@@ -35,6 +35,7 @@ import yaml
 
 from dell_rl.collectors.collect import PAPER_FRAMES
 from dell_rl.collectors.perturbation import Perturbation
+from dell_rl.data.atomic import non_finite
 from dell_rl.data.keys import ABILITIES, ObservationSpec, task_id
 from dell_rl.data.sections import section_from_dict, section_to_dict
 from dell_rl.envs.config import EnvConfig
@@ -250,12 +251,18 @@ def load_config(name: str | Path | Mapping[str, Any]) -> StudyConfig:
         return StudyConfig.from_dict(name)
     path = config_path(name)
     try:
-        values = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
+        values = yaml.safe_load(path.read_text())  # safe_load: no !!python tags, no code
+    except (yaml.YAMLError, UnicodeDecodeError) as err:
         raise ValueError(f"config file {path} is not valid YAML: {err}") from None
+    if values is None:
+        raise ValueError(f"config file {path} is empty; give its sections (see configs/tiny.yaml)")
     if not isinstance(values, Mapping):
         raise ValueError(f"config file {path} must hold a mapping of sections")
     try:
+        bad = non_finite(values)
+        if bad:  # no setting takes .nan / .inf
+            raise ValueError(f"{bad.replace('/', '.')} must be a finite number")
         return StudyConfig.from_dict(values, name=path.stem)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
+

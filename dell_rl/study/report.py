@@ -120,9 +120,13 @@ def load_results(path_or_dir: str | os.PathLike) -> dict:
             "protocol runner at the end of a run)"
         )
     try:
-        results = json.loads(path.read_text())
+        text = path.read_text()
+        results = json.loads(text, parse_constant=_no_constant)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); rerun the study or delete the file") from e
+        what = "empty" if not path.stat().st_size else "truncated or not valid JSON"
+        raise ValueError(f"{path} is {what} ({e}); rerun the study or delete the file") from None
+    except ValueError as e:  # NaN / Infinity, which write_json_atomic never writes
+        raise ValueError(f"{path}: {e}; rerun the study or delete the file") from None
     if not isinstance(results, dict):
         raise ValueError(f"{path} must hold a JSON object, got {type(results).__name__}")
     _check_results(results, str(path))
@@ -149,12 +153,24 @@ def find_runs(root: str | os.PathLike) -> list[Path]:
     return sorted(root.rglob(RESULTS_FILE))
 
 
+def _no_constant(name: str):
+    raise ValueError(f"it holds {name}, not a number")
+
+
 def _check_results(results: Mapping, where: str) -> None:
-    """Raise ValueError (naming ``where``) when ``results`` lacks the keys the report reads."""
+    """Raise ValueError (naming ``where``) when ``results`` lacks the keys the report reads, or
+    they have the wrong types or shapes."""
     missing = [k for k in REQUIRED_KEYS if k not in results]
     if missing:
         raise ValueError(f"{where}: results lack {missing}; expected at least {list(REQUIRED_KEYS)}")
     sr, abilities = results["sr_matrix"], results["abilities"]
+    if not isinstance(abilities, list) or not all(isinstance(a, str) for a in abilities):
+        raise ValueError(f"{where}: abilities must be a list of ability names, got {abilities!r}")
+    if not isinstance(sr, list) or not all(isinstance(row, list) for row in sr) or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) for row in sr for v in row):
+        raise ValueError(f"{where}: sr_matrix must be a list of rows of numbers (success rates in %)")
+    if not isinstance(results["stages"], list) or not all(isinstance(st, dict) for st in results["stages"]):
+        raise ValueError(f"{where}: stages must be a list of stage summaries (JSON objects)")
     if not sr or any(len(row) != len(abilities) for row in sr):
         raise ValueError(
             f"{where}: sr_matrix must have one row per stage and one column per ability "
