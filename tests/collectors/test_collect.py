@@ -3,14 +3,13 @@
 import doctest
 import importlib
 import json
-import os
 import pickle
 import signal
-import time
 
 import pytest
 import torch
-from collect_helpers import SMALL, SMALL_JSON, dell, dell_popen
+from collect_helpers import SMALL, SMALL_JSON
+from kill_helpers import dell, dell_popen, kill_when
 from torchrl.envs.utils import check_env_specs
 
 from dell_rl.cli import main
@@ -154,19 +153,9 @@ def test_kill_then_resume(tmp_path):
             "--env-config", SMALL_JSON, "--steps-per-batch", "32", "--no-progress"]
     proc = dell_popen(*args)
     meta = tmp_path / "Merge" / META_FILE
-    deadline = time.monotonic() + 120
-    try:
-        while time.monotonic() < deadline:
-            if meta.exists() and read_meta(tmp_path / "Merge")["episodes"] >= 2:
-                break
-            assert proc.poll() is None, proc.stderr.read().decode()
-            time.sleep(0.05)
-        else:
-            pytest.fail("no episode was committed within 120 s")
-        time.sleep(0.3)  # land somewhere inside the next batch / commit
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
+    # land somewhere inside the batch / commit after the second episode's
+    kill_when(proc, lambda: meta.exists() and read_meta(tmp_path / "Merge")["episodes"] >= 2,
+              timeout=120, settle=0.3, what="the second committed episode")
     assert proc.returncode == -signal.SIGKILL
     st = _assert_consistent(tmp_path / "Merge")
     killed = st.meta["episode_ids"]

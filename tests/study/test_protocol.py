@@ -1,30 +1,22 @@
-"""The whole lifelong protocol on the tiny config: two strategies, resume after SIGKILL, bad input."""
+"""The whole lifelong protocol on the tiny config: two strategies, resume after SIGKILL (during
+training, the closed-loop evaluation and a DPMM refit), bad input."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 
+import numpy as np
 import pytest
-import torch
+from kill_helpers import dell_killed, dell_popen, kill_when, strip_timings
 
+from dell_rl.data.safe_load import load_tensors
 from dell_rl.data.storage import StorageError
 from dell_rl.study.config import load_config
 from dell_rl.study.protocol import run_lifelong
-from dell_rl.trainers.checkpoint import CheckpointError
-
-_TIMING = ("wall_time", "started", "versions", "eval_wall_time_s")
+from dell_rl.trainers.checkpoint import CheckpointError, load_checkpoint
 
 
-def _strip(obj):
-    """Results without what may differ between two runs of the same seed (timings, versions)."""
-    if isinstance(obj, dict):
-        return {k: _strip(v) for k, v in obj.items() if not any(t in k for t in _TIMING)}
-    if isinstance(obj, list):
-        return [_strip(v) for v in obj]
-    return obj
+def _lifelong_args(config, strategy, out):
+    return ["lifelong", "--config", str(config), "--strategy", strategy, "--seed", "0", "--out",
+            str(out), "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -56,24 +48,28 @@ def test_finetune_runs_the_protocol(finetune_run, tiny_config):
     assert (out / "eval" / "stage_4.json").exists() and (out / "logs").is_dir()
 
 
-def test_dell_grows_knowledge_spaces(tiny_config, tmp_path):
-    res = run_lifelong(tiny_config, "dell", 0, tmp_path / "dell", progress=False)
+@pytest.fixture(scope="module")
+def dell_run(tiny_config, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "dell"
+    return out, run_lifelong(tiny_config, "dell", 0, out, progress=False)
+
+
+def test_dell_grows_knowledge_spaces(dell_run):
+    out, res = dell_run
     sizes = [s["knowledge_spaces"] for s in res["stages"]]
     assert all(s["K_t"] >= 1 and s["K_f"] >= 1 for s in sizes)
     assert sizes[-1]["K_t"] >= sizes[0]["K_t"]  # old clusters persist as tasks arrive
     assert res["artifacts"]["fks_samples"] == "fks_samples.npz"
-    import numpy as np
-
-    fks = np.load(tmp_path / "dell" / "fks_samples.npz")
+    fks = np.load(out / "fks_samples.npz")
     assert fks["features"].shape[0] == fks["ability"].shape[0] > 0
     assert set(fks["ability"].tolist()) == set(range(5))
-    anchors = np.load(tmp_path / "dell" / "trajectory_anchors.npz")
+    anchors = np.load(out / "trajectory_anchors.npz")
     assert anchors["stage_4"].shape[1:] == (10, 2)
     assert res["cost"]["extra_memory_bytes"] > 0
     # the run's checkpoint rebuilds its DeLL model, anchor tables included (dell eval --run)
     from dell_rl.study.run_policy import load_run
 
-    run = load_run(tmp_path / "dell")
+    run = load_run(out)
     assert run["strategy"] == "dell" and run["progress"]["task"] == 5
     assert run["model"].trajectory_space.anchors()["means"].shape[0] == sizes[-1]["K_t"]
 
@@ -81,37 +77,55 @@ def test_dell_grows_knowledge_spaces(tiny_config, tmp_path):
 def test_sigkill_during_task_2_then_resume_gives_the_same_results(tiny_config, finetune_run, tmp_path):
     _, reference = finetune_run
     out = tmp_path / "killed"
-    code = ("import sys; from dell_rl.cli import main; sys.exit(main(sys.argv[1:]))")
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code, "lifelong", "--config", str(tiny_config), "--strategy",
-         "finetune", "--seed", "0", "--out", str(out), "--no-progress"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    ckpt = out / "checkpoint.pt"
-    deadline = time.time() + 240
-    killed_at = None
-    try:
-        while time.time() < deadline and proc.poll() is None:
-            if ckpt.exists():
-                try:
-                    state = torch.load(ckpt, map_location="cpu", weights_only=True)
-                except Exception:  # being replaced this instant
-                    state = None
-                tp = state and state.get("task_progress")
-                if tp and tp["index"] == 1:  # mid task 2: an epoch done, more to come
-                    os.kill(proc.pid, signal.SIGKILL)
-                    killed_at = tp
-                    break
-            time.sleep(0.05)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-    assert killed_at is not None, f"the run never reached task 2: {proc.stderr.read().decode()[-2000:]}"
+    proc = dell_popen(*_lifelong_args(tiny_config, "finetune", out))
+
+    def mid_task_2():  # an epoch of task 2 done, more to come
+        try:
+            tp = load_tensors(out / "checkpoint.pt").get("task_progress")
+        except (OSError, ValueError):  # not there yet, or being replaced this instant
+            return None
+        return tp if tp and tp["index"] == 1 else None
+
+    kill_when(proc, mid_task_2, what="a checkpoint during task 2")
     assert not (out / "results.json").exists()
     with pytest.raises(CheckpointError, match="resume"):
         run_lifelong(tiny_config, "finetune", 0, out, progress=False)
     resumed = run_lifelong(tiny_config, "finetune", 0, out, resume=True, progress=False)
-    assert _strip(resumed) == _strip(reference)
+    assert strip_timings(resumed) == strip_timings(reference)
+
+
+def test_sigkill_during_the_evaluation_after_task_2_then_resume(tiny_config, finetune_run, tmp_path):
+    """Killed inside the closed-loop evaluation after task 2: the checkpoint says 'evaluate task
+    2 next', the resumed run evaluates it again and ends with the uninterrupted results."""
+    _, reference = finetune_run
+    out = tmp_path / "killed"
+    dell_killed(("dell_rl.evaluation.rollout:LockstepRoutes._act", 20),
+                *_lifelong_args(tiny_config, "finetune", out),
+                after=("dell_rl.study.protocol:evaluate", 2))
+    study = load_checkpoint(out / "checkpoint.pt")["study"]
+    assert (study["task"], study["phase"], len(study["stages"])) == (1, "eval", 1)
+    assert (out / "eval" / "stage_0.json").exists() and not (out / "eval" / "stage_1.json").exists()
+    resumed = run_lifelong(tiny_config, "finetune", 0, out, resume=True, progress=False)
+    assert strip_timings(resumed) == strip_timings(reference)
+    assert strip_timings(json.loads((out / "eval" / "stage_1.json").read_text())) == strip_timings(
+        json.loads((finetune_run[0] / "eval" / "stage_1.json").read_text()))
+
+
+def test_sigkill_during_a_dpmm_refit_then_resume(tiny_config, dell_run, tmp_path):
+    """Killed inside the feature-space refit after task 1's last epoch (at its second memoVB lap):
+    the run resumes from the epoch before, DPMM states from the checkpoint, and ends with the
+    uninterrupted results, anchors included."""
+    ref_dir, reference = dell_run
+    out = tmp_path / "killed"
+    dell_killed(("dell_rl.dpmm.mixture:DPMM._pass", 1), *_lifelong_args(tiny_config, "dell", out),
+                after=("dell_rl.trainers.refit:KnowledgeSpaceRefit.refit_features", 3))
+    ckpt = load_checkpoint(out / "checkpoint.pt")
+    assert ckpt["task_progress"]["index"] == 0 and ckpt["study"]["phase"] == "train"
+    resumed = run_lifelong(tiny_config, "dell", 0, out, resume=True, progress=False)
+    assert strip_timings(resumed) == strip_timings(reference)
+    for name in ("fks_samples.npz", "trajectory_anchors.npz"):
+        with np.load(out / name) as got, np.load(ref_dir / name) as want:
+            assert got.files == want.files and all(np.array_equal(got[k], want[k]) for k in want.files), name
 
 
 def test_bad_input_is_named(tiny_config, tmp_path):
