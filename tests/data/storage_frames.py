@@ -44,3 +44,30 @@ def assert_identical(a, b, fields=ROUND_TRIP_FIELDS) -> None:
         assert torch.equal(ta.get(key), tb.get(key)), key
     for field in fields:
         assert a.meta[field] == b.meta[field], field
+
+
+def contract_episode(ep: int, length: int, task: int = 2) -> TensorDict:
+    """One synthetic episode with every key an import requires (:data:`dell_rl.data.npz_io.REQUIRED`)."""
+    g = torch.Generator().manual_seed(ep)
+    done = torch.zeros(length, 1, dtype=torch.bool)
+    done[-1] = True
+    return TensorDict({
+        "obs": {"bev": torch.randint(0, 256, (length, 7, 8, 8), generator=g, dtype=torch.uint8),
+                "objects": torch.rand(length, 4, 10, generator=g), "ego": torch.rand(length, 12, generator=g)},
+        "expert": {"waypoints": torch.rand(length, 10, 2, generator=g),
+                   "target_speed": 30.0 * torch.rand(length, generator=g)},
+        keys.TASK: torch.full((length,), task), keys.EPISODE: torch.full((length,), ep),
+        keys.STEP: torch.arange(length), keys.SOURCE: torch.zeros(length, dtype=torch.int64),
+        "next": {"done": done},
+    }, [length])
+
+
+def contract_storage(root, ability: str = "Merge", ids_lengths=((0, 5), (1, 4), (2, 6)), capacity=None):
+    """A committed, complete task storage of :func:`contract_episode` episodes at ``root``."""
+    from dell_rl.data.storage import TaskStorage
+
+    st = TaskStorage.create(root, ability, capacity=capacity or sum(n for _, n in ids_lengths))
+    st.append([contract_episode(e, n, keys.task_id(ability)) for e, n in ids_lengths],
+              [(e, 1000 + e, n) for e, n in ids_lengths])
+    st.update_meta(complete=True)
+    return st

@@ -1,4 +1,5 @@
-"""A tiny study: the ``tiny`` config with its data in a temporary directory, collected once."""
+"""A tiny study: the ``tiny`` config with its data in a temporary directory, collected once, and
+its finetune run of seed 0 (the reference of the fault drills)."""
 
 import pytest
 import yaml
@@ -23,3 +24,12 @@ def tiny_config(tmp_path_factory):
         collect_task(ability, cfg.data.frames(ability), cfg.data_dir, workers=1, seed=cfg.data.seed,
                      env_config=cfg.data.env, perturbation=cfg.data.perturbation, progress=False)
     return path
+
+
+@pytest.fixture(scope="session")
+def finetune_run(tiny_config, tmp_path_factory):
+    """``(run_dir, results)`` of an uninterrupted finetune run of seed 0 on the tiny study."""
+    from dell_rl.study.protocol import run_lifelong
+
+    out = tmp_path_factory.mktemp("runs") / "finetune"
+    return out, run_lifelong(tiny_config, "finetune", 0, out, progress=False)

@@ -19,12 +19,6 @@ def _lifelong_args(config, strategy, out):
             str(out), "--no-progress"]
 
 
-@pytest.fixture(scope="module")
-def finetune_run(tiny_config, tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "finetune"
-    return out, run_lifelong(tiny_config, "finetune", 0, out, progress=False)
-
-
 def test_finetune_runs_the_protocol(finetune_run, tiny_config):
     out, res = finetune_run
     cfg = load_config(tiny_config)
