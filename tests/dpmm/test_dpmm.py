@@ -10,6 +10,7 @@ import math
 
 import pytest
 import torch
+from crafted_files import WritesAFile
 from sklearn.metrics import adjusted_rand_score
 
 from dell_rl.dpmm import DPMM, Components, FeatureMap, Move, Stats
@@ -225,6 +226,17 @@ class TestPersistence:
             DPMM.load(bad)
         with pytest.raises(ValueError, match="dim"):
             DPMM(dim=3).load_state_dict(DPMM(dim=2).fit(_blobs()[0]).state_dict())
+        bad.write_bytes(b"")
+        with pytest.raises(ValueError, match=r"bad\.pt is empty"):
+            DPMM.load(bad)
+
+    def test_a_crafted_state_file_runs_no_code(self, tmp_path):
+        path, marker = tmp_path / "dpmm.pt", tmp_path / "pwned"
+        state = DPMM(dim=2).fit(_blobs()[0]).state_dict()
+        torch.save({**state, "rng": WritesAFile(marker)}, path)
+        with pytest.raises(ValueError, match=r"\(posix\.system\); reading it could run code.*not a DPMM state"):
+            DPMM.load(path)
+        assert not marker.exists()
 
 
 class TestStreaming:
