@@ -278,20 +278,56 @@ def check_target_speed(values: np.ndarray) -> None:
         raise ValueError("expert/target_speed must hold finite speeds >= 0 m/s")
 
 
-def check_finite(name: str, values: np.ndarray) -> None:
-    """Refuse NaN / inf in a float array of frames (time first); integer arrays pass.
 
-    Raises:
-        ValueError: naming the key and the first step with a non-finite value; the caller adds
-            where it came from.
+#: fixed per-frame dimensions of the stored keys by name (None: set by the observation config)
+FRAME_SHAPES: dict[str, tuple[int | None, ...]] = {
+    "obs/bev": (len(BEV_CHANNELS), None, None), "obs/objects": (None, len(OBJECT_FEATURES)),
+    "obs/ego": (len(EGO_FEATURES),), "expert/waypoints": (NUM_WAYPOINTS, 2), "expert/target_speed": (),
+    "expert/action": (2,), "action": (2,), "aux/boxes": (None, len(BOX_FEATURES)), "aux/boxes_mask": (None,),
+    "aux/bev_semantic": (None, None), SOURCE: (), ROUND: (), STEP: ()}
+
+
+def shape_error(name: str, frame_shape: tuple[int, ...]) -> str | None:
+    """Why ``frame_shape`` (one frame's, time axis removed) does not fit key ``name``, or None.
 
     Example:
-        >>> check_finite("obs/ego", np.array([[0.0, 1.0], [np.nan, 2.0]]))
+        >>> shape_error("expert/waypoints", (10, 2)), shape_error("expert/waypoints", (9, 2))
+        (None, 'expert/waypoints has per-frame shape [9, 2], the contract needs [10, 2]')
+    """
+    want = FRAME_SHAPES.get(name)
+    have = tuple(frame_shape)
+    if want is None or (len(have) == len(want) and all(w in (None, h) for w, h in zip(want, have, strict=True))):
+        return None
+    shown = ["*" if w is None else w for w in want]
+    return f"{name} has per-frame shape {list(have)}, the contract needs {shown}"
+
+
+def check_frames(name: str, values: np.ndarray) -> None:
+    """Refuse an array of frames (time first) for key ``name`` that is not numeric, has another
+    per-frame shape than the contract's (:data:`FRAME_SHAPES`) or holds NaN / inf.
+
+    Raises:
+        ValueError: naming the key (and the first step with a non-finite value); the caller
+            adds where it came from.
+
+    Example:
+        >>> check_frames("obs/ego", np.zeros((2, 12)))
+        >>> check_frames("obs/ego", np.array([["a"] * 12]))
+        Traceback (most recent call last):
+        ...
+        ValueError: obs/ego holds <U1 values; it must be numeric (stored as float32)
+        >>> check_frames("obs/ego", np.array([[0.0] * 12, [np.nan] * 12]))
         Traceback (most recent call last):
         ...
         ValueError: obs/ego holds NaN or inf (first at step 1); every float of a frame must be finite
     """
     a = np.asarray(values)
+    if a.dtype.kind not in "biuf":
+        stored = STORED_DTYPES.get(name)
+        raise ValueError(f"{name} holds {a.dtype} values; it must be numeric"
+                         + (f" (stored as {stored})" if stored is not None else ""))
+    if a.ndim and (why := shape_error(name, a.shape[1:])):
+        raise ValueError(why)
     if a.dtype.kind != "f" or not a.size or np.isfinite(a).all():
         return
     rows = np.isfinite(a.reshape(a.shape[0], -1)).all(axis=1) if a.ndim else np.array([False])

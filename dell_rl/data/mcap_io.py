@@ -198,7 +198,7 @@ def import_mcap(src: str | os.PathLike, storage_dir: str | os.PathLike) -> TaskS
                     row = read_npz(message.data, where)
                     for k, v in row.items():
                         try:
-                            keys.check_finite(k, v[None])
+                            keys.check_frames(k, v[None])
                         except ValueError as err:
                             raise StorageError(f"{where}: {err}") from None
                     episodes.setdefault(int(row[keys.EPISODE]), []).append(row)

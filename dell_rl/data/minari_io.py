@@ -137,12 +137,6 @@ REQUIRED = ("obs/bev", "obs/objects", "obs/ego", "expert/waypoints", "expert/tar
 _STEP_KEYS = ("action", "next/reward", "next/terminated", "next/truncated")  # exactly T entries
 _NEXT = {"next/reward": "rewards", "next/terminated": "terminations", "next/truncated": "truncations"}
 _DTYPES = keys.STORED_DTYPES
-#: fixed per-frame dimensions of the contract (None: set by the observation config)
-_FRAME_SHAPES = {"obs/bev": (len(keys.BEV_CHANNELS), None, None), "obs/objects": (None, len(keys.OBJECT_FEATURES)),
-                 "obs/ego": (len(keys.EGO_FEATURES),), "expert/waypoints": (keys.NUM_WAYPOINTS, 2),
-                 "expert/target_speed": (), "expert/action": (2,), "action": (2,),
-                 "aux/boxes": (None, len(keys.BOX_FEATURES)), "aux/boxes_mask": (None,), "aux/bev_semantic": (None, None),
-                 keys.SOURCE: (), keys.ROUND: (), keys.STEP: ()}
 _FILLED = (keys.TASK, keys.EPISODE)  # never read: from the ability and the episode group
 _META_KEPT_BY_CREATE = ("env_config", "config_hash", "target_frames")
 _META_NOT_RESTORED = {"format", "contract_version", "package_version", "torchrl_version", "ability", "task",
@@ -324,14 +318,12 @@ def _check_episode(path: Path, name: str, group, mapping: dict[str, str], record
             expect = f"{length} (one per step)" + ("" if k in _STEP_KEYS else f" or {length + 1} (with the final one)")
             raise StorageError(f"{where}: '{hp}' ({k}) has {n} entries, expected {expect}: the episode has "
                                f"{length} steps (from {by}); fix the episode or map {k} to another path with key_map")
-        want = _FRAME_SHAPES.get(k)
         have = tuple(data.shape[1:])
         if k in _NEXT and have in ((), (1,)):
             continue
-        if want is not None and (len(have) != len(want) or any(w not in (None, h) for w, h in zip(want, have, strict=True))):
-            shown = tuple("*" if w is None else w for w in want)
-            raise StorageError(f"{where}: '{hp}' ({k}) has per-step shape {list(have)}, the contract needs "
-                               f"{list(shown)} (see dell_rl.data.keys); map {k} to the right path with key_map")
+        if why := keys.shape_error(k, have):
+            raise StorageError(f"{where}: '{hp}': {why} (see dell_rl.data.keys); map {k} to the right path "
+                               "with key_map")
     match = _EPISODE.match(name)
     episode = int(match.group(1))
     if record is not None:
@@ -346,7 +338,7 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
     for k, (hp, data) in ep.sources.items():
         a = np.asarray(data[:n])
         try:
-            keys.check_finite(k, a)
+            keys.check_frames(k, a)
         except ValueError as err:
             raise StorageError(f"{path}: {ep.name}: '{hp}': {err}") from None
         dtype = _DTYPES.get(k)

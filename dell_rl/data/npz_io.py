@@ -81,7 +81,7 @@ def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, abili
         n = next(iter(lengths.values()))
         try:
             for name, a in arrays.items():
-                keys.check_finite(name, a)
+                keys.check_frames(name, a)
             arrays["obs/bev"] = keys.encode_bev(arrays["obs/bev"])
             keys.check_target_speed(arrays["expert/target_speed"])
         except ValueError as err:

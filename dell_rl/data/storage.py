@@ -469,11 +469,14 @@ def read_meta(root: str | os.PathLike) -> dict:
             "(a directory of tasks holds one sub-directory per ability)"
         )
     try:
-        meta = json.loads(path.read_text())
+        meta = json.loads(path.read_text(), parse_constant=_refuse_constant)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        empty = " (empty)" if not path.stat().st_size else ""
         raise StorageError(
-            f"{path} is truncated or corrupted ({err}); delete {root} and collect the task again"
+            f"{path} is truncated or corrupted{empty} ({err}); delete {root} and collect the task again"
         ) from None
+    except ValueError as err:  # NaN / Infinity
+        raise StorageError(f"{path} is corrupted ({err}); delete {root} and collect the task again") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise StorageError(f"{path} is not a dell-rl task storage record; delete {root} and collect again")
     version = meta.get("contract_version")
@@ -486,9 +489,32 @@ def read_meta(root: str | os.PathLike) -> dict:
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
         raise StorageError(f"{path} lacks fields {missing}; it is corrupted: delete {root} and collect again")
+    wrong = [k for k, kind in _FIELD_TYPES.items() if k in meta and not _is(meta[k], kind)]
+    if wrong or meta["frames"] > meta["capacity"]:
+        what = f"fields of the wrong type: {', '.join(f'{k}={meta[k]!r}' for k in wrong)}" if wrong else \
+            f"{meta['frames']} frames for a capacity of {meta['capacity']}"
+        raise StorageError(f"{path} has {what}; it is corrupted: delete {root} and collect again")
     if len(meta["episode_ids"]) != meta["episodes"] or sum(meta["episode_lengths"]) != meta["frames"]:
         raise StorageError(f"{path} is inconsistent (episodes/frames do not add up); delete {root} and collect again")
     return meta
+
+
+#: meta.json fields and their JSON types ("int": a non-negative integer; "ints": a list of them)
+_FIELD_TYPES = {"ability": "str", "task": "int", "capacity": "int", "frames": "int", "episodes": "int",
+                "episode_ids": "ints", "episode_lengths": "ints", "seeds": "list", "next_route": "int",
+                "rounds": "list", "keys": "dict"}
+
+
+def _is(value, kind: str) -> bool:
+    def count(v):
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    return {"str": isinstance(value, str), "int": count(value), "list": isinstance(value, list),
+            "ints": isinstance(value, list) and all(map(count, value)), "dict": isinstance(value, dict)}[kind]
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"it holds {name}, which is not a number")
 
 
 def _check_files(sdir: Path, meta: dict) -> None:

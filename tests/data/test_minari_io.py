@@ -289,7 +289,7 @@ class TestErrors:
 
     def test_contract_shape(self, tmp_path):
         ds = minari_dataset(tmp_path, **{"observations/ego": np.zeros((5, 8), np.float32)}, episodes=((0, 4, None),))
-        self.import_fails(ds, tmp_path, r"'observations/ego' \(obs/ego\) has per-step shape \[8\], the contract needs \[12\]")
+        self.import_fails(ds, tmp_path, r"'observations/ego': obs/ego has per-frame shape \[8\], the contract needs \[12\]")
 
     def test_class_index_target_speed_of_contract_v2(self, tmp_path):
         ds = minari_dataset(tmp_path, **{"infos/expert/target_speed": np.full(5, 3, np.int64)}, episodes=((0, 4, None),))
