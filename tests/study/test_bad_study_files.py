@@ -1,0 +1,75 @@
+"""Bad files into the study readers (a run's results.json, a YAML config): truncated, empty,
+wrong dtype, wrong shape, NaN / inf -> a clear error naming the file, nothing written."""
+
+import json
+
+import pytest
+import yaml
+
+from dell_rl.study.config import config_path, load_config
+from dell_rl.study.protocol import run_lifelong
+from dell_rl.study.report import write_report
+
+FAULTS = ("truncated", "empty", "wrong dtype", "wrong shape", "nan")
+RESULTS = {"strategy": "finetune", "seed": 0, "abilities": ["Merge", "TSign"],
+           "sr_matrix": [[80.0, 20.0], [40.0, 60.0]], "stages": [{}, {}], "metrics": {"FR": 50.0}}
+
+
+def _bad_results(fault: str) -> tuple[str, str]:
+    text = json.dumps(RESULTS)
+    return {
+        "truncated": (text[: len(text) // 2], "is truncated or not valid JSON"),
+        "empty": ("", "is empty"),
+        "wrong dtype": (text.replace("[80.0, 20.0]", '["80", "20"]'), "sr_matrix must be a list of rows of numbers"),
+        "wrong shape": (text.replace("[80.0, 20.0]", "[80.0]"), "one column per ability"),
+        "nan": (text.replace("80.0", "NaN"), "it holds NaN, not a number"),
+    }[fault]
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_bad_results_file_is_named_and_no_report_is_written(fault, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    text, match = _bad_results(fault)
+    (run / "results.json").write_text(text)
+    with pytest.raises(ValueError, match=rf"{run / 'results.json'}.*{match}"):
+        write_report([run], tmp_path / "report")
+    assert not (tmp_path / "report").exists()
+
+
+def _bad_config(fault: str) -> tuple[str, str]:
+    values = yaml.safe_load(config_path("tiny").read_text())
+    text = yaml.safe_dump(values)
+    edit = {"wrong dtype": ("lr", "fast"), "wrong shape": ("eval", [1, 2]), "nan": ("lr", float("nan"))}
+    if fault in edit:
+        key, value = edit[fault]
+        section = values["train"] if key == "lr" else values
+        section[key] = value
+        text = yaml.safe_dump(values)
+    return {
+        "truncated": (text[: text.index("train:") + 20] + " [0.1", "is not valid YAML"),
+        "empty": ("", "is empty; give its sections"),
+        "wrong dtype": (text, r"train\.lr must be a number, got 'fast' \(str\)"),
+        "wrong shape": (text, "eval must be a mapping, got list"),
+        "nan": (text, r"train\.lr must be a finite number"),
+    }[fault]
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_a_bad_config_is_named_and_nothing_is_written(fault, tmp_path):
+    path = tmp_path / "study.yaml"
+    text, match = _bad_config(fault)
+    path.write_text(text)
+    with pytest.raises(ValueError, match=rf"{path}.*{match}"):
+        load_config(path)
+    with pytest.raises(ValueError, match=str(path)):
+        run_lifelong(path, "finetune", 0, tmp_path / "run", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.yaml"]
+
+
+def test_a_config_cannot_run_code(tmp_path):
+    path = tmp_path / "study.yaml"
+    path.write_text(f"train: !!python/object/apply:os.system ['touch {tmp_path / 'pwned'}']\n")
+    with pytest.raises(ValueError, match=rf"config file {path} is not valid YAML.*python/object/apply"):
+        load_config(path)
+    assert not (tmp_path / "pwned").exists()
