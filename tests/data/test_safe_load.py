@@ -13,7 +13,7 @@ from crafted_files import WritesAFile, npz_bytes
 from storage_frames import contract_storage
 from tensordict import NonTensorData, TensorDict
 
-from dell_rl.data import mcap_io, npz_io, safe_load
+from dell_rl.data import atomic, keys, mcap_io, npz_io, safe_load, sections
 from dell_rl.data.mcap_io import export_mcap, import_mcap
 from dell_rl.data.npz_io import export_npz, import_npz
 from dell_rl.data.safe_load import UnreadableFileError, UnsafeFileError, check_plain, load_tensors
@@ -91,7 +91,7 @@ def test_npz_export_import_still_round_trips(tmp_path):
     assert torch.equal(back[:]["obs", "ego"], st[:]["obs", "ego"])
 
 
-@pytest.mark.parametrize("module", [safe_load, npz_io])
+@pytest.mark.parametrize("module", [safe_load, npz_io, mcap_io, atomic, keys, sections])
 def test_doctests(module):
     result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
     assert result.attempted and not result.failed
