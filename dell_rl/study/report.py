@@ -47,6 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from dell_rl.data.atomic import atomic_write
+from dell_rl.data.npz_io import read_npz
+from dell_rl.data.storage import StorageError
 from dell_rl.study.statistics import format_mean_ci, mean_ci
 
 __all__ = [
@@ -540,10 +542,13 @@ def _plot_tsne(group: _Group, plots: Path, max_points: int, perplexity: float,
     run, path, why = _artifact(group, "fks_samples")
     if path is None:
         return None, why
-    with np.load(path) as z:
-        if "features" not in z or "ability" not in z:
-            return None, f"{path} lacks 'features' / 'ability' arrays"
-        features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"])
+    try:
+        z = read_npz(path)  # numeric arrays only: a pickled one is refused, not run
+    except StorageError as err:
+        return None, str(err)
+    if "features" not in z or "ability" not in z:
+        return None, f"{path} lacks 'features' / 'ability' arrays"
+    features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"])
     features = features.reshape(len(features), -1)
     if len(features) != len(ability):
         return None, f"{path}: {len(features)} features but {len(ability)} ability labels"
@@ -576,12 +581,15 @@ def _plot_anchors(group: _Group, plots: Path) -> tuple[Path | None, str]:
     run, path, why = _artifact(group, "trajectory_anchors")
     if path is None:
         return None, why
-    with np.load(path) as z:
-        stages = sorted((int(k.split("_", 1)[1]), k) for k in z.files if re.fullmatch(r"stage_\d+", k))
-        if not stages:
-            return None, f"{path} holds no stage_<i> arrays"
-        last, key = stages[-1]
-        anchors = np.asarray(z[key], dtype=float)
+    try:
+        z = read_npz(path)
+    except StorageError as err:
+        return None, str(err)
+    stages = sorted((int(k.split("_", 1)[1]), k) for k in z if re.fullmatch(r"stage_\d+", k))
+    if not stages:
+        return None, f"{path} holds no stage_<i> arrays"
+    last, key = stages[-1]
+    anchors = np.asarray(z[key], dtype=float)
     if anchors.ndim != 3 or anchors.shape[-1] != 2:
         return None, f"{path}: {key} has shape {anchors.shape}, expected [K, T, 2]"
     fig = _figure(5, 6)

@@ -3,8 +3,10 @@ wrong dtype, wrong shape, NaN / inf -> a clear error naming the file, nothing wr
 
 import json
 
+import numpy as np
 import pytest
 import yaml
+from crafted_files import npz_bytes
 
 from dell_rl.study.config import config_path, load_config
 from dell_rl.study.protocol import run_lifelong
@@ -65,6 +67,18 @@ def test_a_bad_config_is_named_and_nothing_is_written(fault, tmp_path):
     with pytest.raises(ValueError, match=str(path)):
         run_lifelong(path, "finetune", 0, tmp_path / "run", progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.yaml"]
+
+
+def test_crafted_report_artifacts_are_skipped_with_the_reason_and_run_nothing(tmp_path):
+    run, marker = tmp_path / "run", tmp_path / "pwned"
+    run.mkdir()
+    artifacts = {"fks_samples": "fks_samples.npz", "trajectory_anchors": "trajectory_anchors.npz"}
+    (run / "results.json").write_text(json.dumps({**RESULTS, "strategy": "dell", "artifacts": artifacts}))
+    for name in artifacts.values():
+        (run / name).write_bytes(npz_bytes(marker, stage_0=np.zeros((2, 10, 2))))
+    text = write_report([run], tmp_path / "report").read_text()
+    assert text.count("holds pickled (object) arrays; reading them could run code") == 2
+    assert not marker.exists()
 
 
 def test_a_config_cannot_run_code(tmp_path):
