@@ -548,7 +548,12 @@ def _plot_tsne(group: _Group, plots: Path, max_points: int, perplexity: float,
         return None, str(err)
     if "features" not in z or "ability" not in z:
         return None, f"{path} lacks 'features' / 'ability' arrays"
-    features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"])
+    try:
+        features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"], dtype=np.int64)
+    except (TypeError, ValueError) as err:
+        return None, f"{path} holds non-numeric 'features' / 'ability' ({err})"
+    if not np.isfinite(features).all():
+        return None, f"{path} holds NaN or inf features"
     features = features.reshape(len(features), -1)
     if len(features) != len(ability):
         return None, f"{path}: {len(features)} features but {len(ability)} ability labels"
@@ -589,9 +594,14 @@ def _plot_anchors(group: _Group, plots: Path) -> tuple[Path | None, str]:
     if not stages:
         return None, f"{path} holds no stage_<i> arrays"
     last, key = stages[-1]
-    anchors = np.asarray(z[key], dtype=float)
+    try:
+        anchors = np.asarray(z[key], dtype=float)
+    except (TypeError, ValueError) as err:
+        return None, f"{path}: '{key}' is not numeric ({err})"
     if anchors.ndim != 3 or anchors.shape[-1] != 2:
         return None, f"{path}: {key} has shape {anchors.shape}, expected [K, T, 2]"
+    if not np.isfinite(anchors).all():
+        return None, f"{path}: {key} holds NaN or inf"
     fig = _figure(5, 6)
     ax = fig.add_subplot()
     for a in anchors:  # ego frame: x forward (up the page), y left (to the left)

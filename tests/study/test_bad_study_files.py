@@ -2,6 +2,7 @@
 wrong dtype, wrong shape, NaN / inf -> a clear error naming the file, nothing written."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -14,7 +15,9 @@ from dell_rl.study.report import write_report
 
 FAULTS = ("truncated", "empty", "wrong dtype", "wrong shape", "nan")
 RESULTS = {"strategy": "finetune", "seed": 0, "abilities": ["Merge", "TSign"],
-           "sr_matrix": [[80.0, 20.0], [40.0, 60.0]], "stages": [{}, {}], "metrics": {"FR": 50.0}}
+           "sr_matrix": [[80.0, 20.0], [40.0, 60.0]], "metrics": {"FR": 50.0},
+           "stages": [{"after_task": a, "index": i, "driving_score": 70.0, "success_rate": 50.0,
+                       "multi_ability_success_rate": 50.0} for i, a in enumerate(["Merge", "TSign"])]}
 
 
 def _bad_results(fault: str) -> tuple[str, str]:
@@ -69,15 +72,39 @@ def test_a_bad_config_is_named_and_nothing_is_written(fault, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.yaml"]
 
 
-def test_crafted_report_artifacts_are_skipped_with_the_reason_and_run_nothing(tmp_path):
+def _bad_artifacts(run, fault, marker):
+    """fks_samples.npz and trajectory_anchors.npz of a DeLL run, with ``fault``."""
+    fks = {"features": np.zeros((8, 4), np.float32), "ability": np.zeros(8, np.int64)}
+    anchors = {"stage_0": np.zeros((3, 10, 2))}
+    if fault == "wrong dtype":
+        fks["features"], anchors["stage_0"] = np.full((8, 4), "x"), np.full((3, 10, 2), "x")
+    elif fault == "wrong shape":
+        fks["ability"], anchors["stage_0"] = np.zeros(5, np.int64), np.zeros((3, 10, 3))
+    elif fault == "nan":
+        fks["features"][2, 1] = anchors["stage_0"][0, 0, 0] = np.nan
+    for name, arrays in (("fks_samples.npz", fks), ("trajectory_anchors.npz", anchors)):
+        if fault == "crafted pickle":
+            (run / name).write_bytes(npz_bytes(marker, **arrays))
+        else:
+            np.savez(run / name, **arrays)
+            if fault in ("truncated", "empty"):
+                raw = (run / name).read_bytes()
+                (run / name).write_bytes(b"" if fault == "empty" else raw[: len(raw) // 2])
+    return {"truncated": "is truncated or not an .npz file", "empty": "is empty",
+            "wrong dtype": "non-numeric|is not numeric", "wrong shape": "but 5 ability labels|expected",
+            "nan": "holds NaN or inf", "crafted pickle": "holds pickled \\(object\\) arrays"}[fault]
+
+
+@pytest.mark.parametrize("fault", [*FAULTS, "crafted pickle"])
+def test_a_bad_report_artifact_skips_its_plot_with_the_reason(fault, tmp_path):
     run, marker = tmp_path / "run", tmp_path / "pwned"
     run.mkdir()
     artifacts = {"fks_samples": "fks_samples.npz", "trajectory_anchors": "trajectory_anchors.npz"}
     (run / "results.json").write_text(json.dumps({**RESULTS, "strategy": "dell", "artifacts": artifacts}))
-    for name in artifacts.values():
-        (run / name).write_bytes(npz_bytes(marker, stage_0=np.zeros((2, 10, 2))))
+    match = _bad_artifacts(run, fault, marker)
     text = write_report([run], tmp_path / "report").read_text()
-    assert text.count("holds pickled (object) arrays; reading them could run code") == 2
+    for name in artifacts.values():
+        assert re.search(rf"Skipped for dell: {run / name}:? .*({match})", text), (name, text[-1500:])
     assert not marker.exists()
 
 
