@@ -59,8 +59,8 @@ from dell_rl.data import keys
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import CONTRACT_VERSION
 
-__all__ = ["TaskStorage", "StorageError", "building", "check_new_storage", "read_meta", "write_json_atomic", "disk_usage", "frames_schema",
-           "FORMAT", "META_FILE", "STORAGE_DIR"]
+__all__ = ["TaskStorage", "StorageError", "building", "check_new_storage", "read_meta", "write_json_atomic",
+           "disk_usage", "frames_schema", "FORMAT", "META_FILE", "STORAGE_DIR"]
 
 FORMAT = "dell-rl task storage"
 META_FILE = "meta.json"
@@ -533,6 +533,12 @@ def _check_files(sdir: Path, meta: dict) -> None:
             )
     for name, spec in meta["keys"].items():
         path = sdir.joinpath(*name.split("/")).with_name(name.split("/")[-1] + ".memmap")
+        dtype = getattr(torch, str(spec.get("dtype")) if isinstance(spec, dict) else "", None)
+        shape = spec.get("shape") if isinstance(spec, dict) else None
+        if not isinstance(dtype, torch.dtype) or not isinstance(shape, list) or not all(
+                isinstance(d, int) and d >= 0 for d in shape):
+            raise StorageError(f"{sdir.parent / META_FILE} lists key {name} as {spec!r}, not a dtype and a shape; "
+                               f"it is corrupted: delete {sdir.parent} and collect again")
         itemsize = torch.empty((), dtype=getattr(torch, spec["dtype"])).element_size()
         want = meta["capacity"] * int(np.prod(spec["shape"], dtype=np.int64)) * itemsize
         if not path.is_file():

@@ -265,4 +265,3 @@ def load_config(name: str | Path | Mapping[str, Any]) -> StudyConfig:
         return StudyConfig.from_dict(values, name=path.stem)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
-

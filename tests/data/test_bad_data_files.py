@@ -158,3 +158,13 @@ def test_a_bad_import_file_is_named_and_nothing_is_written(reader, fault, source
     with pytest.raises(StorageError, match=rf"{path}.*({match})"):
         read(dest)
     assert not dest.exists() and (not dest.parent.exists() or not any(dest.parent.iterdir()))
+
+
+def test_a_listed_key_of_an_unknown_dtype_is_named(tmp_path):
+    root = tmp_path / "Merge"
+    contract_storage(root)
+    meta = json.loads((root / META_FILE).read_text())
+    meta["keys"]["obs/ego"]["dtype"] = "float99"
+    (root / META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(StorageError, match=r"meta\.json lists key obs/ego as .*float99.*not a dtype and a shape"):
+        TaskStorage.open(root)
