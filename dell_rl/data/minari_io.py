@@ -117,7 +117,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
-from dell_rl.data.storage import StorageError, TaskStorage, building
+from dell_rl.data.storage import StorageError, TaskStorage, building, check_new_storage
 
 __all__ = ["import_minari", "export_minari", "DEFAULT_KEY_MAP", "COLLECTOR_KEY_MAP", "REQUIRED", "MAIN_FILE",
            "METADATA_FILE", "MINARI_VERSION"]
@@ -163,12 +163,6 @@ REQUIRED = ("obs/bev", "obs/objects", "obs/ego", "expert/waypoints", "expert/tar
 _STEP_KEYS = ("action", "next/reward", "next/terminated", "next/truncated")  # exactly T entries
 _NEXT = {"next/reward": "rewards", "next/terminated": "terminations", "next/truncated": "truncations"}
 _DTYPES = keys.STORED_DTYPES
-#: fixed per-frame dimensions of the contract (None: set by the observation config)
-_FRAME_SHAPES = {"obs/bev": (len(keys.BEV_CHANNELS), None, None), "obs/objects": (None, len(keys.OBJECT_FEATURES)),
-                 "obs/ego": (len(keys.EGO_FEATURES),), "expert/waypoints": (keys.NUM_WAYPOINTS, 2),
-                 "expert/target_speed": (), "expert/action": (2,), "action": (2,),
-                 "aux/boxes": (None, len(keys.BOX_FEATURES)), "aux/boxes_mask": (None,), "aux/bev_semantic": (None, None),
-                 keys.SOURCE: (), keys.ROUND: (), keys.STEP: (), keys.EPISODE: ()}
 _FILLED = (keys.TASK,)  # never read: from the ability
 _META_KEPT_BY_CREATE = ("env_config", "config_hash", "target_frames")
 _META_NOT_RESTORED = {"format", "contract_version", "package_version", "torchrl_version", "ability", "task",
@@ -344,14 +338,12 @@ def _check_episode(path: Path, name: str, group, mapping: dict[str, str], record
             expect = f"{length} (one per step)" + ("" if k in _STEP_KEYS else f" or {length + 1} (with the final one)")
             raise StorageError(f"{where}: '{hp}' ({k}) has {n} entries, expected {expect}: the episode has "
                                f"{length} steps (from {by}); fix the episode or map {k} to another path with key_map")
-        want = _FRAME_SHAPES.get(k)
         have = tuple(data.shape[1:])
         if k in _NEXT and have in ((), (1,)):
             continue
-        if want is not None and (len(have) != len(want) or any(w not in (None, h) for w, h in zip(want, have, strict=True))):
-            shown = tuple("*" if w is None else w for w in want)
-            raise StorageError(f"{where}: '{hp}' ({k}) has per-step shape {list(have)}, the contract needs "
-                               f"{list(shown)} (see dell_rl.data.keys); map {k} to the right path with key_map")
+        if why := keys.shape_error(k, have):
+            raise StorageError(f"{where}: '{hp}': {why} (see dell_rl.data.keys); map {k} to the right path "
+                               "with key_map")
     episode = int(_EPISODE.match(name).group(1))
     if keys.EPISODE in found:
         hp, data = found[keys.EPISODE]
@@ -371,6 +363,10 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
     fields: dict[str, torch.Tensor] = {}
     for k, (hp, data) in ep.sources.items():
         a = np.asarray(data[:n])
+        try:
+            keys.check_frames(k, a)
+        except ValueError as err:
+            raise StorageError(f"{path}: {ep.name}: '{hp}': {err}") from None
         dtype = _DTYPES.get(k)
         if k in ("obs/bev", "expert/target_speed"):
             try:
@@ -441,9 +437,7 @@ def import_minari(src: str | os.PathLike, storage_dir: str | os.PathLike, abilit
     h5py = _h5py()
     src = Path(src)
     path = _main_file(src)
-    storage_dir = Path(storage_dir)
-    if storage_dir.exists() and (not storage_dir.is_dir() or any(storage_dir.iterdir())):
-        raise StorageError(f"{storage_dir} already exists and is not empty; delete it or choose another STORAGE_DIR")
+    storage_dir = check_new_storage(storage_dir)
     if not h5py.is_hdf5(path):
         raise StorageError(f"{path} is not an HDF5 file; a Minari dataset keeps its episodes in "
                            f"data/{MAIN_FILE} (export one with `dell data export-minari`)")

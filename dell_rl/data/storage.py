@@ -16,9 +16,11 @@ killed at any point leaves a storage that opens with the episodes of its last co
 resumed collection overwrites the partial rows.
 
 Opening checks ``meta.json`` (present, valid JSON, this key-contract version, the fields it
-needs), the memmap files (present, of the size their shape needs) and that the episode ids in
-the rows agree with ``meta.json``; any failure raises :class:`StorageError` naming the file and
-what to do.
+needs), the memmap files (present, of the size their shape needs, only ``.memmap`` files and
+``meta.json`` records: a pickled field, which torchrl would unpickle, is refused before anything
+is loaded), that the loaded columns have the dtypes and shapes ``meta.json`` lists, that the
+committed rows of float columns are finite, and that the episode ids in the rows agree with
+``meta.json``; any failure raises :class:`StorageError` naming the file and what to do.
 
 Example:
     >>> import tempfile, torch
@@ -38,6 +40,7 @@ Example:
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -56,13 +59,14 @@ from dell_rl.data import keys
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import CONTRACT_VERSION
 
-__all__ = ["TaskStorage", "StorageError", "read_meta", "write_json_atomic", "disk_usage", "frames_schema",
-           "FORMAT", "META_FILE", "STORAGE_DIR"]
+__all__ = ["TaskStorage", "StorageError", "building", "check_new_storage", "read_meta", "write_json_atomic",
+           "disk_usage", "frames_schema", "FORMAT", "META_FILE", "STORAGE_DIR"]
 
 FORMAT = "dell-rl task storage"
 META_FILE = "meta.json"
 STORAGE_DIR = "storage"
 _TORCHRL_META = "storage_metadata.json"  # torchrl's own checkpoint record (its "len")
+_BUILD_SUFFIX = ".build"  # building(): the temporary sibling a storage is built in
 _REQUIRED = ("format", "contract_version", "ability", "task", "capacity", "frames", "episodes",
              "episode_ids", "episode_lengths", "seeds", "next_route", "rounds")
 
@@ -96,7 +100,9 @@ def _package_version() -> str | None:
 def building(root: str | os.PathLike) -> Iterator[Path]:
     """A temporary sibling directory to build a new task storage (or any directory) in: renamed
     to ``root`` when the block ends, removed when it raises, so ``root`` is complete or absent.
-    ``root`` may exist as an empty directory.
+    ``root`` may exist as an empty directory. A build killed before it ended (SIGKILL, power
+    loss) leaves its hidden ``.<name>.*.build`` sibling, which :meth:`TaskStorage.open` refuses
+    and the next build of ``root`` removes.
 
     Example:
         >>> import tempfile
@@ -109,13 +115,24 @@ def building(root: str | os.PathLike) -> Iterator[Path]:
     """
     root = Path(root)
     root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".build", dir=root.parent))
+    for stale in root.parent.glob(f".{glob.escape(root.name)}.*{_BUILD_SUFFIX}"):
+        shutil.rmtree(stale, ignore_errors=True)  # left by a killed build of the same root
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=_BUILD_SUFFIX, dir=root.parent))
     try:
         yield tmp
         os.replace(tmp, root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def check_new_storage(root: str | os.PathLike) -> Path:
+    """``root`` as a :class:`~pathlib.Path` if a new storage may be built there (absent or an
+    empty directory); raises :class:`StorageError` otherwise, before any input is read."""
+    root = Path(root)
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise StorageError(f"{root} already exists and is not empty; delete it or choose another STORAGE_DIR")
+    return root
 
 
 class TaskStorage:
@@ -222,6 +239,14 @@ class TaskStorage:
                     f"cannot load the memmap storage {sdir} ({type(err).__name__}: {err}); it is "
                     "corrupted: delete the task directory and collect it again"
                 ) from err
+            loaded, listed = _schema(storage.get(slice(0, 1))), meta["keys"]
+            if loaded != listed:
+                diff = "; ".join(f"{k}: stored {loaded.get(k)}, listed {listed.get(k)}"
+                                 for k in sorted(set(loaded) | set(listed)) if loaded.get(k) != listed.get(k))
+                raise StorageError(
+                    f"the columns stored in {sdir} disagree with {root / META_FILE} ({diff}); the "
+                    "storage is corrupted: delete the task directory and collect it again"
+                )
             ids = storage.get(slice(0, meta["frames"])).get(keys.EPISODE, None)
             if ids is None:
                 raise StorageError(f"{sdir} has no '{keys.EPISODE}' column; collect the task again")
@@ -431,6 +456,11 @@ def read_meta(root: str | os.PathLike) -> dict:
     """``meta.json`` of a task storage, checked; raises :class:`StorageError` with the fix."""
     root = Path(root)
     path = root / META_FILE
+    if root.name.startswith(".") and root.name.endswith(_BUILD_SUFFIX):
+        raise StorageError(
+            f"{root} is the unfinished build of a task storage (an import or copy that was killed "
+            "before it ended); delete it and run the import again"
+        )
     if not root.is_dir():
         raise StorageError(f"no task storage at {root} (not a directory); collect one with `dell collect`")
     if not path.is_file():
@@ -439,11 +469,14 @@ def read_meta(root: str | os.PathLike) -> dict:
             "(a directory of tasks holds one sub-directory per ability)"
         )
     try:
-        meta = json.loads(path.read_text())
+        meta = json.loads(path.read_text(), parse_constant=_refuse_constant)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        empty = " (empty)" if not path.stat().st_size else ""
         raise StorageError(
-            f"{path} is truncated or corrupted ({err}); delete {root} and collect the task again"
+            f"{path} is truncated or corrupted{empty} ({err}); delete {root} and collect the task again"
         ) from None
+    except ValueError as err:  # NaN / Infinity
+        raise StorageError(f"{path} is corrupted ({err}); delete {root} and collect the task again") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise StorageError(f"{path} is not a dell-rl task storage record; delete {root} and collect again")
     version = meta.get("contract_version")
@@ -456,17 +489,56 @@ def read_meta(root: str | os.PathLike) -> dict:
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
         raise StorageError(f"{path} lacks fields {missing}; it is corrupted: delete {root} and collect again")
+    wrong = [k for k, kind in _FIELD_TYPES.items() if k in meta and not _is(meta[k], kind)]
+    if wrong or meta["frames"] > meta["capacity"]:
+        what = f"fields of the wrong type: {', '.join(f'{k}={meta[k]!r}' for k in wrong)}" if wrong else \
+            f"{meta['frames']} frames for a capacity of {meta['capacity']}"
+        raise StorageError(f"{path} has {what}; it is corrupted: delete {root} and collect again")
     if len(meta["episode_ids"]) != meta["episodes"] or sum(meta["episode_lengths"]) != meta["frames"]:
         raise StorageError(f"{path} is inconsistent (episodes/frames do not add up); delete {root} and collect again")
     return meta
 
 
+#: meta.json fields and their JSON types ("int": a non-negative integer; "ints": a list of them)
+_FIELD_TYPES = {"ability": "str", "task": "int", "capacity": "int", "frames": "int", "episodes": "int",
+                "episode_ids": "ints", "episode_lengths": "ints", "seeds": "list", "next_route": "int",
+                "rounds": "list", "keys": "dict"}
+
+
+def _is(value, kind: str) -> bool:
+    def count(v):
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    return {"str": isinstance(value, str), "int": count(value), "list": isinstance(value, list),
+            "ints": isinstance(value, list) and all(map(count, value)), "dict": isinstance(value, dict)}[kind]
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"it holds {name}, which is not a number")
+
+
 def _check_files(sdir: Path, meta: dict) -> None:
-    """Every memmap file of ``meta["keys"]`` exists with the size its shape needs."""
+    """Only memmap files and records below ``sdir`` (nothing that loading would unpickle);
+    every memmap file of ``meta["keys"]`` exists with the size its shape needs and holds finite
+    values in its committed rows."""
     if not (sdir / "meta.json").is_file():
         raise StorageError(f"{sdir / 'meta.json'} is missing; the storage is corrupted: collect the task again")
+    for path in sorted(sdir.rglob("*")):
+        if path.is_file() and path.suffix != ".memmap" and path.name != "meta.json" and path != sdir / _TORCHRL_META:
+            raise StorageError(
+                f"{path} is not part of a dell-rl task storage (it holds only .memmap files and "
+                "meta.json records; a pickled field there would run code when the storage is "
+                f"loaded, so it is not loaded): delete {sdir.parent} and collect the task again, or "
+                "get the storage from a source you trust"
+            )
     for name, spec in meta["keys"].items():
         path = sdir.joinpath(*name.split("/")).with_name(name.split("/")[-1] + ".memmap")
+        dtype = getattr(torch, str(spec.get("dtype")) if isinstance(spec, dict) else "", None)
+        shape = spec.get("shape") if isinstance(spec, dict) else None
+        if not isinstance(dtype, torch.dtype) or not isinstance(shape, list) or not all(
+                isinstance(d, int) and d >= 0 for d in shape):
+            raise StorageError(f"{sdir.parent / META_FILE} lists key {name} as {spec!r}, not a dtype and a shape; "
+                               f"it is corrupted: delete {sdir.parent} and collect again")
         itemsize = torch.empty((), dtype=getattr(torch, spec["dtype"])).element_size()
         want = meta["capacity"] * int(np.prod(spec["shape"], dtype=np.int64)) * itemsize
         if not path.is_file():
@@ -475,6 +547,29 @@ def _check_files(sdir: Path, meta: dict) -> None:
         if size < want:
             raise StorageError(
                 f"{path} is truncated ({size} of {want} bytes); delete {sdir.parent} and collect the task again"
+            )
+        if spec["dtype"] in _FLOATS:
+            _check_finite(path, np.dtype(spec["dtype"]), tuple(spec["shape"]), meta, sdir.parent)
+
+
+_FLOATS = ("float16", "float32", "float64")
+
+
+def _check_finite(path: Path, dtype: np.dtype, shape: tuple, meta: dict, root: Path, chunk: int = 65536) -> None:
+    """Raise :class:`StorageError` at the first committed row of ``path`` with a NaN or inf
+    (read in chunks of rows: float columns are small next to the uint8 BEV, which is skipped)."""
+    frames = int(meta["frames"])
+    if not frames:
+        return
+    data = np.memmap(path, dtype=dtype, mode="r", shape=(int(meta["capacity"]), *shape))
+    for start in range(0, frames, chunk):
+        rows = np.asarray(data[start:min(start + chunk, frames)]).reshape(-1, max(1, int(np.prod(shape))))
+        bad = ~np.isfinite(rows).all(axis=1)
+        if bad.any():
+            row = start + int(np.argmax(bad))
+            raise StorageError(
+                f"{path} holds NaN or inf values (first at row {row}); the storage is corrupted: "
+                f"delete {root} and collect the task again"
             )
 
 

@@ -28,7 +28,6 @@ A run killed at any point (mid-epoch, mid-evaluation) and resumed ends with the 
 from __future__ import annotations
 
 import copy
-import io
 import json
 import logging
 from collections.abc import Sequence
@@ -104,16 +103,28 @@ def model_for(cfg: StudyConfig, strategy: Strategy, seed: int) -> BaselineModel:
     return make_model(model_cfg, cfg.data.observation)
 
 
+def _tensor_bytes(obj) -> int:
+    """Bytes of the tensors and arrays inside nested dicts / lists (other values count 0)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, np.ndarray):
+        return int(obj.nbytes)
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
+
+
 def _memory_bytes(model: BaselineModel) -> int:
-    """Bytes of what DeLL keeps beyond its weights: anchor tables and DPMM memos."""
+    """Bytes of what DeLL keeps beyond its weights: anchor tables and DPMM memos (their tensors;
+    a function of the run, unlike the size of their pickle)."""
     if not isinstance(model, DeLLModel):
         return 0
     total = 0
     for space in (model.feature_space, model.trajectory_space):
         total += sum(b.numel() * b.element_size() for b in space.buffers())
-        buf = io.BytesIO()
-        torch.save(space.get_extra_state(), buf)
-        total += buf.tell()
+        total += _tensor_bytes(space.get_extra_state())
     return total
 
 
@@ -186,14 +197,15 @@ class _Run:
         if n:
             g = torch.Generator().manual_seed(self.seed * 7919 + i)
             rows = sample_rows(len(data), n, g)
-            feats = fused_features(self.model, data, rows).flatten(1).numpy().astype(np.float32)
-            tasks = read_key(data, rows, keys.TASK).reshape(-1).numpy()
-            abil = np.array([self.cfg.abilities.index(keys.ABILITIES[t]) if keys.ABILITIES[t] in
-                             self.cfg.abilities else -1 for t in tasks], dtype=np.int64)
+            # tensors, not numpy arrays: the state goes into the checkpoint (weights_only)
+            feats = fused_features(self.model, data, rows).flatten(1).float().detach()
+            tasks = read_key(data, rows, keys.TASK).reshape(-1).tolist()
+            abil = torch.tensor([self.cfg.abilities.index(keys.ABILITIES[t]) if keys.ABILITIES[t] in
+                                 self.cfg.abilities else -1 for t in tasks], dtype=torch.int64)
             self.state["fks"].append({"features": feats, "ability": abil,
-                                      "stage": np.full(len(rows), i, dtype=np.int64)})
+                                      "stage": torch.full((len(rows),), i, dtype=torch.int64)})
         means = self.model.trajectory_space.anchors()["means"]
-        self.state["anchors"].append(means.reshape(-1, keys.NUM_WAYPOINTS, 2).cpu().numpy())
+        self.state["anchors"].append(means.reshape(-1, keys.NUM_WAYPOINTS, 2).cpu().clone())
 
     def _evaluate(self, i: int, ability: str) -> None:
         ev = self.cfg.eval
@@ -248,12 +260,12 @@ class _Run:
         }
         artifacts = {"fks_samples": None, "trajectory_anchors": None}
         if st["fks"]:
-            arrays = {k: np.concatenate([f[k] for f in st["fks"]]) for k in ("features", "ability", "stage")}
+            arrays = {k: torch.cat([f[k] for f in st["fks"]]).numpy() for k in ("features", "ability", "stage")}
             _write_npz(self.out / "fks_samples.npz", arrays)
             artifacts["fks_samples"] = "fks_samples.npz"
         if st["anchors"]:
             _write_npz(self.out / "trajectory_anchors.npz",
-                       {f"stage_{i}": a for i, a in enumerate(st["anchors"])})
+                       {f"stage_{i}": a.numpy() for i, a in enumerate(st["anchors"])})
             artifacts["trajectory_anchors"] = "trajectory_anchors.npz"
         return {
             "strategy": self.strategy_name,

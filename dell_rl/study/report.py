@@ -47,6 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from dell_rl.data.atomic import atomic_write
+from dell_rl.data.npz_io import read_npz
+from dell_rl.data.storage import StorageError
 from dell_rl.study.statistics import format_mean_ci, mean_ci
 
 __all__ = [
@@ -120,9 +122,13 @@ def load_results(path_or_dir: str | os.PathLike) -> dict:
             "protocol runner at the end of a run)"
         )
     try:
-        results = json.loads(path.read_text())
+        text = path.read_text()
+        results = json.loads(text, parse_constant=_no_constant)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); rerun the study or delete the file") from e
+        what = "empty" if not path.stat().st_size else "truncated or not valid JSON"
+        raise ValueError(f"{path} is {what} ({e}); rerun the study or delete the file") from None
+    except ValueError as e:  # NaN / Infinity, which write_json_atomic never writes
+        raise ValueError(f"{path}: {e}; rerun the study or delete the file") from None
     if not isinstance(results, dict):
         raise ValueError(f"{path} must hold a JSON object, got {type(results).__name__}")
     _check_results(results, str(path))
@@ -149,12 +155,24 @@ def find_runs(root: str | os.PathLike) -> list[Path]:
     return sorted(root.rglob(RESULTS_FILE))
 
 
+def _no_constant(name: str):
+    raise ValueError(f"it holds {name}, not a number")
+
+
 def _check_results(results: Mapping, where: str) -> None:
-    """Raise ValueError (naming ``where``) when ``results`` lacks the keys the report reads."""
+    """Raise ValueError (naming ``where``) when ``results`` lacks the keys the report reads, or
+    they have the wrong types or shapes."""
     missing = [k for k in REQUIRED_KEYS if k not in results]
     if missing:
         raise ValueError(f"{where}: results lack {missing}; expected at least {list(REQUIRED_KEYS)}")
     sr, abilities = results["sr_matrix"], results["abilities"]
+    if not isinstance(abilities, list) or not all(isinstance(a, str) for a in abilities):
+        raise ValueError(f"{where}: abilities must be a list of ability names, got {abilities!r}")
+    if not isinstance(sr, list) or not all(isinstance(row, list) for row in sr) or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) for row in sr for v in row):
+        raise ValueError(f"{where}: sr_matrix must be a list of rows of numbers (success rates in %)")
+    if not isinstance(results["stages"], list) or not all(isinstance(st, dict) for st in results["stages"]):
+        raise ValueError(f"{where}: stages must be a list of stage summaries (JSON objects)")
     if not sr or any(len(row) != len(abilities) for row in sr):
         raise ValueError(
             f"{where}: sr_matrix must have one row per stage and one column per ability "
@@ -524,10 +542,18 @@ def _plot_tsne(group: _Group, plots: Path, max_points: int, perplexity: float,
     run, path, why = _artifact(group, "fks_samples")
     if path is None:
         return None, why
-    with np.load(path) as z:
-        if "features" not in z or "ability" not in z:
-            return None, f"{path} lacks 'features' / 'ability' arrays"
-        features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"])
+    try:
+        z = read_npz(path)  # numeric arrays only: a pickled one is refused, not run
+    except StorageError as err:
+        return None, str(err)
+    if "features" not in z or "ability" not in z:
+        return None, f"{path} lacks 'features' / 'ability' arrays"
+    try:
+        features, ability = np.asarray(z["features"], dtype=np.float32), np.asarray(z["ability"], dtype=np.int64)
+    except (TypeError, ValueError) as err:
+        return None, f"{path} holds non-numeric 'features' / 'ability' ({err})"
+    if not np.isfinite(features).all():
+        return None, f"{path} holds NaN or inf features"
     features = features.reshape(len(features), -1)
     if len(features) != len(ability):
         return None, f"{path}: {len(features)} features but {len(ability)} ability labels"
@@ -560,14 +586,22 @@ def _plot_anchors(group: _Group, plots: Path) -> tuple[Path | None, str]:
     run, path, why = _artifact(group, "trajectory_anchors")
     if path is None:
         return None, why
-    with np.load(path) as z:
-        stages = sorted((int(k.split("_", 1)[1]), k) for k in z.files if re.fullmatch(r"stage_\d+", k))
-        if not stages:
-            return None, f"{path} holds no stage_<i> arrays"
-        last, key = stages[-1]
+    try:
+        z = read_npz(path)
+    except StorageError as err:
+        return None, str(err)
+    stages = sorted((int(k.split("_", 1)[1]), k) for k in z if re.fullmatch(r"stage_\d+", k))
+    if not stages:
+        return None, f"{path} holds no stage_<i> arrays"
+    last, key = stages[-1]
+    try:
         anchors = np.asarray(z[key], dtype=float)
+    except (TypeError, ValueError) as err:
+        return None, f"{path}: '{key}' is not numeric ({err})"
     if anchors.ndim != 3 or anchors.shape[-1] != 2:
         return None, f"{path}: {key} has shape {anchors.shape}, expected [K, T, 2]"
+    if not np.isfinite(anchors).all():
+        return None, f"{path}: {key} holds NaN or inf"
     fig = _figure(5, 6)
     ax = fig.add_subplot()
     for a in anchors:  # ego frame: x forward (up the page), y left (to the left)
