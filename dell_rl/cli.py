@@ -514,7 +514,9 @@ def _task_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("--strategy", default="finetune", metavar="S",
                    help="whose model and eval policy (default finetune: the baseline; dell for DeLL)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="run seed (default 0)")
-    p.add_argument("--dagger", action="store_true", help="the config's DAgger rounds during the main stage")
+    p.add_argument("--dagger", action=argparse.BooleanOptionalAction, default=None,
+                   help="the config's DAgger rounds during the main stage, or none (--no-dagger); "
+                        "default: as the config's dagger.enabled says")
     p.add_argument("--routes", type=_positive_int, default=None, metavar="N",
                    help="evaluation routes (default the config's eval.routes_per_ability)")
     p.add_argument("--out", type=Path, default=None, metavar="RUN_DIR",

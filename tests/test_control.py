@@ -7,16 +7,18 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
 
 from dell_rl.control import ACCELERATION_RANGE, STEERING_RANGE, WHEELBASE, WaypointController
-from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_DT
+from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING
+
+PATH_S = np.arange(1, NUM_WAYPOINTS + 1) * WAYPOINT_SPACING
 
 
-def straight(speed=10.0):
-    return np.stack([np.arange(1, NUM_WAYPOINTS + 1) * speed * WAYPOINT_DT, np.zeros(NUM_WAYPOINTS)], axis=1)
+def straight():
+    return np.stack([PATH_S, np.zeros(NUM_WAYPOINTS)], axis=1)
 
 
-def arc(radius, speed=10.0, left=True):
+def arc(radius, left=True):
     """Waypoints along a circle through the ego (ego frame, x forward, y left)."""
-    s = np.arange(1, NUM_WAYPOINTS + 1) * speed * WAYPOINT_DT
+    s = PATH_S
     th = s / radius
     y = radius * (1.0 - np.cos(th))
     return np.stack([radius * np.sin(th), y if left else -y], axis=1)
@@ -26,7 +28,7 @@ class TestSteering:
     def test_straight_is_zero(self):
         ctrl = WaypointController()
         for v in (0.0, 5.0, 20.0):
-            assert ctrl.steering(straight(max(v, 1.0)), v) == pytest.approx(0.0, abs=1e-12)
+            assert ctrl.steering(straight(), v) == pytest.approx(0.0, abs=1e-12)
 
     def test_left_curve_is_positive_right_negative(self):
         ctrl = WaypointController()
@@ -116,7 +118,7 @@ class TestClosedLoop:
         for _ in range(int(20.0 / dt)):
             s, lat = lane.local_coordinates(vehicle.position)
             errors.append(abs(lat))
-            ahead = s + np.arange(1, NUM_WAYPOINTS + 1) * max(vehicle.speed, 1.0) * WAYPOINT_DT
+            ahead = s + PATH_S
             world = np.array([lane.position(x, 0.0) for x in ahead])
             d = world - vehicle.position
             c, sn = np.cos(vehicle.heading), np.sin(vehicle.heading)

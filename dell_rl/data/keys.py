@@ -25,7 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-CONTRACT_VERSION = 3  # 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float)
+#: 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float), the
+#: waypoints spaced along the path (WAYPOINT_SPACING), agents perceived within object_range
+CONTRACT_VERSION = 3
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -155,7 +157,12 @@ EGO_FEATURES: tuple[str, ...] = (
 
 # --- expert plan -----------------------------------------------------------------------------
 NUM_WAYPOINTS = 10
-WAYPOINT_DT = 0.25  # seconds between consecutive waypoints (horizon 2.5 s)
+#: metres of arc length between consecutive waypoints along the planned path (20 m ahead).
+#: Since contract v3 the waypoints are the *path* (TransFuser++'s path checkpoints) and the
+#: target speed alone says how fast to drive it: points spaced in time collapse onto the ego at
+#: a standstill and leave a learner no direction to start off in, nor a steady one while it
+#: creeps.
+WAYPOINT_SPACING = 2.0
 
 #: bins (m/s) of the speed head's logits. The label ``expert/target_speed`` is the expert's
 #: continuous target in m/s (since contract v3); a model predicts a distribution over these bins

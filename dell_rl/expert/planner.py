@@ -2,7 +2,7 @@
 
 :meth:`ExpertPlanner.plan` reads a :class:`~dell_rl.world.world.World` at any moment —
 including states a learner drove into — and returns 10 future waypoints in the ego frame at
-:data:`~dell_rl.data.keys.WAYPOINT_DT` spacing, a target speed and its class, and the action the
+:data:`~dell_rl.data.keys.WAYPOINT_SPACING` metres apart along the path it plans, a target speed, and the action the
 shared :class:`~dell_rl.control.WaypointController` takes to follow that plan.
 
 How it plans:
@@ -19,9 +19,10 @@ How it plans:
   of an on-ramp, and at give-way lines while a priority vehicle's predicted occupancy of a
   conflict overlaps the ego's, with margins; speed limits anticipated with comfortable
   braking.
-* **Waypoints**: the IDM rolled out for the horizon along the chosen lane, with the lateral
-  offset decaying exponentially to the lane centre (memoryless, so re-planning from any state is
-  consistent).
+* **Waypoints**: the path along the chosen lane, a point every ``WAYPOINT_SPACING`` metres,
+  with the lateral offset decaying exponentially to the lane centre over ``lane_change_tau``
+  seconds of driving at the current speed (at least ``min_lane_change_length`` metres; memoryless,
+  so re-planning from any state is consistent). How fast to drive it is the target speed's job.
 * **Perception**: with ``perception=(radius, count)`` the planner sees only the agents the
   observation lists (:meth:`World.nearest_agents`, the ``obs/objects`` rule), so a learner can
   tell from its input everything the expert reacted to; the env sets it from its
@@ -45,12 +46,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from dell_rl.control import ACCELERATION_RANGE, WaypointController
-from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_DT
+from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING
 from dell_rl.world.agents import IDM, idm_acceleration
 from dell_rl.world.regulations import STOP_SIGN, YELLOW
 from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
 
-TIMES = WAYPOINT_DT * np.arange(1, NUM_WAYPOINTS + 1)
+ARC = WAYPOINT_SPACING * np.arange(1, NUM_WAYPOINTS + 1)
 
 
 @dataclass
@@ -114,6 +115,8 @@ class ExpertPlanner:
         idm: the expert's own car-following parameters.
         controller: turns the plan into an action (the same controller drives learners).
         lane_change_tau: time constant (s) of the lateral convergence to the chosen lane.
+        min_lane_change_length: its distance constant (m) at low speed (``lane_change_tau`` ×
+            speed, but not less).
         safe_decel: the braking (m/s²) a lane change may impose on the new follower.
         change_threshold: acceleration advantage (m/s²) a lane must offer to be chosen.
         keep_right_bias: advantage credited to the preferred lane.
@@ -126,6 +129,7 @@ class ExpertPlanner:
     idm: IDM = IDM(a_max=2.0, b_comf=3.0, headway=1.2, min_gap=3.0)
     controller: WaypointController = None
     lane_change_tau: float = 0.9
+    min_lane_change_length: float = 2.0  # m over which a lateral offset decays at low speed
     safe_decel: float = 2.0
     change_threshold: float = 0.3
     keep_right_bias: float = 0.2
@@ -163,7 +167,7 @@ class ExpertPlanner:
             acc = min(acc, self._acceleration(world, current, lanes, leaving=True))
         if target is current and (current.spec.kind == "ramp" or self._blocked(world, current)):
             acc = min(acc, self._gap_seeking(world, lanes, current))
-        waypoints = self._waypoints(world, target, current, lanes)
+        waypoints = self._waypoints(world, target)
         target_speed = max(0.0, ego.speed + acc / self.controller.speed_gain)
         action = self.controller(waypoints, target_speed, ego.speed)
         return ExpertPlan(
@@ -535,36 +539,14 @@ class ExpertPlanner:
         return [t for _, t in sorted(out)]
 
     # --- waypoints ---------------------------------------------------------------------------
-    def _waypoints(self, world: World, target: _Lane, current: _Lane, lanes: list[_Lane]) -> np.ndarray:
+    def _waypoints(self, world: World, target: _Lane) -> np.ndarray:
+        """The path along ``target``: a point every ``WAYPOINT_SPACING`` m of arc length, the
+        lateral offset decaying over ``lane_change_tau`` s at the current speed (at least over
+        ``min_lane_change_length`` m), in the ego frame."""
         ego = world.ego
-        desired = self._desired_speed(world)
-        leaders, stops = [], []
-        for lane in (target, current) if abs(target.lat_ego) > 1.0 and target is not current else (target,):
-            ld = lane.leader()
-            if ld is None:
-                continue
-            if world.agents[ld[2]].static:
-                stops.append((ld[0] - (0.0 if lane is current and lane is not target else self.obstacle_gap), self.stop_onset))
-            else:
-                leaders.append((ld[0], ld[1]))
-        stops += [(s - target.s_ego - ego.LENGTH / 2.0, onset) for s, onset in self._stops(world, target)]
-        s, v = 0.0, ego.speed
-        dt = WAYPOINT_DT
-        s_out = np.empty(NUM_WAYPOINTS)
-        for k in range(NUM_WAYPOINTS):
-            t = k * dt
-            acc = idm_acceleration(self.idm, v, desired)
-            for gap0, v_lead in leaders:
-                acc = min(acc, idm_acceleration(self.idm, v, desired, gap0 + v_lead * t - s, v_lead))
-            for g, onset in stops:
-                acc = min(acc, self._stop_at(v, g - s, onset))
-            acc = float(np.clip(acc, *ACCELERATION_RANGE))
-            v_new = max(0.0, v + acc * dt)
-            s += (v + v_new) / 2.0 * dt
-            v = v_new
-            s_out[k] = s
-        lat = target.lat_ego * np.exp(-TIMES / self.lane_change_tau)
-        world_pts = target.spec.path.position(target.s_ego + s_out, lat)
+        length = max(ego.speed * self.lane_change_tau, self.min_lane_change_length)
+        lat = target.lat_ego * np.exp(-ARC / length)
+        world_pts = target.spec.path.position(target.s_ego + ARC, lat)
         d = world_pts - ego.position
         c, sn = np.cos(ego.heading), np.sin(ego.heading)
         return np.stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1]], axis=1)

@@ -95,7 +95,7 @@ def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed:
 
 
 def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: str, seed: int,
-                    out_dir: str | Path, *, data=None, dagger: bool = False, routes: int | None = None,
+                    out_dir: str | Path, *, data=None, dagger: bool | None = None, routes: int | None = None,
                     extra: Mapping[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
     """Run (or read back) one single-task run (module docstring) in ``out_dir``.
 
@@ -106,12 +106,14 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
         seed: the run seed.
         out_dir: the run directory.
         data: the frames to train on (default: the config's storage of ``ability``).
-        dagger: run the config's DAgger rounds (whatever ``dagger.enabled`` says).
+        dagger: run the config's DAgger rounds (True) or not (False); None: as its
+            ``dagger.enabled`` says.
         routes: evaluation routes (default ``eval.routes_per_ability``).
         extra: entries added to the row before it is written.
         progress: progress bars.
     """
     cfg = config if isinstance(config, StudyConfig) else load_config(config)
+    dagger = cfg.dagger.enabled if dagger is None else bool(dagger)
     (strategy,) = parse_strategies(strategy)
     if ability not in cfg.abilities:
         raise ValueError(f"{ability!r} is not an ability of the config ({', '.join(cfg.abilities)})")

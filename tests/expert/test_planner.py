@@ -91,14 +91,19 @@ class TestPlan:
             assert obs["expert"]["target_speed"].dtype == np.float32
             assert float(obs["expert"]["target_speed"]) == pytest.approx(plan.target_speed, rel=1e-6)
 
-    def test_waypoints_ahead_and_spaced_by_speed(self):
-        """On a free straight road the waypoints run forward at about the ego speed."""
+    def test_waypoints_are_the_path_spaced_along_it(self):
+        """On a free straight road the waypoints run straight ahead, ``WAYPOINT_SPACING`` apart,
+        whatever the speed; standing still, the path still points the way (a learner can start)."""
         env = gym.make(env_id("EmgBrake"))
         obs, _ = env.reset(seed=2)
         wp = obs["expert"]["waypoints"]
-        v = float(obs["obs"]["ego"][0])
-        assert (np.diff(wp[:, 0]) > 0).all()
-        assert wp[-1, 0] == pytest.approx(v * keys.NUM_WAYPOINTS * keys.WAYPOINT_DT, rel=0.25)
+        steps = np.linalg.norm(np.diff(np.concatenate([np.zeros((1, 2)), wp]), axis=0), axis=1)
+        np.testing.assert_allclose(steps, keys.WAYPOINT_SPACING, atol=0.05)
+        assert np.abs(wp[:, 1]).max() < 0.3
+        world = env.unwrapped.world
+        world.ego.speed = 0.0
+        still = env.unwrapped.expert.plan(world).waypoints
+        np.testing.assert_allclose(still, wp, atol=0.05)
 
 
 class TestClosedLoop:

@@ -2,7 +2,8 @@
 
 Every frame is a consistent little scene: the ego drives along a circular arc (curvature
 ``κ``) at speed ``v`` and accelerates, holds or brakes depending on an observable cue (a stop
-line ahead and a red light, or a slower speed limit); the expert waypoints follow that motion,
+line ahead and a red light, or a slower speed limit); the expert waypoints are the arc's path
+(``keys.WAYPOINT_SPACING`` apart) and the target speed follows the cue,
 the route target point lies on the arc, the BEV raster draws the road and the route along the
 arc, a few agents stand on it (BEV footprints, object rows, boxes), and the semantic labels are
 the BEV classes at stride 2. The plan is thus a function of the observation.
@@ -39,12 +40,10 @@ def make_frames(n: int = 256, seed: int = 0, spec: keys.ObservationSpec | None =
     kappa = rng.uniform(-0.025, 0.025, n)
     mode = rng.integers(0, 3, n)  # 0 hold, 1 brake (red light ahead), 2 accelerate (faster limit)
     acc = np.select([mode == 1, mode == 2], [-3.0, 1.5], 0.0)
-    t = (np.arange(keys.NUM_WAYPOINTS) + 1) * keys.WAYPOINT_DT
-    s = np.maximum(v[:, None] * t + 0.5 * acc[:, None] * t**2, 0.0)
-    wx, wy = _arc(kappa[:, None], s)
+    s = (np.arange(keys.NUM_WAYPOINTS) + 1) * keys.WAYPOINT_SPACING
+    wx, wy = _arc(kappa[:, None], np.broadcast_to(s, (n, keys.NUM_WAYPOINTS)))
     waypoints = np.stack([wx, wy], -1).astype(np.float32)
-    v_end = np.maximum(v + acc * t[-1], 0.0)
-    target_speed = v_end.astype(np.float32)
+    target_speed = np.maximum(v + acc / 2.0, 0.0).astype(np.float32)  # the controller's gain is 2 /s
 
     ego = np.zeros((n, len(keys.EGO_FEATURES)), np.float32)
     tx, ty = _arc(kappa, np.full(n, 30.0))

@@ -2,16 +2,17 @@
 
 Stated threshold (waypoint ADE in metres on the 256 training frames, eval mode), to reach
 within ``MAX_STEPS`` Adam steps of batch 16 on the ``tiny`` size (cosine learning rate
-2e-3 → 1e-4): ADE < 2.0 m for both models. For scale: predicting the mean expert trajectory
-gives an ADE of about 7.6 m and the untrained models about 13–15 m.
+2e-3 → 1e-4): ADE < 0.3 m for both models. For scale: predicting the mean path gives an ADE
+of 0.92 m (the waypoints are the 20 m path, contract v3) and the untrained baseline about 5 m.
 
 * baseline (L1 waypoints);
 * DeLL (anchor selection + offsets, eq. 7–9) with real DPMM fits of both knowledge spaces:
   the trajectory space on the frames' expert waypoints, the feature space on the untrained
   model's fused features (FFEM is on in ``tiny``). On these frames the trajectory DPMM keeps
-  2 broad components (252 and 4 points), so the offsets carry most of the plan.
+  few broad components, so the offsets carry most of the plan.
 
-Recorded (2 shared cores, torch 1 thread): baseline 1.60 m at step 150, DeLL 1.79 m at 225.
+Recorded (2 cores, torch 1 thread): baseline 0.24 m at step 200, DeLL 0.14 m at 150 (one
+trajectory and one feature anchor).
 """
 
 import pytest
@@ -25,7 +26,7 @@ from dell_rl.objectives.trajectory import average_displacement_error
 
 MAX_STEPS = 300
 EVAL_EVERY = 25
-THRESHOLD_M = {"baseline": 2.0, "dell": 2.0}
+THRESHOLD_M = {"baseline": 0.3, "dell": 0.3}
 
 
 @pytest.fixture(scope="module")
