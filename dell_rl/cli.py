@@ -416,10 +416,6 @@ def _size(n: int) -> str:
     return f"{n:.1f} TiB"
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
-
 # --- dell lifelong / benchmark / task / dagger-study / report ------------------------------------
 def _add_study_config(p: argparse.ArgumentParser, help_text: str) -> None:
     p.add_argument("--config", default="default", metavar="NAME|YAML", help=help_text)
@@ -595,3 +591,7 @@ def _report_command(p: argparse.ArgumentParser) -> Runner:
         return 0
 
     return run
+
+
+if __name__ == "__main__":
+    sys.exit(main())

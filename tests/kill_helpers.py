@@ -73,7 +73,7 @@ sys.exit(main(spec["argv"]))
 """
 
 
-#: the ``dell`` console script (``python -m dell_rl.cli`` would register only some commands)
+#: the ``dell`` console script, as the installed entry point calls it
 DELL = [sys.executable, "-c", "import sys; from dell_rl.cli import main; sys.exit(main(sys.argv[1:]))"]
 
 

@@ -96,6 +96,16 @@ def test_console_entry_with_workers(tmp_path):
     assert [r["ability"] for r in data["routes"]] == [ABILITIES[0], ABILITIES[2]]
 
 
+def test_module_entry_lists_every_command():
+    """`python -m dell_rl.cli` registers the study commands too (the entry guard once sat
+    above them, so only eval, collect and data existed)."""
+    proc = subprocess.run([sys.executable, "-m", "dell_rl.cli", "--help"], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    for name in ("eval", "collect", "data", "lifelong", "benchmark", "task", "dagger-study", "report"):
+        assert f"    {name}" in proc.stdout, name
+
+
 def test_atomic_write_keeps_old_file_on_error(tmp_path):
     path = tmp_path / "r.json"
     write_json_atomic(path, {"a": 1})

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float), the
-#: waypoints spaced along the path (WAYPOINT_SPACING), agents perceived within object_range
-CONTRACT_VERSION = 3
+#: 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float), agents
+#: perceived within object_range; 4: the waypoints spaced along the path (WAYPOINT_SPACING)
+CONTRACT_VERSION = 4
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -158,7 +158,7 @@ EGO_FEATURES: tuple[str, ...] = (
 # --- expert plan -----------------------------------------------------------------------------
 NUM_WAYPOINTS = 10
 #: metres of arc length between consecutive waypoints along the planned path (20 m ahead).
-#: Since contract v3 the waypoints are the *path* (TransFuser++'s path checkpoints) and the
+#: Since contract v4 the waypoints are the *path* (TransFuser++'s path checkpoints) and the
 #: target speed alone says how fast to drive it: points spaced in time collapse onto the ego at
 #: a standstill and leave a learner no direction to start off in, nor a steady one while it
 #: creeps.

@@ -62,6 +62,10 @@ class ModelConfig:
             the queries at the object list's precision instead of through an 8 m BEV cell.
         speed_head: ``"absolute"`` (bins are target speeds, TransFuser++) or ``"relative"``
             (bins are changes of the ego speed; :class:`~dell_rl.modules.SpeedHead`).
+        ego_speed_input: the ego's own speed reaches the network as an input (``obs/ego``'s
+            ``speed``). False hides it (the relative head still decodes with it): a network
+            that sees its speed learns "keep the current speed" from the many cruising frames
+            and brakes late (the inertia problem, Codevilla et al. 2019).
         object_layers: self-attention layers of the object-set encoder.
         fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
         decoder_layers / decoder_heads: the 11-query transformer decoder.
@@ -94,6 +98,7 @@ class ModelConfig:
     fusion_scales: int = 2
     decoder_objects: bool = False
     speed_head: str = "absolute"
+    ego_speed_input: bool = True
     object_layers: int = 1
     fusion_heads: int = 4
     decoder_layers: int = 3

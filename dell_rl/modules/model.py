@@ -72,6 +72,7 @@ AUX_OUT_KEYS = {
     "det_yaw": outputs.MODEL_DET_YAW,
 }
 _IN_KEYS = [keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO]
+_SPEED = keys.EGO_FEATURES.index("speed")
 
 
 class BaselineModel(TensorDictModuleBase):
@@ -138,8 +139,14 @@ class BaselineModel(TensorDictModuleBase):
             lead,
             bev.reshape(-1, *bev.shape[-3:]),  # uint8 or float: the backbone scales it
             objects.reshape(-1, *objects.shape[-2:]).float(),
-            ego.reshape(-1, ego.shape[-1]).float(),
+            self._ego_input(ego.reshape(-1, ego.shape[-1]).float()),
         )
+
+    def _ego_input(self, ego: torch.Tensor) -> torch.Tensor:
+        """``obs/ego`` as the network sees it (the speed zeroed without ``cfg.ego_speed_input``)."""
+        if self.cfg.ego_speed_input:
+            return ego
+        return ego.index_fill(-1, torch.tensor([_SPEED], device=ego.device), 0.0)
 
     def perceive(self, td: TensorDictBase) -> tuple[torch.Size, torch.Tensor, dict]:
         """Backbone, aux heads and scene decoder; returns ``(lead, fused [N, 11, D], writes)``."""
@@ -165,7 +172,7 @@ class BaselineModel(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         lead, fused, writes = self.perceive(tensordict)
-        speed = tensordict.get(keys.OBS_EGO)[..., keys.EGO_FEATURES.index("speed")].reshape(-1)
+        speed = tensordict.get(keys.OBS_EGO)[..., _SPEED].reshape(-1)
         writes.update(self.plan(fused, speed))
         for key, val in writes.items():
             tensordict.set(key, val.reshape(tuple(lead) + tuple(val.shape[1:])))

@@ -263,3 +263,27 @@ def test_relative_speed_loss_trains_the_change_of_the_ego_speed():
         opt.step()
     head = BaselineModel(TINY.replace(speed_head="relative")).speed_head
     torch.testing.assert_close(head.decode(logits.detach(), ego), target, atol=0.05, rtol=0)
+
+
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_hidden_ego_speed_leaves_the_network_blind_to_it(arch):
+    """``ego_speed_input=False``: the plan does not change with ``obs/ego``'s speed (absolute
+    head), and a relative head still adds the true speed when decoding."""
+    torch.manual_seed(0)
+    model = make_model(TINY.replace(architecture=arch, ego_speed_input=False)).eval()
+    if arch == "dell":
+        model.trajectory_space.set_anchors(torch.randn(5, 10, 2) * 5)
+    td = random_obs(3)
+    faster = td.clone()
+    faster[keys.OBS_EGO][:, 0] += 7.0
+    with torch.no_grad():
+        a, b = model(td.clone()), model(faster)
+    torch.testing.assert_close(a[keys.MODEL_WAYPOINTS], b[keys.MODEL_WAYPOINTS])
+    torch.testing.assert_close(a[outputs.MODEL_TARGET_SPEED], b[outputs.MODEL_TARGET_SPEED])
+    assert td[keys.OBS_EGO][:, 0].abs().sum() > 0  # the input itself is left untouched
+    relative = BaselineModel(TINY.replace(speed_head="relative", ego_speed_input=False)).eval()
+    with torch.no_grad():
+        a, b = relative(td.clone()), relative(faster)
+    torch.testing.assert_close(a[keys.MODEL_TARGET_SPEED_LOGITS], b[keys.MODEL_TARGET_SPEED_LOGITS])
+    torch.testing.assert_close(b[outputs.MODEL_TARGET_SPEED],
+                               relative.speed_head.decode(b[keys.MODEL_TARGET_SPEED_LOGITS], faster[keys.OBS_EGO][:, 0]))
