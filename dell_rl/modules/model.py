@@ -43,6 +43,7 @@ Example:
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator
 
 import torch
@@ -117,6 +118,15 @@ class BaselineModel(TensorDictModuleBase):
         """Every parameter outside :meth:`backbone_modules` (the planning part)."""
         ids = {id(p) for p in self.backbone_parameters()}
         return (p for p in self.parameters() if id(p) not in ids)
+
+    def driving_copy(self) -> BaselineModel:
+        """A copy for driving on the CPU (evaluation, DAgger rollouts) in eval mode; this model
+        is left as it is."""
+        return copy.deepcopy(self, self._driving_memo()).cpu().eval()
+
+    def _driving_memo(self) -> dict:
+        """``deepcopy`` memo of the state the copy leaves behind (None for everything here)."""
+        return {}
 
     # --- forward ------------------------------------------------------------------------------
     def _inputs(self, td: TensorDictBase) -> tuple[torch.Size, torch.Tensor, ...]:
@@ -216,6 +226,13 @@ class DeLLModel(BaselineModel):
             self.waypoint_head = None
         else:
             self.trajectory_decoder = None
+
+    def _driving_memo(self) -> dict:
+        """The knowledge spaces' DPMM fitting state stays behind (``None`` in the copy): driving
+        reads only the anchor tables, and the memo's tensors cannot be handed to spawned
+        collector workers ("bad value(s) in fds_to_keep" on Python 3.11)."""
+        return {id(space.dpmm): None for space in (self.feature_space, self.trajectory_space)
+                if space.dpmm is not None}
 
     def _out_keys(self) -> list:
         ffem, tfem, evo = self._switches

@@ -27,7 +27,6 @@ A run killed at any point (mid-epoch, mid-evaluation) and resumed ends with the 
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 from collections.abc import Sequence
@@ -209,8 +208,7 @@ class _Run:
 
     def _evaluate(self, i: int, ability: str) -> None:
         ev = self.cfg.eval
-        model = copy.deepcopy(self.model).cpu().eval()
-        policy = self.strategy.eval_policy(model)
+        policy = self.strategy.eval_policy(self.model.driving_copy())
         result = evaluate(policy, list(self.cfg.abilities), ev.routes_per_ability, seed=ev.seed,
                           workers=ev.workers, env_config=self.cfg.data.env, progress=self.progress)
         write_json_atomic(self.out / "eval" / f"stage_{i}.json", result.to_dict())

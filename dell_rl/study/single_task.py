@@ -27,7 +27,6 @@ Example:
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import shutil
@@ -71,7 +70,7 @@ def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed:
                     {"trainer": trainer.state_dict(), "config": cfg.to_dict(), "config_name": cfg.name,
                      "strategy": strategy_name,
                      "seed": seed, "ability": ability}, config_hash=f"{cfg.hash()}-{strategy_name}-{seed}")
-    policy = strategy.eval_policy(copy.deepcopy(model).cpu().eval())
+    policy = strategy.eval_policy(model.driving_copy())
     ev = cfg.eval
     result = evaluate(policy, [ability], routes, seed=ev.seed, workers=ev.workers,
                       env_config=cfg.data.env, progress=progress)

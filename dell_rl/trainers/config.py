@@ -62,6 +62,9 @@ class TrainConfig:
         logger: ``"csv"`` (torchrl ``CSVLogger``), ``"tensorboard"`` or ``"none"``.
         refit: the DPMM refit schedule (:class:`RefitConfig`).
         fks_samples_per_task: frames per task whose fused features are kept for the report's t-SNE.
+        aux_coef: weight of the auxiliary losses (semantic BEV, CenterNet) wherever the backbone
+            trains (the paper: 1). 0 trains the plan alone and skips the aux heads' forward, a
+            third of a small model's step on a CPU; it needs ``epochs_aux: 0``.
     """
 
     batch_size: int = 32
@@ -77,6 +80,7 @@ class TrainConfig:
     logger: str = "csv"
     refit: RefitConfig = RefitConfig()
     fks_samples_per_task: int = 200
+    aux_coef: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "epochs", "log_every"):
@@ -86,6 +90,9 @@ class TrainConfig:
             raise ValueError("train.epochs_aux, train.threads, train.fks_samples_per_task must be >= 0")
         if not 0 < self.lr_min <= self.lr:
             raise ValueError(f"train needs 0 < lr_min <= lr, got lr={self.lr}, lr_min={self.lr_min}")
+        if self.aux_coef < 0 or (self.aux_coef == 0 and self.epochs_aux):
+            raise ValueError(f"train.aux_coef must be >= 0, and > 0 while train.epochs_aux > 0 (an aux-only "
+                             f"stage would train nothing); got aux_coef={self.aux_coef}, epochs_aux={self.epochs_aux}")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"train.logger must be csv, tensorboard or none, got {self.logger!r}")
         if self.device not in ("auto", "cpu", "cuda"):

@@ -36,7 +36,6 @@ gradient to give).
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 import time
@@ -124,6 +123,8 @@ class LifelongTrainer:
         self.strategy = strategy
         self.seed = int(seed)
         self.loss = make_loss(self.model)
+        self.loss.sem_coef *= cfg.aux_coef
+        self.loss.det_coef *= cfg.aux_coef
         self._coefs = {n: getattr(self.loss, n) for n in ("sem_coef", "det_coef", "traj_coef", "speed_coef")}
         r = cfg.refit
         self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)
@@ -247,7 +248,7 @@ class LifelongTrainer:
         done = self.dagger.rounds_done(ctx.ability)
         if done >= len(schedule) or schedule[done] != epoch + 1:
             return
-        policy = self.strategy.eval_policy(copy.deepcopy(self.model).cpu().eval())
+        policy = self.strategy.eval_policy(self.model.driving_copy())
         self.dagger.run_round(ctx.ability, done, policy, progress=self.progress)
         ctx.data = self.dagger.aggregate(ctx.ability, ctx.state["expert"])
         ctx.state["stream"][ctx.ability] = ctx.data

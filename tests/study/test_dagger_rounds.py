@@ -70,3 +70,28 @@ def test_an_interrupted_round_is_redone_on_the_same_routes(tiny_config, tmp_path
     again = TaskStorage.open(tmp_path / "Merge")
     assert again.episode_ids == episodes
     assert torch.equal(again[:][keys.ACTION], frames)
+
+
+def test_a_fitted_dell_model_drives_a_round_in_spawned_workers(tiny_config, tmp_path):
+    """The knowledge spaces' DPMM memo stays behind in ``driving_copy``: handed to spawned
+    collector workers it broke every DAgger round of a DeLL run with 2 workers."""
+    from dell_rl.lifelong import make_strategy
+    from dell_rl.study.protocol import model_for
+
+    cfg = load_config(tiny_config)
+    strategy = make_strategy("dell", cfg.strategy_config("dell"))
+    model = model_for(cfg, strategy, 0)
+    expert = TaskStorage.open(cfg.data_dir / "Merge")
+    LifelongTrainer(model, strategy, dataclasses.replace(cfg.train, epochs=1, epochs_aux=0),
+                    progress=False).train_task(0, "Merge", expert, [])
+    assert model.trajectory_space.dpmm is not None
+    copy = model.driving_copy()
+    assert copy.trajectory_space.dpmm is None and copy.feature_space.dpmm is None
+    assert model.trajectory_space.dpmm is not None and not copy.training  # the original keeps its fit
+    td = expert[:4].select(keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.TASK)
+    model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(copy(td.clone())[keys.MODEL_WAYPOINTS], model(td.clone())[keys.MODEL_WAYPOINTS])
+    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=60, beta=0.0, workers=2), tmp_path, cfg.data.env)
+    rec = rounds.run_round("Merge", 0, strategy.eval_policy(copy), progress=False)
+    assert rec["learner_frames"] >= 60

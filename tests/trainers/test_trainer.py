@@ -104,6 +104,19 @@ def test_aux_stage_trains_only_the_perception():
     assert not all(torch.equal(a, b) for a, b in zip(backbone, m.backbone_parameters(), strict=True))
 
 
+def test_aux_coef_zero_trains_the_plan_without_the_aux_heads():
+    m = model()
+    aux = snapshot(m.aux_heads.parameters())
+    cfg = TrainConfig(batch_size=8, epochs_aux=0, epochs=1, logger="none", threads=1, aux_coef=0.0)
+    trainer = LifelongTrainer(m, Strategy(), cfg, progress=False)
+    assert trainer.loss.sem_coef == trainer.loss.det_coef == 0.0
+    stats = trainer.train_task(0, "EmgBrake", frames(16, 0), [])
+    assert stats["stages"] == ["main"]
+    assert all(torch.equal(a, b) for a, b in zip(aux, m.aux_heads.parameters(), strict=True))
+    with pytest.raises(ValueError, match="aux-only stage would train nothing"):
+        TrainConfig(epochs_aux=1, aux_coef=0.0)
+
+
 @pytest.mark.parametrize("arch", ["baseline", "dell"])
 def test_resume_from_an_epoch_checkpoint_gives_the_same_weights(arch):
     data = frames(24, 0)

@@ -1,0 +1,64 @@
+# cpu: the config behind the single-task table (a learner that drives, on 2 CPU cores)
+# model: dell_rl.modules.ModelConfig — 0.3M parameters: patchify stem, one fusion scale
+model:
+  architecture: dell
+  dim: 64
+  bev_channels: [24, 32, 64]
+  bev_blocks: [1, 1, 1]
+  bev_stem_stride: 4
+  fusion_scales: 1
+  object_layers: 1
+  fusion_heads: 4
+  decoder_layers: 2
+  decoder_heads: 4
+  ffn_ratio: 2
+  aux_channels: 16
+  speed_head: relative
+  ffem: true
+  tfem: true
+  evolutionary_decoder: true
+  feature_anchors_max: 64
+  trajectory_anchors_max: 64
+  enhancement_heads: 4
+  planner_layers: 2
+  planner_heads: 4
+  size: default
+
+# data: 11 % of the paper's frames (EmgBrake 20.2K ... GiveWay 6.6K); aux raster 16x16
+data:
+  scale: 0.11
+  min_frames: 5000
+  workers: 2
+  seed: 0
+  env:
+    observation:
+      semantic_stride: 4
+
+# train: plan losses only (aux_coef 0), 10 epochs with DAgger rounds after 2, 4, 6, 8
+train:
+  batch_size: 64
+  epochs_aux: 0
+  epochs: 10
+  lr: 1.0e-3
+  lr_min: 1.0e-5
+  aux_coef: 0.0
+  threads: 2
+  log_every: 50
+  refit:
+    max_points: 1500
+
+dagger:
+  enabled: true
+  rounds: 4
+  frames: 5000
+  beta: 0.0
+  workers: 2
+
+eval:
+  routes_per_ability: 50
+  seed: 0
+  workers: 2
+
+strategies:
+  er:
+    memory_frames: 2000
