@@ -145,3 +145,34 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
     row.update(extra or {})
     write_json_atomic(done, {**row, "versions": versions(), "config": cfg.to_dict()})
     return row
+
+
+def task_table(root: str | Path) -> str:
+    """Markdown table of every single-task run under ``root`` (each ``results.json`` that
+    ``dell task`` wrote): ability, strategy, seed, evaluation seed and routes, SR, DS,
+    infractions, expert and DAgger frames, epochs, training and evaluation wall time; sorted by
+    ability, strategy and seed. Raises ValueError when ``root`` holds none.
+    """
+    rows = []
+    for path in sorted(Path(root).rglob(RESULTS_FILE)):
+        row = json.loads(path.read_text())
+        if not {"ability", "strategy", "success_rate", "routes"} <= set(row):
+            continue
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"no dell task results.json under {root}; run `dell task --out {root}/...` first")
+    rows.sort(key=lambda r: (r["ability"], r["strategy"], r["seed"]))
+    head = ["ability", "strategy", "seed", "eval seed", "routes", "SR %", "DS %", "infractions",
+            "expert frames", "DAgger frames", "epochs", "train s", "eval s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cfg = r.get("config") or {}
+        train = cfg.get("train", {})
+        infr = ", ".join(f"{k} {v}" for k, v in sorted(r.get("infraction_counts", {}).items())) or "none"
+        epochs = int(train.get("epochs_aux", 0)) + int(train.get("epochs", 0))
+        cells = [r["ability"], r["strategy"], r["seed"], cfg.get("eval", {}).get("seed", "?"), r["routes"],
+                 f"{r['success_rate']:.1f}", f"{r['driving_score']:.1f}", infr, r.get("expert_frames", "?"),
+                 r.get("dagger_frames", 0), epochs, f"{r.get('train_wall_time_s', float('nan')):.0f}",
+                 f"{r.get('eval_wall_time_s', float('nan')):.0f}"]
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines)

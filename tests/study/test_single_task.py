@@ -59,3 +59,22 @@ def test_a_directory_that_is_not_a_run_is_refused_not_cleared(tiny_config, tmp_p
                  "--no-progress"]) == 2
     assert "not a run directory" in capsys.readouterr().err
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_task_table_lists_every_run_under_a_directory(tmp_path):
+    from dell_rl.study.single_task import task_table
+
+    with pytest.raises(ValueError, match="no dell task results.json"):
+        task_table(tmp_path)
+    for strategy, seed, sr in (("finetune", 1, 50.0), ("dell", 0, 84.0), ("finetune", 0, 56.0)):
+        run = tmp_path / strategy / "EmgBrake" / f"seed_{seed}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps({
+            "ability": "EmgBrake", "strategy": strategy, "seed": seed, "routes": 50, "success_rate": sr,
+            "driving_score": 70.0, "infraction_counts": {"timeout": 2}, "expert_frames": 100,
+            "dagger_frames": 40, "train_wall_time_s": 12.0, "eval_wall_time_s": 3.0,
+            "config": {"train": {"epochs_aux": 0, "epochs": 10}, "eval": {"seed": 1}}}))
+    lines = task_table(tmp_path).splitlines()
+    assert len(lines) == 5 and lines[0].startswith("| ability | strategy | seed | eval seed")
+    assert [line.split(" | ")[1:3] for line in lines[2:]] == [["dell", "0"], ["finetune", "0"], ["finetune", "1"]]
+    assert "| 84.0 | 70.0 | timeout 2 | 100 | 40 | 10 | 12 | 3 |" in lines[2]
