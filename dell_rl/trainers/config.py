@@ -63,8 +63,9 @@ class TrainConfig:
         refit: the DPMM refit schedule (:class:`RefitConfig`).
         fks_samples_per_task: frames per task whose fused features are kept for the report's t-SNE.
         aux_coef: weight of the auxiliary losses (semantic BEV, CenterNet) wherever the backbone
-            trains (the paper: 1). 0 trains the plan alone and skips the aux heads' forward, a
-            third of a small model's step on a CPU; it needs ``epochs_aux: 0``.
+            trains (the paper: 1). 0 trains the plan alone and skips the aux heads' forward (the
+            ``cpu`` config's choice, as in the probes it was tuned with); it needs
+            ``epochs_aux: 0``.
     """
 
     batch_size: int = 32
