@@ -309,7 +309,7 @@ def _group(results: Sequence[dict]) -> list[_Group]:
 
 # ---------------------------------------------------------------------------------------- tables
 
-def _md_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+def md_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
@@ -337,8 +337,8 @@ def _table1(group: _Group) -> str:
     for i in range(sr.shape[1]):
         rows.append([_stage_label(group, i), _cells(ds[:, i]), _cells(srate[:, i]),
                      *(_cells(sr[:, i, j]) for j in range(len(abilities))), _cells(ma[:, i])])
-    stages = _md_table(["After task", "DS", "SR", *abilities, "Multi-Ab Mean"], rows)
-    metrics = _md_table([title for _, title in METRIC_COLUMNS],
+    stages = md_table(["After task", "DS", "SR", *abilities, "Multi-Ab Mean"], rows)
+    metrics = md_table([title for _, title in METRIC_COLUMNS],
                         [[_cells(group.metric(key)) for key, _ in METRIC_COLUMNS]])
     return f"{stages}\n\nLifelong metrics:\n\n{metrics}"
 
@@ -375,7 +375,7 @@ def _table2(groups: Sequence[_Group]) -> str:
                                             "avg_multi_ability_success_rate")),
             str(len(g.runs)),
         ])
-    return _md_table(["Method", "Data", "Time", "Train time (s)", "FR ↓", "PFR ↓", "FT ↑", "BT ↑",
+    return md_table(["Method", "Data", "Time", "Train time (s)", "FR ↓", "PFR ↓", "FT ↑", "BT ↑",
                       "DS ↑", "SR ↑", "Multi-Ability ↑", "Seeds"], rows)
 
 
@@ -387,7 +387,7 @@ def _ablation_table(groups: Sequence[_Group]) -> str | None:
             "PFR", "BT", "FT")
     rows = [[g.label, *(_cells(g.metric(k)) for k in keys), str(len(g.runs))]
             for g in groups if g.strategy in ("finetune", *ABLATION_ORDER) and not g.is_joint]
-    return _md_table(["Method", "Avg DS ↑", "Avg SR ↑", "Avg Multi-Ab SR ↑", "FR ↓", "PFR ↓",
+    return md_table(["Method", "Avg DS ↑", "Avg SR ↑", "Avg Multi-Ab SR ↑", "FR ↓", "PFR ↓",
                       "BT ↑", "FT ↑", "Seeds"], rows)
 
 

@@ -40,6 +40,7 @@ from dell_rl.evaluation import evaluate
 from dell_rl.lifelong import make_strategy, parse_strategies
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.protocol import RESULTS_FILE, model_for, open_tasks
+from dell_rl.study.report import md_table
 from dell_rl.trainers import CHECKPOINT_FILE, CheckpointError, LifelongTrainer, save_checkpoint
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 
@@ -164,15 +165,14 @@ def task_table(root: str | Path) -> str:
     rows.sort(key=lambda r: (r["ability"], r["strategy"], r["seed"]))
     head = ["ability", "strategy", "seed", "eval seed", "routes", "SR %", "DS %", "infractions",
             "expert frames", "DAgger frames", "epochs", "train s", "eval s"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    cells = []
     for r in rows:
         cfg = r.get("config") or {}
         train = cfg.get("train", {})
         infr = ", ".join(f"{k} {v}" for k, v in sorted(r.get("infraction_counts", {}).items())) or "none"
         epochs = int(train.get("epochs_aux", 0)) + int(train.get("epochs", 0))
-        cells = [r["ability"], r["strategy"], r["seed"], cfg.get("eval", {}).get("seed", "?"), r["routes"],
-                 f"{r['success_rate']:.1f}", f"{r['driving_score']:.1f}", infr, r.get("expert_frames", "?"),
-                 r.get("dagger_frames", 0), epochs, f"{r.get('train_wall_time_s', float('nan')):.0f}",
-                 f"{r.get('eval_wall_time_s', float('nan')):.0f}"]
-        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
-    return "\n".join(lines)
+        cells.append([r["ability"], r["strategy"], r["seed"], cfg.get("eval", {}).get("seed", "?"), r["routes"],
+                      f"{r['success_rate']:.1f}", f"{r['driving_score']:.1f}", infr, r.get("expert_frames", "?"),
+                      r.get("dagger_frames", 0), epochs, f"{r.get('train_wall_time_s', float('nan')):.0f}",
+                      f"{r.get('eval_wall_time_s', float('nan')):.0f}"])
+    return md_table(head, cells)
