@@ -66,6 +66,11 @@ class ModelConfig:
             ``speed``). False hides it (the relative head still decodes with it): a network
             that sees its speed learns "keep the current speed" from the many cruising frames
             and brakes late (the inertia problem, Codevilla et al. 2019).
+        waypoint_modes: paths of the waypoint head (the baseline's, and DeLL's without the
+            evolutionary decoder). 1: one regressed path (TF++). ``M > 1``: ``M`` paths and a
+            score each, trained winner-takes-all (the path closest to the expert gets the L1,
+            its index the cross-entropy) and the best-scored one executed, so a rare choice
+            (leaving a blocked lane) is not averaged into staying.
         object_layers: self-attention layers of the object-set encoder.
         fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
         decoder_layers / decoder_heads: the 11-query transformer decoder.
@@ -99,6 +104,7 @@ class ModelConfig:
     decoder_objects: bool = False
     speed_head: str = "absolute"
     ego_speed_input: bool = True
+    waypoint_modes: int = 1
     object_layers: int = 1
     fusion_heads: int = 4
     decoder_layers: int = 3
@@ -128,7 +134,7 @@ class ModelConfig:
                 f"model.architecture must be 'dell' or 'baseline', got {self.architecture!r}"
             )
         for name in ("dim", "decoder_layers", "planner_layers", "feature_anchors_max",
-                     "trajectory_anchors_max", "top_k", "aux_channels"):
+                     "trajectory_anchors_max", "top_k", "aux_channels", "waypoint_modes"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"model.{name} must be >= 1, got {getattr(self, name)!r}")
         for name in ("decoder_heads", "fusion_heads", "enhancement_heads", "planner_heads"):

@@ -2,7 +2,9 @@
 
 * :class:`WaypointHead`: one linear readout per trajectory token (10 tokens → 10 points),
   in metres (outputs scaled by :data:`WAYPOINT_SCALE_M`). The baseline plans with it, and so
-  does DeLL with ``evolutionary_decoder=False``.
+  does DeLL with ``evolutionary_decoder=False``. With ``modes > 1`` it reads out ``modes``
+  paths and a logit per path (multiple-trajectory prediction, Cui et al. 2019) and executes the
+  most probable one; :func:`~dell_rl.objectives.trajectory.winner_takes_all_loss` trains it.
 * :class:`SpeedHead`: the speed token → logits over speed bins. ``absolute`` (TransFuser++):
   the bins are target speeds, :data:`dell_rl.data.keys.TARGET_SPEED_CLASSES`, and
   :func:`expected_speed` is the probability-weighted speed the controller tracks. ``relative``:
@@ -17,6 +19,9 @@ Example:
     >>> from dell_rl.modules import WaypointHead, SpeedHead, expected_speed
     >>> WaypointHead(32)(torch.zeros(2, 10, 32)).shape
     torch.Size([2, 10, 2])
+    >>> paths, logits = WaypointHead(32, modes=3).paths(torch.zeros(2, 10, 32))
+    >>> paths.shape, logits.shape
+    (torch.Size([2, 3, 10, 2]), torch.Size([2, 3]))
     >>> logits = SpeedHead(32)(torch.zeros(2, 32))
     >>> logits.shape, expected_speed(torch.tensor([[0.0] * 9 + [50.0]])).tolist()
     (torch.Size([2, 10]), [30.0])
@@ -29,21 +34,53 @@ from torch import nn
 
 from dell_rl.data import keys
 
-__all__ = ["WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed"]
+__all__ = ["WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed", "select_path"]
 
 #: waypoint outputs are ``WAYPOINT_SCALE_M ×`` the linear readout (order-one activations)
 WAYPOINT_SCALE_M = 10.0
 
 
 class WaypointHead(nn.Module):
-    """``forward(tokens [B, 10, D]) -> waypoints [B, 10, 2]`` (ego frame, metres)."""
+    """``forward(tokens [B, 10, D]) -> waypoints [B, 10, 2]`` (ego frame, metres).
 
-    def __init__(self, dim: int) -> None:
+    Args:
+        dim: token width.
+        modes: paths read out per frame. One regressed path averages a rare choice into the
+            common one (an L1 fit takes the median: a lane change that the expert starts on a
+            few frames of a state loses to the many frames that stay in lane); with
+            ``modes > 1`` each token reads out one point per path and a pooled readout scores
+            the paths, and ``forward`` returns the highest-scoring path.
+    """
+
+    def __init__(self, dim: int, modes: int = 1) -> None:
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 2))
+        if int(modes) < 1:
+            raise ValueError(f"WaypointHead needs modes >= 1, got {modes!r}")
+        self.modes = int(modes)
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 2 * self.modes))
+        self.score = (
+            nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, self.modes))
+            if self.modes > 1 else None
+        )
+
+    def paths(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(paths [B, modes, 10, 2], logits [B, modes])``; logits are None for one mode."""
+        b, t, _ = tokens.shape
+        out = self.mlp(tokens).reshape(b, t, self.modes, 2).transpose(1, 2) * WAYPOINT_SCALE_M
+        logits = self.score(tokens.mean(1)) if self.score is not None else None
+        return out, logits
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        return self.mlp(tokens) * WAYPOINT_SCALE_M
+        paths, logits = self.paths(tokens)
+        if logits is None:
+            return paths[:, 0]
+        return select_path(paths, logits)
+
+
+def select_path(paths: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """The most probable path ``[B, 10, 2]`` of ``paths [B, M, 10, 2]`` scored ``logits [B, M]``."""
+    idx = logits.argmax(-1)
+    return paths[torch.arange(paths.shape[0], device=paths.device), idx]
 
 
 class SpeedHead(nn.Module):

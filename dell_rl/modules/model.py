@@ -57,7 +57,7 @@ from dell_rl.modules.aux_heads import AuxiliaryHeads
 from dell_rl.modules.backbone import PerceptionBackbone
 from dell_rl.modules.config import ModelConfig
 from dell_rl.modules.enhancement import FFEM, TFEM
-from dell_rl.modules.heads import SpeedHead, WaypointHead
+from dell_rl.modules.heads import SpeedHead, WaypointHead, select_path
 from dell_rl.modules.knowledge_space import FeatureKnowledgeSpace, TrajectoryKnowledgeSpace
 from dell_rl.modules.scene_decoder import SceneDecoder
 from dell_rl.modules.trajectory_decoder import EvolutionaryTrajectoryDecoder
@@ -93,17 +93,31 @@ class BaselineModel(TensorDictModuleBase):
         self.backbone = PerceptionBackbone(cfg, self.spec)
         self.aux_heads = AuxiliaryHeads(cfg, self.spec)
         self.scene_decoder = SceneDecoder(cfg)
-        self.waypoint_head = WaypointHead(cfg.dim)
+        self.waypoint_head = WaypointHead(cfg.dim, cfg.waypoint_modes)
         self.speed_head = SpeedHead(cfg.dim, relative=cfg.speed_head == "relative")
         #: compute the auxiliary heads (turn off for driving: the plan does not need them)
         self.compute_aux = True
         self.out_keys = self._out_keys()
 
     def _out_keys(self) -> list:
-        return [
+        out = [
             keys.MODEL_FUSED, keys.MODEL_WAYPOINTS, keys.MODEL_TARGET_SPEED_LOGITS,
             outputs.MODEL_TARGET_SPEED, *AUX_OUT_KEYS.values(),
         ]
+        if self._plans_with_waypoint_head() and self.cfg.waypoint_modes > 1:
+            out += [outputs.MODEL_WAYPOINT_MODES, outputs.MODEL_WAYPOINT_MODE_LOGITS]
+        return out
+
+    def _plans_with_waypoint_head(self) -> bool:
+        return True
+
+    def _waypoints(self, tokens: torch.Tensor) -> dict:
+        """The waypoint head's writes for trajectory tokens ``[N, 10, D]``."""
+        paths, logits = self.waypoint_head.paths(tokens)
+        if logits is None:
+            return {keys.MODEL_WAYPOINTS: paths[:, 0]}
+        return {keys.MODEL_WAYPOINTS: select_path(paths, logits),
+                outputs.MODEL_WAYPOINT_MODES: paths, outputs.MODEL_WAYPOINT_MODE_LOGITS: logits}
 
     # --- parameter groups (the lifelong protocol freezes the backbone after task 1) ------------
     def backbone_modules(self) -> list[nn.Module]:
@@ -175,7 +189,7 @@ class BaselineModel(TensorDictModuleBase):
         ``[:10]``, speed head on ``[10]``."""
         logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
         return {
-            keys.MODEL_WAYPOINTS: self.waypoint_head(fused[:, : keys.NUM_WAYPOINTS]),
+            **self._waypoints(fused[:, : keys.NUM_WAYPOINTS]),
             keys.MODEL_TARGET_SPEED_LOGITS: logits,
             outputs.MODEL_TARGET_SPEED: self.speed_head.decode(logits, ego_speed),
         }
@@ -234,6 +248,9 @@ class DeLLModel(BaselineModel):
         return {id(space.dpmm): None for space in (self.feature_space, self.trajectory_space)
                 if space.dpmm is not None}
 
+    def _plans_with_waypoint_head(self) -> bool:
+        return not self._switches[2]
+
     def _out_keys(self) -> list:
         ffem, tfem, evo = self._switches
         out = super()._out_keys()
@@ -267,7 +284,7 @@ class DeLLModel(BaselineModel):
         writes[keys.MODEL_TARGET_SPEED_LOGITS] = logits
         writes[outputs.MODEL_TARGET_SPEED] = self.speed_head.decode(logits, ego_speed)
         if self.trajectory_decoder is None:
-            writes[keys.MODEL_WAYPOINTS] = self.waypoint_head(traj)
+            writes.update(self._waypoints(traj))
             return writes
         dec = self.trajectory_decoder(traj, t_anchors, t_mask)
         writes[keys.MODEL_WAYPOINTS] = dec["waypoints"]

@@ -32,6 +32,8 @@ __all__ = [
     "MODEL_TFEM_ATTENTION",
     "MODEL_TFEM_GATE",
     "MODEL_TRAJECTORY_CANDIDATES",
+    "MODEL_WAYPOINT_MODE_LOGITS",
+    "MODEL_WAYPOINT_MODES",
 ]
 
 #: float ``[C_sem, h, w]``: BEV semantic logits over ``keys.BEV_SEMANTIC_CLASSES`` at the
@@ -65,3 +67,8 @@ MODEL_ANCHOR_PROBS = ("model", "anchor_probs")
 MODEL_ANCHOR_MASK = ("model", "anchor_mask")
 #: float ``[]``: probability-weighted target speed in m/s over ``keys.TARGET_SPEED_CLASSES``
 MODEL_TARGET_SPEED = keys.MODEL_TARGET_SPEED
+#: float ``[M, 10, 2]``: the ``model.waypoint_modes`` paths of a multi-path waypoint head
+#: (``model/waypoints`` is the one with the highest logit)
+MODEL_WAYPOINT_MODES = ("model", "waypoint_modes")
+#: float ``[M]``: their scores
+MODEL_WAYPOINT_MODE_LOGITS = ("model", "waypoint_mode_logits")

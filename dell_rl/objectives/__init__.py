@@ -13,7 +13,7 @@ from dell_rl.objectives.aux import (
     speed_loss,
 )
 from dell_rl.objectives.driving import BaselineLoss, DeLLLoss, total_loss
-from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error
+from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error, winner_takes_all_loss
 
 __all__ = [
     "SIZE_SCALE_M",
@@ -27,4 +27,5 @@ __all__ = [
     "semantic_loss",
     "speed_loss",
     "total_loss",
+    "winner_takes_all_loss",
 ]

@@ -3,7 +3,10 @@
 * :class:`DeLLLoss`: ``L = L_sem + L_det + L_traj + L_speed`` (paper eq. 6–9), with the
   anchor trajectory loss of :func:`~dell_rl.objectives.trajectory.anchor_trajectory_loss`
   (when the model's evolutionary decoder is switched off, ``L_traj`` is the baseline's L1).
-* :class:`BaselineLoss`: L1 on the waypoints plus the same semantic, detection and speed terms.
+* :class:`BaselineLoss`: L1 on the waypoints plus the same semantic, detection and speed terms
+  (a multi-path waypoint head, ``model.waypoint_modes > 1``, gets
+  :func:`~dell_rl.objectives.trajectory.winner_takes_all_loss` instead, with the diagnostics
+  ``traj_best`` and ``traj_select``).
 
 The output TensorDict holds the four terms ``loss_sem``, ``loss_det``, ``loss_traj``,
 ``loss_speed`` (each multiplied by its coefficient; summing every ``loss_*`` entry, as torchrl's
@@ -35,7 +38,7 @@ from torchrl.objectives.common import LossModule
 from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel, outputs, semantic_grid_size
 from dell_rl.objectives.aux import centernet_targets, detection_loss, semantic_loss, speed_loss
-from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error
+from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error, winner_takes_all_loss
 
 __all__ = ["BaselineLoss", "DeLLLoss", "total_loss"]
 
@@ -135,8 +138,11 @@ class _DrivingLoss(LossModule):
         return val
 
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        pred = td.get(keys.MODEL_WAYPOINTS)
-        return F.l1_loss(pred, target), {}
+        paths = td.get(outputs.MODEL_WAYPOINT_MODES, None)
+        if paths is None:
+            return F.l1_loss(td.get(keys.MODEL_WAYPOINTS), target), {}
+        terms = winner_takes_all_loss(paths, td.get(outputs.MODEL_WAYPOINT_MODE_LOGITS), target)
+        return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

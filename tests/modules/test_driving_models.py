@@ -287,3 +287,21 @@ def test_hidden_ego_speed_leaves_the_network_blind_to_it(arch):
     torch.testing.assert_close(a[keys.MODEL_TARGET_SPEED_LOGITS], b[keys.MODEL_TARGET_SPEED_LOGITS])
     torch.testing.assert_close(b[outputs.MODEL_TARGET_SPEED],
                                relative.speed_head.decode(b[keys.MODEL_TARGET_SPEED_LOGITS], faster[keys.OBS_EGO][:, 0]))
+
+
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_multi_path_head_executes_its_best_scored_path(arch):
+    """``waypoint_modes=3``: the model writes three paths and their scores, and
+    ``model/waypoints`` is the highest-scoring path; DeLL's evolutionary decoder plans without
+    the head, so only its ``evolutionary_decoder=False`` ablation writes the paths."""
+    cfg = TINY.replace(architecture=arch, waypoint_modes=3, evolutionary_decoder=arch == "baseline")
+    model = make_model(cfg).eval()
+    with torch.no_grad():
+        out = model(random_obs(4))
+    _check(out, {**COMMON, outputs.MODEL_WAYPOINT_MODES: (3, 10, 2), outputs.MODEL_WAYPOINT_MODE_LOGITS: (3,)}, (4,))
+    best = out[outputs.MODEL_WAYPOINT_MODE_LOGITS].argmax(-1)
+    torch.testing.assert_close(out[keys.MODEL_WAYPOINTS], out[outputs.MODEL_WAYPOINT_MODES][torch.arange(4), best])
+    evo = DeLLModel(TINY.replace(waypoint_modes=3))
+    assert outputs.MODEL_WAYPOINT_MODES not in evo.out_keys and evo.waypoint_head is None
+    with pytest.raises(ValueError, match="waypoint_modes"):
+        TINY.replace(waypoint_modes=0)

@@ -97,3 +97,15 @@ def test_wrong_model_types_are_refused():
         DeLLLoss(BaselineModel(TINY))
     with pytest.raises(TypeError, match="dell_rl.modules"):
         BaselineLoss(torch.nn.Linear(2, 2))
+
+
+def test_multi_path_baseline_loss_is_winner_takes_all():
+    torch.manual_seed(0)
+    model = BaselineModel(TINY.replace(waypoint_modes=3)).eval()
+    loss = BaselineLoss(model).eval()
+    out = loss(FRAMES.clone())
+    torch.testing.assert_close(out["loss_traj"], out["traj_best"] + out["traj_select"])
+    paths = model(FRAMES.clone())[("model", "waypoint_modes")]
+    per_path = (paths - FRAMES[keys.EXPERT_WAYPOINTS].unsqueeze(1)).abs().flatten(2).mean(-1)
+    torch.testing.assert_close(out["traj_best"], per_path.min(-1).values.mean())
+    total_loss(out).backward()
