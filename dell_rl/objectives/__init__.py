@@ -13,7 +13,11 @@ from dell_rl.objectives.aux import (
     speed_loss,
 )
 from dell_rl.objectives.driving import BaselineLoss, DeLLLoss, total_loss
-from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error, winner_takes_all_loss
+from dell_rl.objectives.trajectory import (
+    anchor_trajectory_loss,
+    average_displacement_error,
+    winner_takes_all_loss,
+)
 
 __all__ = [
     "SIZE_SCALE_M",

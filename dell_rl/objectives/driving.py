@@ -38,7 +38,11 @@ from torchrl.objectives.common import LossModule
 from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel, outputs, semantic_grid_size
 from dell_rl.objectives.aux import centernet_targets, detection_loss, semantic_loss, speed_loss
-from dell_rl.objectives.trajectory import anchor_trajectory_loss, average_displacement_error, winner_takes_all_loss
+from dell_rl.objectives.trajectory import (
+    anchor_trajectory_loss,
+    average_displacement_error,
+    winner_takes_all_loss,
+)
 
 __all__ = ["BaselineLoss", "DeLLLoss", "total_loss"]
 
