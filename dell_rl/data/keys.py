@@ -26,8 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 #: 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float), agents
-#: perceived within object_range; 4: the waypoints spaced along the path (WAYPOINT_SPACING)
-CONTRACT_VERSION = 4
+#: perceived within object_range; 4: the waypoints spaced along the path (WAYPOINT_SPACING);
+#: 5: obs/ego holds the gaps and speeds of the leader and follower in the ego's and the
+#: neighbouring lanes (NEIGHBOUR_FEATURES)
+CONTRACT_VERSION = 5
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -153,7 +155,27 @@ EGO_FEATURES: tuple[str, ...] = (
     "light_yellow",
     "light_green",
     "must_yield",  # 1 if the route crosses priority traffic ahead (give-way junction)
+    # the perceived agents by lane (NEIGHBOUR_FEATURES): gaps bumper to bumper in m along the
+    # lane, clipped to 100 (100 and speed 0: nobody there); speeds in m/s along the lane
+    # (negative: oncoming); a side with no drivable lane has lane 0 and every gap 0
+    "lead_gap",  # ego lane, the nearest agent ahead
+    "lead_speed",
+    "left_lane",  # 1 if a lane the ego may drive lies to its left
+    "left_lead_gap",
+    "left_lead_speed",
+    "left_rear_gap",  # the nearest agent behind the ego in that lane
+    "left_rear_speed",
+    "right_lane",
+    "right_lead_gap",
+    "right_lead_speed",
+    "right_rear_gap",
+    "right_rear_speed",
 )
+#: the entries of ``obs/ego`` that describe the traffic by lane (contract 5): a lane change
+#: hinges on the gap behind in the target lane, which the distance-sorted object list holds
+#: only implicitly (an MLP on it predicted the expert's lane change of a blocked ego with AUC
+#: 0.56; boosted trees on these gaps with 0.94)
+NEIGHBOUR_FEATURES: tuple[str, ...] = EGO_FEATURES[EGO_FEATURES.index("lead_gap"):]
 
 # --- expert plan -----------------------------------------------------------------------------
 NUM_WAYPOINTS = 10
@@ -328,12 +350,12 @@ def check_frames(name: str, values: np.ndarray) -> None:
             adds where it came from.
 
     Example:
-        >>> check_frames("obs/ego", np.zeros((2, 12)))
+        >>> check_frames("obs/ego", np.zeros((2, 24)))
         >>> check_frames("obs/ego", np.array([["a"] * 12]))
         Traceback (most recent call last):
         ...
         ValueError: obs/ego holds <U1 values; it must be numeric (stored as float32)
-        >>> check_frames("obs/ego", np.array([[0.0] * 12, [np.nan] * 12]))
+        >>> check_frames("obs/ego", np.array([[0.0] * 24, [np.nan] * 24]))
         Traceback (most recent call last):
         ...
         ValueError: obs/ego holds NaN or inf (first at step 1); every float of a frame must be finite

@@ -31,7 +31,7 @@ Example:
     >>> from dell_rl.data.mcap_io import export_mcap, import_mcap
     >>> tmp = tempfile.mkdtemp()
     >>> st = TaskStorage.create(tmp + "/Merge", "Merge", capacity=10)
-    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, 12)}, "expert": {"waypoints": torch.rand(4, 10, 2)},
+    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, 24)}, "expert": {"waypoints": torch.rand(4, 10, 2)},
     ...                       "episode": torch.full((4,), 3), "step": torch.arange(4)}, [4]), episodes=[(3, 99, 4)])
     >>> files = export_mcap(tmp + "/Merge", tmp + "/mcap")
     >>> back = import_mcap(tmp + "/mcap", tmp + "/again/Merge")

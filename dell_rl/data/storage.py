@@ -28,7 +28,7 @@ Example:
     >>> from dell_rl.data.storage import TaskStorage
     >>> root = tempfile.mkdtemp() + "/Merge"
     >>> st = TaskStorage.create(root, "Merge", capacity=100)
-    >>> ep = TensorDict({"obs": {"ego": torch.zeros(5, 12)}, "episode": torch.full((5,), 7),
+    >>> ep = TensorDict({"obs": {"ego": torch.zeros(5, 24)}, "episode": torch.full((5,), 7),
     ...                  "step": torch.arange(5)}, [5])
     >>> st.append(ep, episodes=[(7, 123, 5)])
     >>> st = TaskStorage.open(root)

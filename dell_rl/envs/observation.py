@@ -24,7 +24,7 @@ import numpy as np
 from dell_rl.data import keys
 from dell_rl.world.path import DASHED, NONE, Path
 from dell_rl.world.regulations import RED, STOP_SIGN, YELLOW
-from dell_rl.world.world import World
+from dell_rl.world.world import LANE_CAPTURE, World
 
 _WORLD_RES = 0.5  # m per pixel of the per-episode world raster
 _SPEED_SCALE = 30.0  # m/s that maps to 1.0 in the speed layers
@@ -230,7 +230,56 @@ class ObservationBuilder:
                 state = line.light.state(world.time)
                 feats["light_red" if state == RED else "light_yellow" if state == YELLOW else "light_green"] = 1.0
         feats["must_yield"] = float(any(front < gw.s_line + 0.5 and gw.s_line - front < _CLIP for gw in world.give_ways))
+        feats.update(self._by_lane(world))
         return np.array([feats[k] for k in keys.EGO_FEATURES], dtype=np.float32)
+
+    def _by_lane(self, world: World) -> dict[str, float]:
+        """:data:`~dell_rl.data.keys.NEIGHBOUR_FEATURES`: leader and follower of the ego's lane
+        and of the nearest drivable lane on each side, among the perceived agents (the object
+        list's set), measured along each lane."""
+        ego = world.ego
+        agents = [world.agents[i] for i in world.nearest_agents(self.spec.object_range, self.spec.max_objects)]
+        pos = np.array([ego.position] + [a.position for a in agents], dtype=np.float64)
+        heading = np.array([ego.heading] + [a.heading for a in agents])
+        speed = np.array([ego.speed] + [a.speed for a in agents])
+        half = np.array([ego.LENGTH] + [a.LENGTH for a in agents]) / 2.0
+        lanes = []
+        for spec in world.ego_paths:
+            path = spec.path
+            s, lat = path.project(pos)
+            if not (abs(lat[0]) < 1.5 * path.width + 0.5 and -5.0 < s[0] < path.length):
+                continue  # not reachable from here
+            side = float(self.to_ego(world, path.position(s[0]))[1])
+            along = speed[1:] * np.cos(heading[1:] - path.heading(s[1:])) if len(agents) else np.zeros(0)
+            lanes.append((abs(float(lat[0])), side, s, lat, along))
+        out = dict.fromkeys(keys.NEIGHBOUR_FEATURES, 0.0)
+        if not lanes:
+            return out
+        lanes.sort(key=lambda ln: ln[0])
+        own, others = lanes[0], lanes[1:]
+        self._gaps(out, "", own, half, behind=False)
+        for name, sign in (("left", 1.0), ("right", -1.0)):
+            beside = [ln for ln in others if sign * (ln[1] - own[1]) > 1.0]
+            if beside:
+                out[f"{name}_lane"] = 1.0
+                self._gaps(out, f"{name}_", beside[0], half, behind=True)
+        return out
+
+    @staticmethod
+    def _gaps(out: dict, prefix: str, lane, half: np.ndarray, behind: bool) -> None:
+        _, _, s, lat, along = lane
+        on = np.abs(lat[1:]) < LANE_CAPTURE
+        rel = s[1:] - s[0]
+        gap = np.abs(rel) - half[1:] - half[0]
+        for where, mask in (("lead", on & (rel > 0)), ("rear", on & (rel <= 0))):
+            if where == "rear" and not behind:
+                continue
+            if mask.any():
+                k = int(np.where(mask, np.abs(rel), np.inf).argmin())
+                out[f"{prefix}{where}_gap"] = float(np.clip(gap[k], 0.0, _CLIP))
+                out[f"{prefix}{where}_speed"] = float(along[k])
+            else:
+                out[f"{prefix}{where}_gap"] = _CLIP
 
     def _semantic(self, bev: np.ndarray) -> np.ndarray:
         k = self.spec.semantic_stride

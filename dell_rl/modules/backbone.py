@@ -53,7 +53,8 @@ OBJECT_SCALES: dict[str, float] = {
 }
 
 #: divisor of each ``obs/ego`` feature (:data:`keys.EGO_FEATURES` order): speeds by 30 m/s,
-#: target point by 50 m, distances (clipped to 100 m upstream) by 100 m, flags as they are
+#: target point by 50 m, distances (clipped to 100 m upstream) by 100 m, the gaps by lane by
+#: 50 m (a lane change is decided on gaps of 0-60 m), flags as they are
 EGO_SCALES: dict[str, float] = {
     "speed": 30.0,
     "target_x": 50.0,
@@ -67,6 +68,11 @@ EGO_SCALES: dict[str, float] = {
     "light_yellow": 1.0,
     "light_green": 1.0,
     "must_yield": 1.0,
+    "lead_gap": 50.0,
+    "lead_speed": 30.0,
+    **{f"{side}_{name}": scale for side in ("left", "right")
+       for name, scale in (("lane", 1.0), ("lead_gap", 50.0), ("lead_speed", 30.0),
+                           ("rear_gap", 50.0), ("rear_speed", 30.0))},
 }
 
 

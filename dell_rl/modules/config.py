@@ -67,10 +67,11 @@ class ModelConfig:
             that sees its speed learns "keep the current speed" from the many cruising frames
             and brakes late (the inertia problem, Codevilla et al. 2019).
         waypoint_modes: paths of the waypoint head (the baseline's, and DeLL's without the
-            evolutionary decoder). 1: one regressed path (TF++). ``M > 1``: ``M`` paths and a
-            score each, trained winner-takes-all (the path closest to the expert gets the L1,
-            its index the cross-entropy) and the best-scored one executed, so a rare choice
-            (leaving a blocked lane) is not averaged into staying.
+            evolutionary decoder). 1: one regressed path (TF++). ``M > 1``: ``M`` fixed lane
+            anchors (stay, one lane left, right, ...) plus regressed offsets and a score each;
+            the anchor nearest the expert gets the L1 and the cross-entropy, the best-scored
+            path is executed, so a rare choice (leaving a blocked lane) is not averaged into
+            staying.
         object_layers: self-attention layers of the object-set encoder.
         fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
         decoder_layers / decoder_heads: the 11-query transformer decoder.

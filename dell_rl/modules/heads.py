@@ -4,7 +4,7 @@
   in metres (outputs scaled by :data:`WAYPOINT_SCALE_M`). The baseline plans with it, and so
   does DeLL with ``evolutionary_decoder=False``. With ``modes > 1`` it reads out ``modes``
   paths and a logit per path (multiple-trajectory prediction, Cui et al. 2019) and executes the
-  most probable one; :func:`~dell_rl.objectives.trajectory.winner_takes_all_loss` trains it.
+  most probable one; :func:`~dell_rl.objectives.trajectory.multi_path_loss` trains it.
 * :class:`SpeedHead`: the speed token → logits over speed bins. ``absolute`` (TransFuser++):
   the bins are target speeds, :data:`dell_rl.data.keys.TARGET_SPEED_CLASSES`, and
   :func:`expected_speed` is the probability-weighted speed the controller tracks. ``relative``:
@@ -34,10 +34,30 @@ from torch import nn
 
 from dell_rl.data import keys
 
-__all__ = ["WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed", "select_path"]
+__all__ = ["ANCHOR_LENGTH_M", "MODE_SPACING_M", "WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed",
+           "lane_anchors", "select_path"]
 
 #: waypoint outputs are ``WAYPOINT_SCALE_M ×`` the linear readout (order-one activations)
 WAYPOINT_SCALE_M = 10.0
+#: lateral spacing (m) of a multi-path head's fixed anchor paths: one lane of the shipped
+#: roads, so the anchors are "stay", "one lane left", "one lane right", ...
+MODE_SPACING_M = 4.0
+#: arc length (m) over which an anchor path reaches its lateral offset (``1 - e^{-x/L}``)
+ANCHOR_LENGTH_M = 6.0
+
+
+def lane_anchors(modes: int) -> torch.Tensor:
+    """The fixed anchor paths ``[modes, 10, 2]`` of a multi-path head: straight ahead at the
+    waypoint spacing, shifted sideways by 0, +1, -1, +2, ... lanes (:data:`MODE_SPACING_M`).
+
+    Example:
+        >>> lane_anchors(3)[:, -1].tolist()
+        [[20.0, 0.0], [20.0, 3.8573...], [20.0, -3.8573...]]
+    """
+    lanes = torch.tensor([(m + 1) // 2 * (1 if m % 2 else -1) for m in range(modes)], dtype=torch.float32)
+    x = keys.WAYPOINT_SPACING * torch.arange(1, keys.NUM_WAYPOINTS + 1, dtype=torch.float32)
+    y = lanes[:, None] * MODE_SPACING_M * (1.0 - torch.exp(-x / ANCHOR_LENGTH_M))[None, :]
+    return torch.stack([x.expand(modes, -1), y], dim=-1)
 
 
 class WaypointHead(nn.Module):
@@ -48,8 +68,15 @@ class WaypointHead(nn.Module):
         modes: paths read out per frame. One regressed path averages a rare choice into the
             common one (an L1 fit takes the median: a lane change that the expert starts on a
             few frames of a state loses to the many frames that stay in lane); with
-            ``modes > 1`` each token reads out one point per path and a pooled readout scores
-            the paths, and ``forward`` returns the highest-scoring path.
+            ``modes > 1`` each path is a fixed anchor (:func:`lane_anchors`: stay, one lane
+            left, one lane right, ...) plus an offset each token reads out, a pooled readout
+            scores the anchors, and ``forward`` returns the highest-scoring path (MultiPath,
+            Chai et al. 2019). Fixed anchors, not free paths: paths trained winner-takes-all
+            drifted apart by chance and left no path near a right lane change (measured:
+            paths at 0, +1 and -11 m on EmgBrake), so those frames trained "stay".
+
+    Attributes:
+        anchors: ``[modes, 10, 2]`` buffer (not a parameter; not saved).
     """
 
     def __init__(self, dim: int, modes: int = 1) -> None:
@@ -58,6 +85,8 @@ class WaypointHead(nn.Module):
             raise ValueError(f"WaypointHead needs modes >= 1, got {modes!r}")
         self.modes = int(modes)
         self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 2 * self.modes))
+        anchors = lane_anchors(self.modes) if self.modes > 1 else torch.zeros(1, keys.NUM_WAYPOINTS, 2)
+        self.register_buffer("anchors", anchors, persistent=False)
         self.score = (
             nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, self.modes))
             if self.modes > 1 else None
@@ -67,6 +96,8 @@ class WaypointHead(nn.Module):
         """``(paths [B, modes, 10, 2], logits [B, modes])``; logits are None for one mode."""
         b, t, _ = tokens.shape
         out = self.mlp(tokens).reshape(b, t, self.modes, 2).transpose(1, 2) * WAYPOINT_SCALE_M
+        if self.modes > 1:
+            out = out + self.anchors.to(out.dtype)
         logits = self.score(tokens.mean(1)) if self.score is not None else None
         return out, logits
 

@@ -15,7 +15,7 @@ Example:
     >>> import torch
     >>> from dell_rl.modules import ModelConfig, SceneDecoder
     >>> cfg = ModelConfig.from_size("tiny")
-    >>> SceneDecoder(cfg)(torch.rand(2, 32, 8, 8), torch.zeros(2, 12)).shape
+    >>> SceneDecoder(cfg)(torch.rand(2, 32, 8, 8), torch.zeros(2, 24)).shape
     torch.Size([2, 11, 32])
 """
 

@@ -16,7 +16,7 @@ from dell_rl.objectives.driving import BaselineLoss, DeLLLoss, total_loss
 from dell_rl.objectives.trajectory import (
     anchor_trajectory_loss,
     average_displacement_error,
-    winner_takes_all_loss,
+    multi_path_loss,
 )
 
 __all__ = [
@@ -30,6 +30,6 @@ __all__ = [
     "focal_heatmap_loss",
     "semantic_loss",
     "speed_loss",
+    "multi_path_loss",
     "total_loss",
-    "winner_takes_all_loss",
 ]

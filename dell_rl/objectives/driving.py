@@ -5,7 +5,7 @@
   (when the model's evolutionary decoder is switched off, ``L_traj`` is the baseline's L1).
 * :class:`BaselineLoss`: L1 on the waypoints plus the same semantic, detection and speed terms
   (a multi-path waypoint head, ``model.waypoint_modes > 1``, gets
-  :func:`~dell_rl.objectives.trajectory.winner_takes_all_loss` instead, with the diagnostics
+  :func:`~dell_rl.objectives.trajectory.multi_path_loss` instead, with the diagnostics
   ``traj_best`` and ``traj_select``).
 
 The output TensorDict holds the four terms ``loss_sem``, ``loss_det``, ``loss_traj``,
@@ -41,7 +41,7 @@ from dell_rl.objectives.aux import centernet_targets, detection_loss, semantic_l
 from dell_rl.objectives.trajectory import (
     anchor_trajectory_loss,
     average_displacement_error,
-    winner_takes_all_loss,
+    multi_path_loss,
 )
 
 __all__ = ["BaselineLoss", "DeLLLoss", "total_loss"]
@@ -145,7 +145,8 @@ class _DrivingLoss(LossModule):
         paths = td.get(outputs.MODEL_WAYPOINT_MODES, None)
         if paths is None:
             return F.l1_loss(td.get(keys.MODEL_WAYPOINTS), target), {}
-        terms = winner_takes_all_loss(paths, td.get(outputs.MODEL_WAYPOINT_MODE_LOGITS), target)
+        terms = multi_path_loss(paths, td.get(outputs.MODEL_WAYPOINT_MODE_LOGITS), target,
+                                self.model.waypoint_head.anchors)
         return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
 
     @dispatch
@@ -224,7 +225,7 @@ class BaselineLoss(_DrivingLoss):
         >>> b = 2
         >>> data = TensorDict({
         ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
-        ...     keys.OBS_EGO: torch.zeros(b, 12), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
+        ...     keys.OBS_EGO: torch.zeros(b, 24), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
         ...     keys.EXPERT_TARGET_SPEED: torch.full((b,), 7.5),
         ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
         ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),
@@ -260,7 +261,7 @@ class DeLLLoss(_DrivingLoss):
         >>> b = 2
         >>> data = TensorDict({
         ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
-        ...     keys.OBS_EGO: torch.zeros(b, 12), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
+        ...     keys.OBS_EGO: torch.zeros(b, 24), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
         ...     keys.EXPERT_TARGET_SPEED: torch.full((b, 1), 7.5),
         ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
         ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),

@@ -12,7 +12,7 @@ SmoothL1 is averaged over the 20 coordinates (metres; transition ``beta``, the m
 ``smooth_l1_beta``, 0 = plain L1); everything is averaged over the batch. Inactive anchor
 rows (``mask`` false) take no part.
 
-:func:`winner_takes_all_loss` trains a multi-path waypoint head (``model.waypoint_modes > 1``).
+:func:`multi_path_loss` trains a multi-path waypoint head (``model.waypoint_modes > 1``).
 
 Example:
     >>> import torch
@@ -33,7 +33,7 @@ from torch.nn import functional as F
 
 from dell_rl.data import keys
 
-__all__ = ["anchor_trajectory_loss", "average_displacement_error", "winner_takes_all_loss"]
+__all__ = ["anchor_trajectory_loss", "average_displacement_error", "multi_path_loss"]
 
 
 def average_displacement_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -79,28 +79,30 @@ def anchor_trajectory_loss(
     return {"prob": kl.mean(), "best": best.mean(), "weighted": weighted.mean()}
 
 
-def winner_takes_all_loss(paths: torch.Tensor, logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
-    """``best`` and ``select`` terms of a multi-path head (MTP, Cui et al. 2019).
+def multi_path_loss(paths: torch.Tensor, logits: torch.Tensor, target: torch.Tensor,
+                    anchors: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``best`` and ``select`` terms of a multi-path head with fixed anchors (MultiPath, Chai et
+    al. 2019).
 
-    ``best``: L1 (mean over the 20 coordinates) of the path closest to the expert in L1;
-    ``select``: cross-entropy of the logits against that path's index. The other paths get no
-    waypoint gradient, so each specialises on the frames it wins. Both are batch means.
+    Each frame is assigned the anchor nearest to the expert path (L1 over the 20 coordinates).
+    ``best``: L1 (mean over the coordinates) of that anchor's path; ``select``: cross-entropy
+    of the logits against its index. The other paths get no waypoint gradient. Batch means.
 
     Args:
-        paths: ``[B, M, 10, 2]`` (``model/waypoint_modes``).
+        paths: ``[B, M, 10, 2]`` (``model/waypoint_modes``: anchors plus offsets).
         logits: ``[B, M]`` (``model/waypoint_mode_logits``).
         target: ``[B, 10, 2]`` expert waypoints.
+        anchors: ``[M, 10, 2]`` the head's anchors.
 
     Example:
         >>> import torch
-        >>> paths = torch.stack([torch.zeros(1, 10, 2), torch.full((1, 10, 2), 3.0)], dim=1)
-        >>> terms = winner_takes_all_loss(paths, torch.tensor([[0.0, 0.0]]), torch.full((1, 10, 2), 2.0))
+        >>> anchors = torch.stack([torch.zeros(10, 2), torch.full((10, 2), 4.0)])
+        >>> paths = anchors.expand(1, -1, -1, -1)
+        >>> terms = multi_path_loss(paths, torch.tensor([[0.0, 0.0]]), torch.full((1, 10, 2), 3.0), anchors)
         >>> float(terms["best"]), round(float(terms["select"]), 4)
         (1.0, 0.6931)
     """
-    per_path = (paths - target.unsqueeze(1).to(paths.dtype)).abs().flatten(2).mean(-1)  # [B, M]
-    best = per_path.argmin(-1)
-    return {
-        "best": per_path.gather(1, best[:, None]).mean(),
-        "select": F.cross_entropy(logits, best),
-    }
+    target = target.to(paths.dtype)
+    assigned = (anchors.to(paths.dtype).unsqueeze(0) - target.unsqueeze(1)).abs().flatten(2).mean(-1).argmin(-1)
+    chosen = paths[torch.arange(paths.shape[0], device=paths.device), assigned]
+    return {"best": (chosen - target).abs().mean(), "select": F.cross_entropy(logits, assigned)}

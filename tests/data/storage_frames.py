@@ -53,7 +53,7 @@ def contract_episode(ep: int, length: int, task: int = 2) -> TensorDict:
     done[-1] = True
     return TensorDict({
         "obs": {"bev": torch.randint(0, 256, (length, 7, 8, 8), generator=g, dtype=torch.uint8),
-                "objects": torch.rand(length, 4, 10, generator=g), "ego": torch.rand(length, 12, generator=g)},
+                "objects": torch.rand(length, 4, 10, generator=g), "ego": torch.rand(length, len(keys.EGO_FEATURES), generator=g)},
         "expert": {"waypoints": torch.rand(length, 10, 2, generator=g),
                    "target_speed": 30.0 * torch.rand(length, generator=g)},
         keys.TASK: torch.full((length,), task), keys.EPISODE: torch.full((length,), ep),

@@ -53,13 +53,13 @@ def _bad_memmap(root, fault):
     record = root / STORAGE_DIR / "obs" / "meta.json"
     if fault in ("truncated", "empty"):
         _cut(ego, fault)
-        return ego, r"is truncated \(\d+ of 720 bytes\)"
+        return ego, r"is truncated \(\d+ of 1440 bytes\)"
     if fault in ("wrong dtype", "wrong shape"):  # the file's own record disagrees with meta.json
         spec = json.loads(record.read_text())["ego"]
         spec.update(dtype="torch.float16") if fault == "wrong dtype" else spec.update(shape=[15, 6])
         _edit_json(record, ego=spec)
         return root / STORAGE_DIR, r"disagree with .*meta\.json \(obs/ego: stored .*listed"
-    data = np.memmap(ego, dtype=np.float32, mode="r+", shape=(15, 12))
+    data = np.memmap(ego, dtype=np.float32, mode="r+", shape=(15, 24))
     data[7, 3] = np.inf
     data.flush()
     return ego, r"holds NaN or inf values \(first at row 7\)"

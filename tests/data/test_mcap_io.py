@@ -114,7 +114,7 @@ class TestFoxglove:
     def test_model_plan(self, tmp_path):
         st = TaskStorage.create(tmp_path / "Merge", "Merge", capacity=8)
         g = torch.Generator().manual_seed(0)
-        td = TensorDict({"obs": {"ego": torch.rand(3, 12, generator=g)},
+        td = TensorDict({"obs": {"ego": torch.rand(3, len(keys.EGO_FEATURES), generator=g)},
                          "expert": {"waypoints": torch.rand(3, 10, 2, generator=g)},
                          "model": {"waypoints": torch.rand(3, 10, 2, generator=g)},
                          "episode": torch.full((3,), 7), "step": torch.arange(3)}, [3])

@@ -53,7 +53,7 @@ def test_check_plain_keeps_module_state_dicts():
 
 def test_an_npz_episode_with_pickled_arrays_is_refused(tmp_path):
     (tmp_path / "in").mkdir()
-    (tmp_path / "in" / "ep0.npz").write_bytes(npz_bytes(tmp_path / "pwned", **{"obs/ego": np.zeros((3, 12))}))
+    (tmp_path / "in" / "ep0.npz").write_bytes(npz_bytes(tmp_path / "pwned", **{"obs/ego": np.zeros((3, 24))}))
     with pytest.raises(StorageError, match=r"ep0\.npz holds pickled \(object\) arrays; reading them could run code"):
         import_npz(tmp_path / "in", tmp_path / "st" / "Merge", "Merge")
     assert not (tmp_path / "pwned").exists() and not (tmp_path / "st").exists()

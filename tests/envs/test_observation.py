@@ -198,3 +198,79 @@ class TestEgoFeatures:
             assert ego[EGO["stop_sign"]] == 0.0
             states.add(state)
         assert len(states) >= 2
+
+
+class TestTrafficByLane:
+    """``obs/ego``'s NEIGHBOUR_FEATURES (contract 5) against the object list, on the straight
+    three-lane EmgBrake road (lanes 4 m apart, ego frame aligned with the lanes)."""
+
+    @staticmethod
+    def _nearest(obj, ego_len, lane_y, ahead):
+        on = (obj[:, 0] > 0.5) & (np.abs(obj[:, 2] - lane_y) < 2.8) & ((obj[:, 1] > 0) if ahead else (obj[:, 1] <= 0))
+        if not on.any():
+            return None
+        k = int(np.where(on, np.abs(obj[:, 1]), np.inf).argmin())
+        return abs(obj[k, 1]) - (obj[k, 7] + ego_len) / 2.0, obj[k, 5]
+
+    def test_gaps_and_speeds_match_the_object_list(self):
+        checked = 0
+        for seed in range(6):
+            for t, (obs, env) in enumerate(frames("EmgBrake", seed=seed, steps=60)):
+                if t % 10:
+                    continue
+                ego, obj = obs[keys.OBS_EGO], obs[keys.OBS_OBJECTS]
+                if abs(env.world.ego.heading) > 0.02:
+                    continue  # mid lane change: the ego frame is not the lanes' frame
+                for prefix, lane_y, flag in (("", 0.0, None), ("left_", 4.0, "left_lane"), ("right_", -4.0, "right_lane")):
+                    if flag is not None and ego[EGO[flag]] == 0.0:
+                        continue
+                    for where, ahead in (("lead", True), ("rear", False)):
+                        if prefix == "" and not ahead:
+                            continue
+                        near = self._nearest(obj, env.world.ego.LENGTH, lane_y, ahead)
+                        gap = ego[EGO[f"{prefix}{where}_gap"]]
+                        if near is None:
+                            assert gap == 100.0
+                        elif near[0] < 99.0:
+                            assert gap == pytest.approx(max(near[0], 0.0), abs=0.6), (seed, t, prefix, where)
+                            assert ego[EGO[f"{prefix}{where}_speed"]] == pytest.approx(near[1], abs=0.3)
+                            checked += 1
+        assert checked > 20
+
+    def test_lane_flags_say_which_sides_have_a_lane(self):
+        seen = set()
+        for seed in range(12):
+            obs, env = next(frames("EmgBrake", seed=seed, steps=0))
+            ego = obs[keys.OBS_EGO]
+            route = env.world.route
+            others = [p.path for p in env.world.ego_paths if p.path is not route]
+            ys = [float(np.asarray(p.project(np.asarray(route.position(env.world.route_s))[None]))[1][0]) for p in others]
+            left, right = any(y < -1.0 for y in ys), any(y > 1.0 for y in ys)  # the route lies right of a left lane
+            assert (ego[EGO["left_lane"]], ego[EGO["right_lane"]]) in {(1.0, 1.0), (1.0, 0.0), (0.0, 1.0)}
+            assert ego[EGO["left_lane"]] + ego[EGO["right_lane"]] == float(left) + float(right)
+            seen.add((ego[EGO["left_lane"]], ego[EGO["right_lane"]]))
+            for side in ("left", "right"):
+                if ego[EGO[f"{side}_lane"]] == 0.0:
+                    assert all(ego[EGO[f"{side}_{w}"]] == 0.0 for w in ("lead_gap", "lead_speed", "rear_gap", "rear_speed"))
+        assert len(seen) == 3  # centre lane and both edges occur
+
+    @pytest.mark.parametrize("ability", ["TSign", "GiveWay"])
+    def test_single_lane_routes_have_no_side_lanes(self, ability):
+        for obs, _ in frames(ability, seed=1, steps=30):
+            ego = obs[keys.OBS_EGO]
+            assert ego[EGO["left_lane"]] == 0.0 and ego[EGO["right_lane"]] == 0.0
+
+    def test_a_blockage_is_the_lead_at_standstill(self):
+        for seed in range(20):
+            env = make("EmgBrake")
+            obs, _ = env.reset(seed=seed)
+            static = [a for a in env.unwrapped.world.agents if a.static]
+            if not static:
+                continue
+            ego = obs["obs"]["ego"]
+            w = env.unwrapped.world
+            gap = float(np.linalg.norm(static[0].position - w.ego.position)) - (static[0].LENGTH + w.ego.LENGTH) / 2.0
+            if gap < 100.0:
+                assert ego[EGO["lead_gap"]] == pytest.approx(gap, abs=0.3) and ego[EGO["lead_speed"]] == 0.0
+            return
+        pytest.fail("no blocked EmgBrake route in seeds 0-19")

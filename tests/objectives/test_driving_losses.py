@@ -99,13 +99,16 @@ def test_wrong_model_types_are_refused():
         BaselineLoss(torch.nn.Linear(2, 2))
 
 
-def test_multi_path_baseline_loss_is_winner_takes_all():
+def test_multi_path_baseline_loss_trains_the_nearest_anchor():
     torch.manual_seed(0)
     model = BaselineModel(TINY.replace(waypoint_modes=3)).eval()
     loss = BaselineLoss(model).eval()
     out = loss(FRAMES.clone())
     torch.testing.assert_close(out["loss_traj"], out["traj_best"] + out["traj_select"])
     paths = model(FRAMES.clone())[("model", "waypoint_modes")]
-    per_path = (paths - FRAMES[keys.EXPERT_WAYPOINTS].unsqueeze(1)).abs().flatten(2).mean(-1)
-    torch.testing.assert_close(out["traj_best"], per_path.min(-1).values.mean())
+    target = FRAMES[keys.EXPERT_WAYPOINTS]
+    anchors = model.waypoint_head.anchors
+    assigned = (anchors.unsqueeze(0) - target.unsqueeze(1)).abs().flatten(2).mean(-1).argmin(-1)
+    chosen = paths[torch.arange(len(target)), assigned]
+    torch.testing.assert_close(out["traj_best"], (chosen - target).abs().mean())
     total_loss(out).backward()

@@ -137,35 +137,39 @@ def test_anchor_loss_gradients_are_finite_with_masked_rows():
     assert logits.grad[:, ~mask].abs().max() == 0
 
 
-def test_winner_takes_all_trains_only_the_closest_path_and_scores_it():
-    from dell_rl.objectives import winner_takes_all_loss
+def test_multi_path_loss_trains_the_path_of_the_nearest_anchor_and_scores_it():
+    from dell_rl.modules.heads import lane_anchors
+    from dell_rl.objectives import multi_path_loss
 
-    target = torch.zeros(2, 10, 2)
-    target[1] += 3.5  # the second frame changes lane
-    paths = torch.stack([torch.zeros(2, 10, 2) + 0.5, torch.full((2, 10, 2), 3.0)], dim=1).requires_grad_(True)
-    logits = torch.zeros(2, 2, requires_grad=True)
-    terms = winner_takes_all_loss(paths, logits, target)
-    assert float(terms["best"].detach()) == pytest.approx(0.5)
+    anchors = lane_anchors(3)  # stay, one lane left, one lane right
+    target = anchors[[0, 2]].clone()
+    target[1, :, 1] *= 1.1  # the second frame changes lane to the right, a bit wider
+    paths = anchors.expand(2, -1, -1, -1).clone().requires_grad_(True)
+    logits = torch.zeros(2, 3, requires_grad=True)
+    terms = multi_path_loss(paths, logits, target, anchors)
+    want = (anchors[2, :, 1] * 0.1).abs().sum() / 20 / 2
+    assert float(terms["best"].detach()) == pytest.approx(float(want), rel=1e-5)
     (terms["best"] + terms["select"]).backward()
-    # frame 0 is won by path 0, frame 1 by path 1: no waypoint gradient reaches the losers
-    assert paths.grad[0, 1].abs().sum() == 0 and paths.grad[1, 0].abs().sum() == 0
-    assert paths.grad[0, 0].abs().sum() > 0 and paths.grad[1, 1].abs().sum() > 0
-    assert logits.grad[0, 0] < 0 < logits.grad[0, 1] and logits.grad[1, 1] < 0 < logits.grad[1, 0]
+    # frame 0 is assigned "stay", frame 1 "right": no waypoint gradient reaches the others
+    assert paths.grad[0, 1:].abs().sum() == 0 and paths.grad[1, :2].abs().sum() == 0
+    assert paths.grad[1, 2].abs().sum() > 0
+    assert logits.grad[0, 0] < 0 < logits.grad[0, 1] and logits.grad[1, 2] < 0 < logits.grad[1, 0]
 
 
 def test_a_rare_lane_change_survives_in_a_multi_path_head_and_not_in_one_path():
     """The same input labelled "stay" on 70 % of frames and "change lane" (3.5 m left) on 30 %:
-    one L1-regressed path sits at the median (stays), a two-path head keeps both plans."""
+    one L1-regressed path sits at the median (stays), a multi-path head keeps both plans and
+    scores the change at its share."""
     from dell_rl.modules import WaypointHead
-    from dell_rl.objectives import winner_takes_all_loss
+    from dell_rl.objectives import multi_path_loss
 
     torch.manual_seed(0)
     n = 200
     target = torch.zeros(n, 10, 2)
-    target[:, :, 0] = torch.arange(1.0, 11.0)
+    target[:, :, 0] = torch.arange(2.0, 21.0, 2.0)
     target[: int(0.3 * n), :, 1] = 3.5
     tokens = torch.randn(1, 10, 16).expand(n, -1, -1)
-    heads = {m: WaypointHead(16, modes=m) for m in (1, 2)}
+    heads = {m: WaypointHead(16, modes=m) for m in (1, 3)}
     for m, head in heads.items():
         opt = torch.optim.Adam(head.parameters(), lr=3e-3)
         for _ in range(600):
@@ -174,14 +178,14 @@ def test_a_rare_lane_change_survives_in_a_multi_path_head_and_not_in_one_path():
                 loss = (head(tokens) - target).abs().mean()
             else:
                 paths, logits = head.paths(tokens)
-                loss = sum(winner_takes_all_loss(paths, logits, target).values())
+                loss = sum(multi_path_loss(paths, logits, target, head.anchors).values())
             loss.backward()
             opt.step()
     with torch.no_grad():
         single = heads[1](tokens[:1])[0, -1, 1]
-        paths, logits = heads[2].paths(tokens[:1])
+        paths, logits = heads[3].paths(tokens[:1])
     assert abs(float(single)) < 0.5  # the median: the lane change is gone
-    lateral = sorted(float(v) for v in paths[0, :, -1, 1])
-    assert lateral[0] == pytest.approx(0.0, abs=0.3) and lateral[1] == pytest.approx(3.5, abs=0.3)
+    assert float(paths[0, 0, -1, 1]) == pytest.approx(0.0, abs=0.3)
+    assert float(paths[0, 1, -1, 1]) == pytest.approx(3.5, abs=0.3)
     probs = logits.softmax(-1)[0]
-    assert float(probs[paths[0, :, -1, 1].argmax()]) == pytest.approx(0.3, abs=0.05)
+    assert float(probs[1]) == pytest.approx(0.3, abs=0.05) and float(probs[2]) < 0.05
