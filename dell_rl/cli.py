@@ -417,8 +417,8 @@ def _size(n: int) -> str:
 
 
 # --- dell lifelong / benchmark / task / dagger-study / report ------------------------------------
-def _add_study_config(p: argparse.ArgumentParser, help_text: str) -> None:
-    p.add_argument("--config", default="default", metavar="NAME|YAML", help=help_text)
+def _add_study_config(p: argparse.ArgumentParser, help_text: str, default: str | None = "default") -> None:
+    p.add_argument("--config", default=default, metavar="NAME|YAML", help=help_text)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value (YAML), repeatable: --set model.smooth_l1_beta=0.1 "
                         "--set train.epochs=5")
@@ -437,40 +437,113 @@ def _study_errors():
     return (StorageError, CheckpointError, FileNotFoundError)
 
 
+def _report_line(report: Path) -> str:
+    """The last line of a command that wrote a report: where it and its plots are."""
+    plots = report.parent / "plots"
+    names = sorted(p.name for p in plots.glob("*.png"))
+    return f"report: {report} (plots in {plots}/: {', '.join(names) or 'none'})"
+
+
+def _config_differences(a, b, limit: int = 4) -> str:
+    """The first ``limit`` settings (``section.key: A vs B``) in which two configs differ."""
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict) and v:
+                yield from flat(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", v
+
+    fa, fb = dict(flat(a.to_dict())), dict(flat(b.to_dict()))
+    diff = [f"{k}: {fa.get(k)!r} vs {fb.get(k)!r}" for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
+    more = f", and {len(diff) - limit} more" if len(diff) > limit else ""
+    return "; ".join(diff[:limit]) + more
+
+
+def _resumed_run(args: argparse.Namespace):
+    """``(config, strategy, seed)`` of ``--resume RUN_DIR``: what the run directory records;
+    flags that contradict it are refused, naming both values."""
+    from dell_rl.lifelong import parse_strategies
+    from dell_rl.study.protocol import recorded_run
+
+    run_dir = args.resume
+    try:
+        rec = recorded_run(run_dir)
+    except _study_errors() as err:
+        raise _CommandError(str(err)) from None
+    cfg, strategy, seed = rec["config"], rec["strategy"], rec["seed"]
+    refused = []
+    if args.strategy is not None:
+        (asked,) = parse_strategies(args.strategy)
+        if asked != strategy:
+            refused.append(f"--strategy {asked}, but {run_dir} is a run of strategy {strategy}")
+    if args.seed is not None and args.seed != seed:
+        refused.append(f"--seed {args.seed}, but {run_dir} is a run of seed {seed}")
+    if args.config is not None or args.set or args.dagger:
+        from dell_rl.study.config import load_config
+
+        asked_cfg = load_config(args.config).override(args.set) if args.config else cfg.override(args.set)
+        if args.dagger:
+            asked_cfg = asked_cfg.replace(dagger={"enabled": True})
+        flags = " ".join([f"--config {args.config}"] * bool(args.config) + [f"--set {a}" for a in args.set]
+                         + ["--dagger"] * bool(args.dagger))
+        if asked_cfg.hash() != cfg.hash():
+            refused.append(
+                f"{flags} gives config {asked_cfg.name!r} (hash {asked_cfg.hash()}), but {run_dir} was "
+                f"written with config {cfg.name!r} (hash {cfg.hash()}): "
+                f"{_config_differences(asked_cfg, cfg)}")
+        else:
+            cfg = asked_cfg  # the same run; worker counts and logging may differ
+    if refused:
+        raise _CommandError("; ".join(refused) + f". `dell lifelong --resume {run_dir}` alone continues "
+                            "the run as it was started; give another --out to start a new run")
+    return cfg, strategy, seed
+
+
 @command("lifelong", "One lifelong run: train the five tasks in order, evaluate after each.")
 def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
-    _add_study_config(p, "study config: a name in configs/ (tiny, default, paper) or a YAML path")
-    p.add_argument("--strategy", default="dell", metavar="S",
+    _add_study_config(p, "study config: a name in configs/ (tiny, default, paper) or a YAML path "
+                         "(default default; with --resume, the run's own)", default=None)
+    p.add_argument("--strategy", default=None, metavar="S",
                    help="finetune, er, packnet, ewc, lwf, dell, dell-no-ffem, dell-no-tfem, "
-                        "dell-no-etd or joint (default dell)")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="run seed (default 0)")
+                        "dell-no-etd or joint (default dell; with --resume, the run's own)")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="run seed (default 0; with --resume, the run's own)")
     p.add_argument("--out", type=Path, default=None, metavar="RUN_DIR",
                    help="run directory (default runs/<config>/<strategy>/seed_<N>)")
     p.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
-                   help="continue the run in RUN_DIR from its checkpoint")
+                   help="continue the run in RUN_DIR from its checkpoint, with the config, strategy "
+                        "and seed it records (flags that contradict them are refused)")
     p.add_argument("--dagger", action="store_true",
                    help="DAgger rounds during every task (the config's dagger: section, enabled)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     def run(args: argparse.Namespace) -> int:
         from dell_rl.lifelong import parse_strategies
-        from dell_rl.study.protocol import run_lifelong
-        from dell_rl.study.report import comparison_table
+        from dell_rl.study.protocol import REPORT_FILE, run_lifelong
+        from dell_rl.study.report import comparison_notes, comparison_table
 
-        (strategy,) = parse_strategies(args.strategy)
-        cfg = _study_config(args)
-        if args.dagger:
-            cfg = cfg.replace(dagger={"enabled": True})
         if args.resume and args.out and args.resume != args.out:
             raise _CommandError("give the run directory once: --resume RUN_DIR (or --out RUN_DIR)")
-        out = args.resume or args.out or Path("runs") / cfg.name / strategy / f"seed_{args.seed}"
+        if args.resume:
+            cfg, strategy, seed = _resumed_run(args)
+            out = args.resume
+        else:
+            (strategy,) = parse_strategies(args.strategy or "dell")
+            seed = 0 if args.seed is None else args.seed
+            args.config = args.config or "default"
+            cfg = _study_config(args)
+            if args.dagger:
+                cfg = cfg.replace(dagger={"enabled": True})
+            out = args.out or Path("runs") / cfg.name / strategy / f"seed_{seed}"
         try:
-            results = run_lifelong(cfg, strategy, args.seed, out, resume=args.resume is not None,
+            results = run_lifelong(cfg, strategy, seed, out, resume=args.resume is not None,
                                    progress=not args.no_progress)
         except _study_errors() as err:
             raise _CommandError(str(err)) from None
         print(comparison_table([results]))
+        print(comparison_notes([results]))
         print(f"wrote {out / 'results.json'}")
+        print(_report_line(out / REPORT_FILE))
         return 0
 
     return run
@@ -488,7 +561,7 @@ def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
 
     def run(args: argparse.Namespace) -> int:
         from dell_rl.study.benchmark import run_benchmark
-        from dell_rl.study.report import comparison_table, find_runs, load_results
+        from dell_rl.study.report import comparison_notes, comparison_table, load_results
 
         cfg = _study_config(args)
         out = args.out or Path("runs") / f"benchmark-{cfg.name}"
@@ -496,8 +569,14 @@ def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
             report = run_benchmark(cfg, args.strategies, args.seeds, out, progress=not args.no_progress)
         except _study_errors() as err:
             raise _CommandError(str(err)) from None
-        print(comparison_table([load_results(r) for r in find_runs(out)]))
-        print(f"report: {report}")
+        from dell_rl.lifelong import parse_strategies
+        from dell_rl.study.benchmark import run_dirs
+
+        seeds = list(range(args.seeds))
+        results = [load_results(d) for d in run_dirs(out, parse_strategies(args.strategies), seeds)]
+        print(comparison_table(results))
+        print(comparison_notes(results))
+        print(_report_line(report))
         return 0
 
     return run
@@ -576,8 +655,14 @@ def _report_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="where report.md goes")
 
     def run(args: argparse.Namespace) -> int:
-        from dell_rl.study.benchmark import machine_description
-        from dell_rl.study.report import comparison_table, find_runs, load_results, write_report
+        from dell_rl.study.report import (
+            comparison_notes,
+            comparison_table,
+            find_runs,
+            load_results,
+            machine_description,
+            write_report,
+        )
 
         dirs = []
         for r in args.runs:
@@ -586,8 +671,10 @@ def _report_command(p: argparse.ArgumentParser) -> Runner:
                 raise _CommandError(f"no results.json in or below {r}")
             dirs += found
         path = write_report(dirs, args.out, machine=machine_description())
-        print(comparison_table([load_results(d) for d in dirs]))
-        print(f"report: {path}")
+        results = [load_results(d) for d in dirs]
+        print(comparison_table(results))
+        print(comparison_notes(results))
+        print(_report_line(path))
         return 0
 
     return run

@@ -3,7 +3,8 @@
 Runs live in ``OUT/<strategy>/seed_<s>/`` (each a :func:`~dell_rl.study.protocol.run_lifelong`
 run directory). The benchmark is resumable as a whole: a finished run is read back, an
 interrupted one resumes from its checkpoint, a missing one starts. The report
-(``OUT/report.md``) gives mean ± 95 % CI over seeds.
+(``OUT/report.md``, plots in ``OUT/plots/``) gives mean ± 95 % CI over seeds; the runs write no
+report of their own (``dell report RUN_DIR --out RUN_DIR`` gives one).
 
 Example:
     >>> from dell_rl.study.benchmark import run_dirs
@@ -14,14 +15,13 @@ Example:
 from __future__ import annotations
 
 import logging
-import platform
 from collections.abc import Sequence
 from pathlib import Path
 
 from dell_rl.lifelong import parse_strategies
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.protocol import CHECKPOINT_FILE, RESULTS_FILE, run_lifelong
-from dell_rl.study.report import write_report
+from dell_rl.study.report import machine_description, write_report
 
 __all__ = ["machine_description", "run_benchmark", "run_dirs"]
 
@@ -31,16 +31,6 @@ logger = logging.getLogger(__name__)
 def run_dirs(out_dir: str | Path, strategies: Sequence[str], seeds: Sequence[int]) -> list[Path]:
     """The run directory of every (strategy, seed), strategies first."""
     return [Path(out_dir) / s / f"seed_{seed}" for s in strategies for seed in seeds]
-
-
-def machine_description() -> str:
-    """A one-line description of this machine for the report."""
-    import os
-
-    import torch
-
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPU cores, {gpu}".replace("  ", " ")
 
 
 def run_benchmark(config: StudyConfig | str | Path, strategies: Sequence[str] | str,
@@ -64,6 +54,6 @@ def run_benchmark(config: StudyConfig | str | Path, strategies: Sequence[str] | 
     for run_dir, (name, seed) in zip(dirs, [(n, s) for n in names for s in seed_list], strict=True):
         resume = (run_dir / CHECKPOINT_FILE).exists() or (run_dir / RESULTS_FILE).exists()
         logger.info("%s seed %d -> %s%s", name, seed, run_dir, " (resume)" if resume else "")
-        run_lifelong(cfg, name, seed, run_dir, resume=resume, progress=progress)
+        run_lifelong(cfg, name, seed, run_dir, resume=resume, progress=progress, report=False)
     return write_report(dirs, out_dir, title=f"dell-rl lifelong benchmark ({cfg.name})",
                         machine=machine_description())

@@ -14,6 +14,8 @@
 Run directory (``RUN_DIR``)::
 
     results.json              the run's results (schema in the README and dell_rl.study.report)
+    report.md, plots/         the run's own report: tables, SR heatmap, per-stage curves and,
+                              for DeLL, K_f / K_t, the t-SNE of the FKS samples, the anchors
     checkpoint.pt             the latest checkpoint (resume with resume=True / --resume)
     dagger/<ability>/         with a dagger: section, the run's DAgger frames (task storages)
     logs/                     torchrl logger output (CSV by default)
@@ -22,7 +24,9 @@ Run directory (``RUN_DIR``)::
     trajectory_anchors.npz    DeLL: the trajectory anchors after each task
 
 A run killed at any point (mid-epoch, mid-evaluation) and resumed ends with the same
-``results.json``, wall times aside.
+``results.json``, wall times aside. The run directory records what it is a run of: its
+checkpoint holds the config, the strategy and the seed (:func:`recorded_run`), so
+``dell lifelong --resume RUN_DIR`` needs nothing else.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ from dell_rl.lifelong import Strategy, lifelong_metrics, make_strategy, summary
 from dell_rl.modules import BaselineModel, DeLLModel, make_model
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.report import RESULTS_FILE as REPORT_RESULTS_FILE
+from dell_rl.study.report import machine_description, write_report
 from dell_rl.trainers import (
     CHECKPOINT_FILE,
     CheckpointError,
@@ -59,11 +64,13 @@ from dell_rl.trainers import (
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 from dell_rl.trainers.refit import read_key, sample_rows
 
-__all__ = ["RESULTS_FILE", "model_for", "open_tasks", "run_lifelong"]
+__all__ = ["REPORT_FILE", "RESULTS_FILE", "model_for", "open_tasks", "recorded_run", "run_lifelong"]
 
 logger = logging.getLogger(__name__)
 
 RESULTS_FILE = REPORT_RESULTS_FILE
+#: the run's own report (its plots go to plots/ beside it)
+REPORT_FILE = "report.md"
 
 
 def open_tasks(cfg: StudyConfig, abilities: Sequence[str] | None = None) -> dict[str, TaskStorage]:
@@ -287,8 +294,64 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
+def recorded_run(run_dir: str | Path) -> dict[str, Any]:
+    """What the run in ``run_dir`` is a run of, read from its checkpoint: ``{"config"`` (the
+    :class:`StudyConfig` it was written with, ``--set`` overrides and ``--dagger`` included),
+    ``"strategy"``, ``"seed"``, ``"finished"}``.
+
+    Raises:
+        CheckpointError: no ``checkpoint.pt`` (the message says what the directory holds and
+            how to start the run), an unreadable one, or the checkpoint of a ``dell task`` run.
+
+    Example:
+        >>> from dell_rl.study.protocol import recorded_run
+        >>> run = recorded_run("runs/tiny/dell/seed_0")  # doctest: +SKIP
+        >>> run["strategy"], run["seed"], run["config"].name  # doctest: +SKIP
+        ('dell', 0, 'tiny')
+    """
+    out = Path(run_dir)
+    ckpt_path = out / CHECKPOINT_FILE
+    start = ("start it with `dell lifelong --config NAME --strategy S --seed N --out "
+             f"{out}`")
+    if not ckpt_path.exists():
+        if not out.is_dir():
+            raise CheckpointError(f"no run directory {out}: give the RUN_DIR of a `dell lifelong` run")
+        if (out / RESULTS_FILE).exists():
+            raise CheckpointError(f"{out} has results but no checkpoint to check them against")
+        raise CheckpointError(
+            f"{out} holds no {CHECKPOINT_FILE}: the run did not finish its first epoch, or this "
+            f"is not a run directory, so it records no config, strategy or seed; {start}"
+        )
+    ckpt = load_checkpoint(ckpt_path)
+    missing = [k for k in ("config", "strategy", "seed") if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{ckpt_path} records no {', '.join(missing)}; {start}")
+    if "study" not in ckpt:
+        raise CheckpointError(
+            f"{ckpt_path} is the checkpoint of a single-task run (`dell task`), not of a "
+            "`dell lifelong` run; rerun that `dell task` command instead"
+        )
+    try:
+        cfg = StudyConfig.from_dict(ckpt["config"], name=ckpt.get("config_name") or "run")
+    except ValueError as err:
+        raise CheckpointError(f"{ckpt_path} records a config this dell-rl refuses ({err})") from None
+    strategy = make_strategy(ckpt["strategy"], cfg.strategy_config(ckpt["strategy"]))
+    tasks = 1 if strategy.joint else len(cfg.abilities)
+    return {"config": cfg, "strategy": str(ckpt["strategy"]), "seed": int(ckpt["seed"]),
+            "finished": int(ckpt["study"].get("task", 0)) >= tasks and (out / RESULTS_FILE).exists()}
+
+
+def write_run_report(out_dir: str | Path, results: dict | None = None) -> Path:
+    """``RUN_DIR/report.md`` and ``RUN_DIR/plots/`` of one finished run (from its
+    ``results.json``); returns the report's path."""
+    out = Path(out_dir)
+    r = results or json.loads((out / RESULTS_FILE).read_text())
+    title = f"dell-rl lifelong run: {r['strategy']}, seed {r['seed']} ({r.get('config_name', '?')} config)"
+    return write_report([out], out, title=title, machine=machine_description())
+
+
 def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out_dir: str | Path, *,
-                 resume: bool = False, progress: bool = True) -> dict:
+                 resume: bool = False, progress: bool = True, report: bool = True) -> dict:
     """Run (or resume) one lifelong study run; returns the results also written to
     ``out_dir/results.json``.
 
@@ -299,6 +362,9 @@ def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out
         out_dir: the run directory.
         resume: continue from ``out_dir/checkpoint.pt`` (a finished run returns its results).
         progress: progress bars.
+        report: end with the run's own ``report.md`` and ``plots/`` (:func:`write_run_report`;
+            written again when a finished run is resumed). ``dell benchmark`` passes False:
+            it writes one report over all its runs.
 
     Raises:
         ValueError: unknown strategy, config errors.
@@ -320,10 +386,15 @@ def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out
     if resume and ckpt.exists():
         task_progress = run.restore()
         if done.exists() and run.state["task"] >= len(run.tasks()):
-            return json.loads(done.read_text())
+            results = json.loads(done.read_text())
+            if report:
+                write_run_report(out, results)
+            return results
     elif resume and done.exists():
         raise CheckpointError(f"{out} has results but no checkpoint to check them against")
     out.mkdir(parents=True, exist_ok=True)
     results = run.run(task_progress)
     write_json_atomic(done, results)
+    if report:
+        write_run_report(out, results)
     return results

@@ -23,6 +23,12 @@ The results schema (keys that are read; others are carried along)::
     avg_multi_ability_success_rate},
     cost {data_ratio, train_wall_time_s, ...}, artifacts {fks_samples, trajectory_anchors}
 
+**What the tables print.** FT, BT and the averages as computed. FR and PFR as the paper's
+formula gives them, except where an SR they divide by rests on fewer than
+:data:`~dell_rl.lifelong.metrics.MIN_DENOMINATOR_SUCCESSES` successful evaluation routes: then
+the cell is "—" and the notes under the table give the paper value and the reason
+(:func:`shown_metric`, :func:`comparison_notes`; ``results.json`` keeps the paper value).
+
 Example:
     >>> from dell_rl.study.report import comparison_table
     >>> runs = [{"strategy": "dell", "seed": s, "metrics": {"FR": fr, "PFR": 30.0, "FT": 42.0,
@@ -39,7 +45,9 @@ import io
 import json
 import math
 import os
+import platform
 import re
+import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +57,7 @@ import numpy as np
 from dell_rl.data.atomic import atomic_write
 from dell_rl.data.npz_io import read_npz
 from dell_rl.data.storage import StorageError
+from dell_rl.lifelong.metrics import MIN_DENOMINATOR_SUCCESSES, lifelong_metrics, ratio_support
 from dell_rl.study.statistics import format_mean_ci, mean_ci
 
 __all__ = [
@@ -59,6 +68,9 @@ __all__ = [
     "find_runs",
     "write_report",
     "comparison_table",
+    "comparison_notes",
+    "machine_description",
+    "shown_metric",
 ]
 
 #: the file a run directory holds
@@ -208,6 +220,143 @@ def _collect(inputs) -> list[dict]:
     return out
 
 
+def machine_description() -> str:
+    """A one-line description of this machine for the report."""
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} CPU cores, {gpu}".replace("  ", " ")
+
+
+# ------------------------------------------------------------------------- what a cell prints
+
+#: the lifelong metrics whose printed value :func:`shown_metric` may withhold
+RATIO_METRICS = ("FR", "PFR")
+
+
+def _routes_per_ability(results: Mapping) -> int | None:
+    """Evaluation routes per ability behind each SR of a run (from its stages, else its config)."""
+    abilities = results.get("abilities") or []
+    counts = [s.get("num_routes") for s in results.get("stages") or [] if isinstance(s, Mapping)]
+    if abilities and counts and all(isinstance(c, int) and c > 0 for c in counts):
+        return min(counts) // len(abilities) or None
+    ev = ((results.get("config") or {}).get("eval") or {}).get("routes_per_ability")
+    return int(ev) if isinstance(ev, int) and ev > 0 else None
+
+
+def _ratio_metrics(results: Mapping) -> dict:
+    """The run's metrics, with ``FR_min_denominator`` / ``PFR_min_denominator`` recomputed from
+    its SR matrix when its results.json predates them."""
+    metrics = dict(results.get("metrics") or {})
+    if any(f"{k}_min_denominator" not in metrics for k in RATIO_METRICS):
+        try:
+            again = lifelong_metrics(results.get("sr_matrix"))
+        except (ValueError, TypeError):  # a joint run, or no matrix
+            return metrics
+        for k in RATIO_METRICS:
+            metrics.setdefault(f"{k}_min_denominator", again[f"{k}_min_denominator"])
+    return metrics
+
+
+def shown_metric(results: Mapping, key: str) -> float | None:
+    """The value the tables print for ``metrics[key]`` of one run (``None`` prints "—").
+
+    FR / PFR are withheld where an SR they divide by rests on fewer than
+    :data:`~dell_rl.lifelong.metrics.MIN_DENOMINATOR_SUCCESSES` successful routes
+    (:func:`~dell_rl.lifelong.metrics.ratio_support`); every other metric is printed as it is.
+
+    Example:
+        >>> from dell_rl.study.report import shown_metric
+        >>> run = {"abilities": ["Merge", "TSign"], "sr_matrix": [[20.0, 0.0], [60.0, 40.0]],
+        ...        "stages": [{"num_routes": 10}, {"num_routes": 10}],  # 5 routes per ability
+        ...        "metrics": {"FR": -200.0, "FT": 0.0}}
+        >>> shown_metric(run, "FR") is None, shown_metric(run, "FT")
+        (True, 0.0)
+    """
+    metrics = _ratio_metrics(results)
+    value = metrics.get(key)
+    if key in RATIO_METRICS and value is not None:
+        printable, _ = ratio_support(metrics, key, _routes_per_ability(results))
+        if not printable:
+            return None
+    return value
+
+
+def _num_text(v: float) -> str:
+    return f"{v:.2f}".replace("-", "−")
+
+
+def notes(results: Sequence[Mapping]) -> list[str]:
+    """The sentences printed under a comparison table: what FR / PFR / FT / BT mean, why a cell
+    is "—" or outside [0, 100], and the routes and seeds behind each number."""
+    label = _labeller(results)
+    out = [
+        "FR / PFR (lower is better): the share (%) of a task's success rate (SR) lost by the end "
+        "of the run, against its SR right after it was learned (FR) or its best SR before (PFR), "
+        "averaged over tasks; negative when a task got better later (below −100 when its SR more "
+        "than doubled). FT / BT (higher is better): the mean SR (%) on tasks not learned yet / "
+        "already learned, so always in [0, 100]."
+    ]
+    withheld, undefined, joint = [], [], []
+    for r in results:
+        metrics = _ratio_metrics(r)
+        who = f"{label(r)} seed {r.get('seed')}"
+        if r.get("strategy") == "joint" or all(metrics.get(k) is None for k in ("FR", "PFR", "FT", "BT")):
+            joint.append(label(r))
+            continue
+        parts, missing = [], [k for k in RATIO_METRICS if metrics.get(k) is None]
+        if missing:
+            undefined.append(f"{who}: {', '.join(missing)}")
+        for k in RATIO_METRICS:
+            if metrics.get(k) is None:
+                continue
+            printable, successes = ratio_support(metrics, k, _routes_per_ability(r))
+            if not printable:
+                n = _routes_per_ability(r)
+                parts.append(f"{k} {_num_text(metrics[k])} (divides by an SR of "
+                             f"{metrics[k + '_min_denominator']:.0f} %, {successes:g} of {n} routes)")
+        if parts:
+            withheld.append(f"{who}: " + ", ".join(parts))
+    if withheld:
+        out.append(
+            f"FR / PFR are — where an SR they divide by rests on fewer than "
+            f"{MIN_DENOMINATOR_SUCCESSES} successful routes, too few to divide by; the paper's "
+            f"formula, kept in results.json, gives " + "; ".join(withheld) + ".")
+    if undefined:
+        out.append("FR / PFR are also — where no task was solved right after it was learned (or "
+                   "before, for PFR): every ratio would divide by 0, there is nothing to forget ("
+                   + "; ".join(undefined) + ").")
+    if joint:
+        out.append(f"{', '.join(sorted(set(joint)))}: trained on every task at once, one SR row, "
+                   "so no FR / PFR / FT / BT (—).")
+    groups: dict[str, list[Mapping]] = {}
+    for r in results:
+        groups.setdefault(label(r), []).append(r)
+    behind = []
+    for name, runs in groups.items():
+        routes = sorted({_routes_per_ability(r) for r in runs} - {None})
+        seeds = sorted({((r.get("config") or {}).get("eval") or {}).get("seed") for r in runs} - {None})
+        stages = len(runs[0].get("sr_matrix") or []) or "?"
+        where = (f"{'/'.join(str(n) for n in routes)} evaluation route(s) per ability"
+                 + (f" (evaluation seed {'/'.join(str(s) for s in seeds)})" if seeds else "")
+                 + f" after each of {stages} stage(s)") if routes else "routes unknown"
+        behind.append(f"{name}: {len(runs)} seed(s), SR over {where}")
+    out.append("Behind each number: " + "; ".join(behind) + ". With several seeds a cell is the "
+               "mean ± the 95 % Student-t half-width; with one, that seed's value.")
+    return out
+
+
+def comparison_notes(results_list, width: int = 100) -> str:
+    """:func:`notes` of some runs, wrapped for a terminal (one paragraph a note).
+
+    Args:
+        results_list: what :func:`comparison_table` takes.
+        width: line width.
+    """
+    results = _results_list(results_list)
+    return "\n".join(textwrap.fill(n, width=width, break_on_hyphens=False) for n in notes(results))
+
+
 # -------------------------------------------------------------------------------------- grouping
 
 @dataclass
@@ -237,8 +386,9 @@ class _Group:
             s.get("knowledge_spaces") for r in self.runs for s in r["stages"])
 
     def metric(self, key: str) -> list:
-        """``metrics[key]`` of every seed (``None`` where missing)."""
-        return [(r.get("metrics") or {}).get(key) for r in self.runs]
+        """``metrics[key]`` of every seed as the tables print it (``None`` where missing or
+        withheld, :func:`shown_metric`)."""
+        return [shown_metric(r, key) for r in self.runs]
 
     def stage_values(self, key: str) -> np.ndarray:
         """[seeds, stages] array of ``stages[i][key]`` (nan where missing)."""
@@ -391,17 +541,8 @@ def _ablation_table(groups: Sequence[_Group]) -> str | None:
                       "BT ↑", "FT ↑", "Seeds"], rows)
 
 
-def comparison_table(results_list) -> str:
-    """A compact plain-text comparison (one line per strategy) for printing in a terminal.
-
-    Args:
-        results_list: results dicts (each needs ``strategy``, ``seed`` and ``metrics``), run
-            directories, ``results.json`` paths, or a folder of runs.
-
-    Returns:
-        Aligned columns: strategy, seeds, FR, PFR, FT, BT, Avg DS, Avg SR, Avg MA-SR, each
-        ``mean ± 95% CI`` over seeds (``—`` where undefined).
-    """
+def _results_list(results_list) -> list[Mapping]:
+    """Results dicts from dicts, run directories, results.json paths or folders of runs."""
     if isinstance(results_list, (str, os.PathLike, Mapping)):
         results_list = [results_list]
     results: list[Mapping] = []
@@ -411,6 +552,22 @@ def comparison_table(results_list) -> str:
         if "strategy" not in r or "seed" not in r:
             raise ValueError("comparison_table needs 'strategy' and 'seed' in every results dict; "
                              f"got keys {sorted(r)}")
+    return results
+
+
+def comparison_table(results_list) -> str:
+    """A compact plain-text comparison (one line per strategy) for printing in a terminal;
+    :func:`comparison_notes` gives the lines that go under it.
+
+    Args:
+        results_list: results dicts (each needs ``strategy``, ``seed`` and ``metrics``), run
+            directories, ``results.json`` paths, or a folder of runs.
+
+    Returns:
+        Aligned columns: strategy, seeds, FR, PFR, FT, BT, Avg DS, Avg SR, Avg MA-SR, each
+        ``mean ± 95% CI`` over seeds (``—`` where undefined or withheld, :func:`shown_metric`).
+    """
+    results = _results_list(results_list)
     label = _labeller(results)
     groups: dict[str, list[Mapping]] = {}
     for r in results:
@@ -422,7 +579,7 @@ def comparison_table(results_list) -> str:
     keys = [k for k, _ in METRIC_COLUMNS]
     table = [header] + [
         [s, str(len(groups[s])),
-         *(_cells([(r.get("metrics") or {}).get(k) for r in groups[s]]) for k in keys)]
+         *(_cells([shown_metric(r, k) for r in groups[s]]) for k in keys)]
         for s in strategies
     ]
     widths = [max(len(row[c]) for row in table) for c in range(len(header))]
@@ -639,7 +796,9 @@ def _reading(groups: Sequence[_Group], machine: str | None, out_dir: Path) -> st
         "score (DS) is route completion × infraction penalties. `SR[i][j]` is the success rate "
         "on task j after training on task i. FR and PFR measure forgetting (lower is better), "
         "FT and BT transfer (higher is better); ratios with a zero denominator are left out and a "
-        "metric with none left is —. Every number is the mean over seeds, with ± the 95% "
+        "metric with none left is —; FR and PFR are also — where an SR they divide by rests on "
+        f"fewer than {MIN_DENOMINATOR_SUCCESSES} successful routes (the notes under the first "
+        "table give the paper value). Every number is the mean over seeds, with ± the 95% "
         "Student-t confidence half-width when there is more than one seed. "
         f"Note: {BT_NOTE}.", "",
         f"Runs: {runs} in {len(groups)} group(s) (run directories relative to this report):", "",
@@ -703,7 +862,8 @@ def write_report(run_dirs_or_results, out_dir: str | os.PathLike, title: str = "
 
     md = [f"# {title}", "", _reading(groups, machine, out_dir), "",
           "## Strategies compared (Table 2 layout)", "", "Data: frames trained on / frames finetune sees; Time: train wall time / finetune's "
-          "(same seed).", "", _table2(groups), ""]
+          "(same seed).", "", _table2(groups), "",
+          "\n".join(f"- {n}" for n in notes([r for g in groups for r in g.runs])), ""]
     ablation = _ablation_table(groups)
     md += ["## Ablations (Table 3 layout)", ""]
     md += [ablation if ablation else "No ablation runs (dell-no-ffem / dell-no-tfem / dell-no-etd).", ""]

@@ -8,6 +8,7 @@ import pytest
 
 import dell_rl.lifelong.metrics as metrics_module
 from dell_rl.lifelong import lifelong_metrics, summary
+from dell_rl.lifelong.metrics import MIN_DENOMINATOR_SUCCESSES, ratio_support
 
 #: Table 1's ability columns, and the task (training) order of its rows
 TABLE_COLUMNS = ["Merge", "Overtake", "EmgBrake", "GiveWay", "TSign"]
@@ -108,6 +109,31 @@ def test_paper_table1(rows, fr, pfr, ft, bt):
     # the formula as written, not the printed 52.83 / 79.63
     assert m["BT"] == pytest.approx(bt, abs=0.01)
     assert (m["FR_terms"], m["PFR_terms"]) == (4, 10)
+
+
+def test_min_denominators_and_ratio_support():
+    # FR divides by SR_{1,1} = 20 and SR_{2,2} = 40; PFR by H = 20 (j=1: i=2,3) and 40 (j=2)
+    sr = [[20.0, 0.0, 0.0], [20.0, 40.0, 0.0], [60.0, 40.0, 80.0]]
+    m = lifelong_metrics(sr)
+    assert m["FR"] == pytest.approx(100 * ((20 - 60) / 20 + 0.0) / 2)  # the paper's formula: −100
+    assert (m["FR_min_denominator"], m["PFR_min_denominator"]) == (20.0, 20.0)
+    assert MIN_DENOMINATOR_SUCCESSES == 3
+    assert ratio_support(m, "FR", 5) == (False, 1.0)  # 1 of 5 routes
+    assert ratio_support(m, "FR", 15) == (True, 3.0)  # 3 of 15
+    assert ratio_support(m, "PFR", None) == (True, None)  # routes unknown: not judged
+    none = lifelong_metrics([[0.0, 30.0], [0.0, 50.0]])
+    assert none["FR_min_denominator"] is None and ratio_support(none, "FR", 5) == (True, None)
+    with pytest.raises(ValueError, match="FR or PFR"):
+        ratio_support(m, "BT", 5)
+
+
+@pytest.mark.parametrize("rows", [TFPP_ROWS, DELL_ROWS], ids=["tfpp", "dell"])
+def test_paper_table1_denominators_rest_on_enough_routes(rows):
+    # the paper's smallest denominators (TF++: EmgBrake 40.00 after task 1) are printed from
+    # 8 routes per ability on; its FR is then shown as computed
+    m = lifelong_metrics(task_ordered(rows))
+    assert m["FR_min_denominator"] >= 40.0 and m["PFR_min_denominator"] >= 40.0
+    assert ratio_support(m, "FR", 8)[0] and ratio_support(m, "PFR", 8)[0]
 
 
 def test_module_docstring_says_printed_bt_does_not_follow():

@@ -12,6 +12,7 @@ import dell_rl.study.report as report_module
 import dell_rl.study.statistics as statistics_module
 from dell_rl.lifelong.metrics import lifelong_metrics, summary
 from dell_rl.study import comparison_table, find_runs, load_results, mean_ci, write_report
+from dell_rl.study.report import comparison_notes
 
 ABILITIES = ["EmgBrake", "TSign", "Merge", "Overtake", "GiveWay"]
 
@@ -28,7 +29,7 @@ def fake_results(strategy, seed, shift=0.0, joint=False, ks=False, artifacts=Non
             "driving_score": 60.0 + i + shift, "success_rate": 40.0 + i + shift,
             "multi_ability_success_rate": float(np.mean(sr[i])), "route_completion": 90.0,
             "ability_success_rate": dict(zip(ABILITIES, sr[i], strict=True)),
-            "ability_driving_score": dict(zip(ABILITIES, sr[i], strict=True)), "num_routes": 20,
+            "ability_driving_score": dict(zip(ABILITIES, sr[i], strict=True)), "num_routes": 500,
             "knowledge_spaces": {"K_f": 4 + i, "K_t": 6 + 2 * i} if ks else None,
             "train": {"frames_seen": 1000, "wall_time_s": 10.0}, "eval_wall_time_s": 2.0,
         })
@@ -216,3 +217,53 @@ def test_config_names_label_groups_only_when_several(tmp_path):
     assert "| dell-no-ffem (smoke) | ×1.00 | ×1.20 |" in text
     ablation = text.split("## Ablations")[1].split("## Per-strategy")[0]
     assert "| finetune (smoke) |" in ablation and "| dell-no-ffem (smoke) |" in ablation
+
+
+def _few_routes(routes_per_ability):
+    """A finetune run whose FR divides by SRs of 20 % (the demo's 1 of 5 routes): the paper's
+    formula gives FR −150."""
+    r = fake_results("finetune", 0)
+    sr = [[0.0] * 5 for _ in range(5)]
+    sr[0][0] = sr[3][3] = 20.0
+    sr[4][0], sr[4][3], sr[4][4] = 60.0, 40.0, 40.0
+    r["sr_matrix"] = sr
+    r["metrics"].update(lifelong_metrics(sr))
+    for stage in r["stages"]:
+        stage["num_routes"] = 5 * routes_per_ability
+    return r
+
+
+def test_fr_over_too_few_successful_routes_is_withheld_and_explained(tmp_path):
+    run = _few_routes(5)
+    assert run["metrics"]["FR"] == pytest.approx(-150.0)  # the paper's formula, kept in results
+    table = comparison_table([run]).splitlines()
+    assert table[1].split()[:4] == ["finetune", "1", "—", "—"]  # FR, PFR withheld
+    notes = comparison_notes([run])
+    assert "fewer than 3 successful routes" in notes.replace("\n", " ")
+    flat = " ".join(notes.split())
+    assert "finetune seed 0: FR −150.00 (divides by an SR of 20 %, 1 of 5 routes)" in flat
+    assert "finetune: 1 seed(s), SR over 5 evaluation route(s) per ability" in flat
+    assert "FT / BT (higher is better)" in flat and "below −100" in flat
+    text = write_report([run], tmp_path / "r").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| finetune |"))
+    assert row.split(" | ")[4:6] == ["—", "—"]
+    assert "- FR / PFR are — where an SR they divide by rests on fewer than 3" in text
+    # the same SRs over 50 routes per ability rest on 10 successes: printed as computed
+    many = _few_routes(50)
+    assert comparison_table([many]).splitlines()[1].split()[2] == "-150.00"
+    assert "are — where" not in comparison_notes([many])
+
+
+def test_notes_say_what_stands_behind_each_number(study):
+    flat = " ".join(comparison_notes(find_runs(study)).split())
+    assert "finetune: 2 seed(s), SR over 100 evaluation route(s) per ability after each of 5 stage(s)" in flat
+    assert "joint: trained on every task at once, one SR row, so no FR / PFR / FT / BT (—)" in flat
+    assert "mean ± the 95 % Student-t half-width" in flat
+    assert all(len(line) <= 100 for line in comparison_notes(find_runs(study)).splitlines())
+
+
+def test_results_before_min_denominators_are_judged_from_their_sr_matrix():
+    run = _few_routes(5)
+    for key in ("FR_min_denominator", "PFR_min_denominator"):
+        del run["metrics"][key]
+    assert comparison_table([run]).splitlines()[1].split()[2] == "—"
