@@ -448,15 +448,21 @@ def _config_differences(a, b, limit: int = 4) -> str:
     """The first ``limit`` settings (``section.key: A vs B``) in which two configs differ."""
     def flat(d, prefix=""):
         for k, v in d.items():
-            if isinstance(v, dict) and v:
+            if isinstance(v, dict):
                 yield from flat(v, f"{prefix}{k}.")
             else:
                 yield f"{prefix}{k}", v
 
     fa, fb = dict(flat(a.to_dict())), dict(flat(b.to_dict()))
-    diff = [f"{k}: {fa.get(k)!r} vs {fb.get(k)!r}" for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k)]
+    unset = object()
+    diff = [f"{k}: {_shown(fa.get(k, unset), unset)} vs {_shown(fb.get(k, unset), unset)}"
+            for k in sorted(set(fa) | set(fb)) if fa.get(k, unset) != fb.get(k, unset)]
     more = f", and {len(diff) - limit} more" if len(diff) > limit else ""
     return "; ".join(diff[:limit]) + more
+
+
+def _shown(value, unset) -> str:
+    return "(unset)" if value is unset else repr(value)
 
 
 def _resumed_run(args: argparse.Namespace):

@@ -286,10 +286,17 @@ def _num_text(v: float) -> str:
     return f"{v:.2f}".replace("-", "−")
 
 
-def notes(results: Sequence[Mapping]) -> list[str]:
+def notes(results: Sequence[Mapping], limit: int | None = None) -> list[str]:
     """The sentences printed under a comparison table: what FR / PFR / FT / BT mean, why a cell
-    is "—" or outside [0, 100], and the routes and seeds behind each number."""
+    is "—" or outside [0, 100], and the routes and seeds behind each number.
+
+    Args:
+        results: results dicts.
+        limit: list at most this many runs whose FR / PFR were withheld (``None``: all).
+    """
     label = _labeller(results)
+    ordered = sorted(results, key=lambda r: (_rank(str(r["strategy"]), _config(r), r["strategy"] == "joint"),
+                                             _seed_key(r)))
     out = [
         "FR / PFR (lower is better): the share (%) of a task's success rate (SR) lost by the end "
         "of the run, against its SR right after it was learned (FR) or its best SR before (PFR), "
@@ -298,63 +305,68 @@ def notes(results: Sequence[Mapping]) -> list[str]:
         "already learned, so always in [0, 100]."
     ]
     withheld, undefined, joint = [], [], []
-    for r in results:
+    for r in ordered:
         metrics = _ratio_metrics(r)
         who = f"{label(r)} seed {r.get('seed')}"
         if r.get("strategy") == "joint" or all(metrics.get(k) is None for k in ("FR", "PFR", "FT", "BT")):
             joint.append(label(r))
             continue
-        parts, missing = [], [k for k in RATIO_METRICS if metrics.get(k) is None]
+        missing = [k for k in RATIO_METRICS if metrics.get(k) is None]
         if missing:
-            undefined.append(f"{who}: {', '.join(missing)}")
+            undefined.append(f"{who} {' / '.join(missing)}")
+        routes, parts = _routes_per_ability(r), []
         for k in RATIO_METRICS:
-            if metrics.get(k) is None:
-                continue
-            printable, successes = ratio_support(metrics, k, _routes_per_ability(r))
-            if not printable:
-                n = _routes_per_ability(r)
-                parts.append(f"{k} {_num_text(metrics[k])} (divides by an SR of "
-                             f"{metrics[k + '_min_denominator']:.0f} %, {successes:g} of {n} routes)")
+            printable, successes = ratio_support(metrics, k, routes)
+            if metrics.get(k) is not None and not printable:
+                parts.append(f"{k} {_num_text(metrics[k])} ({successes:g} of {routes} routes)")
         if parts:
-            withheld.append(f"{who}: " + ", ".join(parts))
+            withheld.append(f"{who} " + ", ".join(parts))
     if withheld:
+        more = len(withheld) - limit if limit is not None and len(withheld) > limit else 0
+        listed = withheld[:len(withheld) - more] + ([f"{more} more run(s) in report.md"] if more else [])
         out.append(
-            f"FR / PFR are — where an SR they divide by rests on fewer than "
-            f"{MIN_DENOMINATOR_SUCCESSES} successful routes, too few to divide by; the paper's "
-            f"formula, kept in results.json, gives " + "; ".join(withheld) + ".")
+            "FR / PFR are — where an SR they divide by rests on fewer than "
+            f"{MIN_DENOMINATOR_SUCCESSES} successful routes: a ratio over so few is noise (over 1 "
+            "success, one route more or less at the end moves it by 100 points). The paper's formula, kept in "
+            "results.json, gives (the smallest denominator in brackets): " + "; ".join(listed) + ".")
     if undefined:
-        out.append("FR / PFR are also — where no task was solved right after it was learned (or "
-                   "before, for PFR): every ratio would divide by 0, there is nothing to forget ("
+        out.append("FR / PFR are also — where no task was solved right after it was learned (for "
+                   "PFR: ever before): every ratio would divide by 0, nothing was there to forget ("
                    + "; ".join(undefined) + ").")
     if joint:
-        out.append(f"{', '.join(sorted(set(joint)))}: trained on every task at once, one SR row, "
+        out.append(f"{', '.join(dict.fromkeys(joint))}: trained on every task at once, one SR row, "
                    "so no FR / PFR / FT / BT (—).")
     groups: dict[str, list[Mapping]] = {}
-    for r in results:
+    for r in ordered:
         groups.setdefault(label(r), []).append(r)
-    behind = []
+    where = {}
     for name, runs in groups.items():
         routes = sorted({_routes_per_ability(r) for r in runs} - {None})
         seeds = sorted({((r.get("config") or {}).get("eval") or {}).get("seed") for r in runs} - {None})
         stages = len(runs[0].get("sr_matrix") or []) or "?"
-        where = (f"{'/'.join(str(n) for n in routes)} evaluation route(s) per ability"
-                 + (f" (evaluation seed {'/'.join(str(s) for s in seeds)})" if seeds else "")
-                 + f" after each of {stages} stage(s)") if routes else "routes unknown"
-        behind.append(f"{name}: {len(runs)} seed(s), SR over {where}")
-    out.append("Behind each number: " + "; ".join(behind) + ". With several seeds a cell is the "
-               "mean ± the 95 % Student-t half-width; with one, that seed's value.")
+        where[name] = (f"{'/'.join(str(n) for n in routes)} evaluation route(s) per ability"
+                       + (f" (evaluation seed {'/'.join(str(s) for s in seeds)})" if seeds else "")
+                       + f" after each of {stages} stage(s)") if routes else "an unknown number of routes"
+    seeds = ", ".join(f"{name} {len(runs)}" for name, runs in groups.items())
+    if len(set(where.values())) == 1:
+        behind = f"each SR is over {next(iter(where.values()))}; seeds: {seeds}"
+    else:
+        behind = "; ".join(f"{name}: {len(groups[name])} seed(s), SR over {w}" for name, w in where.items())
+    out.append(f"Behind each number: {behind}. With several seeds a cell is the mean ± the 95% "
+               "Student-t half-width; with one, that seed's value.")
     return out
 
 
-def comparison_notes(results_list, width: int = 100) -> str:
+def comparison_notes(results_list, width: int = 100, limit: int | None = 6) -> str:
     """:func:`notes` of some runs, wrapped for a terminal (one paragraph a note).
 
     Args:
         results_list: what :func:`comparison_table` takes.
         width: line width.
+        limit: list at most this many runs whose FR / PFR were withheld.
     """
     results = _results_list(results_list)
-    return "\n".join(textwrap.fill(n, width=width, break_on_hyphens=False) for n in notes(results))
+    return "\n".join(textwrap.fill(n, width=width, break_on_hyphens=False) for n in notes(results, limit))
 
 
 # -------------------------------------------------------------------------------------- grouping

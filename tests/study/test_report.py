@@ -241,8 +241,8 @@ def test_fr_over_too_few_successful_routes_is_withheld_and_explained(tmp_path):
     notes = comparison_notes([run])
     assert "fewer than 3 successful routes" in notes.replace("\n", " ")
     flat = " ".join(notes.split())
-    assert "finetune seed 0: FR −150.00 (divides by an SR of 20 %, 1 of 5 routes)" in flat
-    assert "finetune: 1 seed(s), SR over 5 evaluation route(s) per ability" in flat
+    assert "finetune seed 0 FR −150.00 (1 of 5 routes), PFR" in flat
+    assert "each SR is over 5 evaluation route(s) per ability after each of 5 stage(s); seeds: finetune 1" in flat
     assert "FT / BT (higher is better)" in flat and "below −100" in flat
     text = write_report([run], tmp_path / "r").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| finetune |"))
@@ -258,7 +258,7 @@ def test_notes_say_what_stands_behind_each_number(study):
     flat = " ".join(comparison_notes(find_runs(study)).split())
     assert "finetune: 2 seed(s), SR over 100 evaluation route(s) per ability after each of 5 stage(s)" in flat
     assert "joint: trained on every task at once, one SR row, so no FR / PFR / FT / BT (—)" in flat
-    assert "mean ± the 95 % Student-t half-width" in flat
+    assert "mean ± the 95% Student-t half-width" in flat
     assert all(len(line) <= 100 for line in comparison_notes(find_runs(study)).splitlines())
 
 
