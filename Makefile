@@ -21,7 +21,8 @@ test: $(STAMP)
 
 # The main job on the default config: collect the five task storages (data/default/), then one
 # lifelong run each of DeLL and the fine-tuning baseline (seed 0), the comparison table and the
-# report (runs/demo/report.md). Rerunning resumes: finished parts are read back.
+# report; it ends with the line saying where runs/demo/report.md and its plots (runs/demo/plots/)
+# are. Rerunning resumes: finished parts are read back.
 demo: $(STAMP)
 	$(VENV)/bin/dell collect --config default --no-progress
 	$(VENV)/bin/dell benchmark --config default --strategies finetune,dell --seeds 1 --out runs/demo

@@ -8,7 +8,8 @@ Commands:
     dell eval      closed-loop evaluation of a policy on the seeded evaluation routes
     dell collect   expert rollouts into per-task storages (one ability, or all five)
     dell data      inspect task storages (``dell data info DIR``), MCAP / Minari export and import, NPZ import
-    dell lifelong  one lifelong run (a strategy, a seed) → RUN_DIR/results.json
+    dell lifelong  one lifelong run (a strategy, a seed) → RUN_DIR/results.json, report.md, plots/;
+                   ``--resume RUN_DIR`` continues one with the config, strategy and seed it records
     dell benchmark strategies × seeds, resumable, one report with 95 % CIs
     dell task      one ability learned as a first task, evaluated closed loop
     dell dagger-study  DAgger vs plain imitation at equal expert-labelled frames, per ability

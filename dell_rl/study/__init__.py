@@ -1,15 +1,25 @@
 """dell_rl.study: the lifelong protocol runner, the multi-seed benchmark, the report.
 
-* :func:`run_lifelong` — one run (a strategy, a seed) → ``RUN_DIR/results.json`` (``dell lifelong``);
+* :func:`run_lifelong` — one run (a strategy, a seed) → ``RUN_DIR/results.json`` and its own
+  ``report.md`` (``dell lifelong``); :func:`recorded_run` — what a run directory is a run of
+  (``dell lifelong --resume RUN_DIR``);
 * :func:`run_benchmark` — strategies × seeds, resumable, one report (``dell benchmark``);
 * :func:`write_report` — ``report.md`` and plots from run directories (``dell report``);
+  :func:`comparison_table` and :func:`comparison_notes` — the terminal's table and the notes under it;
 * :class:`StudyConfig` / :func:`load_config` — the typed study config (``configs/<name>.yaml``).
 """
 
-from dell_rl.study.benchmark import machine_description, run_benchmark, run_dirs
+from dell_rl.study.benchmark import run_benchmark, run_dirs
 from dell_rl.study.config import DataConfig, EvalConfig, StudyConfig, config_path, load_config
-from dell_rl.study.protocol import RESULTS_FILE, open_tasks, run_lifelong
-from dell_rl.study.report import comparison_table, find_runs, load_results, write_report
+from dell_rl.study.protocol import RESULTS_FILE, open_tasks, recorded_run, run_lifelong
+from dell_rl.study.report import (
+    comparison_notes,
+    comparison_table,
+    find_runs,
+    load_results,
+    machine_description,
+    write_report,
+)
 from dell_rl.study.statistics import format_mean_ci, mean_ci
 
 __all__ = [
@@ -17,6 +27,7 @@ __all__ = [
     "DataConfig",
     "EvalConfig",
     "StudyConfig",
+    "comparison_notes",
     "comparison_table",
     "config_path",
     "find_runs",
@@ -26,6 +37,7 @@ __all__ = [
     "machine_description",
     "mean_ci",
     "open_tasks",
+    "recorded_run",
     "run_benchmark",
     "run_dirs",
     "run_lifelong",

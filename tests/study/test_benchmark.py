@@ -5,6 +5,7 @@ import shutil
 
 from kill_helpers import dell, dell_killed, strip_timings
 
+from dell_rl.cli import main
 from dell_rl.study.benchmark import run_benchmark, run_dirs
 from dell_rl.study.report import find_runs, load_results
 
@@ -47,3 +48,23 @@ def test_sigkill_between_and_inside_runs_then_rerun(tiny_config, finetune_run, t
         assert strip_timings(load_results(got) | {"run_dir": None}) == strip_timings(
             load_results(want) | {"run_dir": None}), got
     assert _without_times((out / "report.md").read_text()) == _without_times((ref / "report.md").read_text())
+
+
+def test_benchmark_prints_notes_and_ends_with_where_the_plots_are(tiny_config, finetune_run, tmp_path, capsys):
+    """What `make demo` prints (a `dell benchmark`): the table, the notes that say what FR / PFR /
+    FT / BT mean, why a cell is — and what stands behind each number, then where the report and
+    its plots are. The runs write no report of their own; the benchmark writes one over them."""
+    out = tmp_path / "demo"
+    shutil.copytree(finetune_run[0], out / "finetune" / "seed_0")
+    shutil.rmtree(out / "finetune" / "seed_0" / "plots")  # the run's own report goes: the
+    (out / "finetune" / "seed_0" / "report.md").unlink()   # benchmark writes none in its runs
+    assert main(["benchmark", "--config", str(tiny_config), "--strategies", "finetune", "--seeds", "1",
+                 "--out", str(out), "--no-progress"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:4] == ["strategy", "seeds", "FR", "PFR"] and lines[1].split()[0] == "finetune"
+    flat = " ".join(" ".join(lines[2:-1]).split())
+    assert flat.startswith("FR / PFR (lower is better)") and "FT / BT (higher is better)" in flat
+    assert "each SR is over 1 evaluation route(s) per ability (evaluation seed 0) after each of 5 stage(s); seeds: finetune 1" in flat
+    assert lines[-1] == (f"report: {out / 'report.md'} (plots in {out / 'plots'}/: per_stage.png, "
+                         "sr_matrix_finetune.png)")
+    assert not (out / "finetune" / "seed_0" / "report.md").exists()

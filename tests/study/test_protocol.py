@@ -40,6 +40,11 @@ def test_finetune_runs_the_protocol(finetune_run, tiny_config):
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["sr_matrix"] == res["sr_matrix"]
     assert (out / "eval" / "stage_4.json").exists() and (out / "logs").is_dir()
+    # the run's own report: tables, SR heatmap and per-stage curves (no knowledge spaces)
+    report = (out / "report.md").read_text()
+    assert report.startswith("# dell-rl lifelong run: finetune, seed 0 (tiny config)")
+    assert {p.name for p in (out / "plots").iterdir()} == {"sr_matrix_finetune.png", "per_stage.png"}
+    assert "Behind each number: each SR is over 1 evaluation route(s) per ability" in " ".join(report.split())
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +65,8 @@ def test_dell_grows_knowledge_spaces(dell_run):
     anchors = np.load(out / "trajectory_anchors.npz")
     assert anchors["stage_4"].shape[1:] == (10, 2)
     assert res["cost"]["extra_memory_bytes"] > 0
+    assert {p.name for p in (out / "plots").iterdir()} == {
+        "sr_matrix_dell.png", "per_stage.png", "knowledge_spaces.png", "fks_tsne_dell.png", "anchors_dell.png"}
     # the run's checkpoint rebuilds its DeLL model, anchor tables included (dell eval --run)
     from dell_rl.study.run_policy import load_run
 
