@@ -14,6 +14,8 @@ model:
   ffn_ratio: 2
   aux_channels: 16
   speed_head: relative
+  # three paths on fixed lane anchors (stay / left / right) and a score each (MultiPath)
+  waypoint_modes: 3
   ffem: true
   tfem: true
   evolutionary_decoder: true

@@ -100,7 +100,9 @@ def test_sigkill_during_the_evaluation_after_task_2_then_resume(tiny_config, fin
     2 next', the resumed run evaluates it again and ends with the uninterrupted results."""
     _, reference = finetune_run
     out = tmp_path / "killed"
-    dell_killed(("dell_rl.evaluation.rollout:LockstepRoutes._act", 20),
+    # the 3rd lockstep step of the 2nd evaluation: a tiny policy's routes may all end within
+    # 20 steps, and a later count then lands in the evaluation after task 3
+    dell_killed(("dell_rl.evaluation.rollout:LockstepRoutes._act", 3),
                 *_lifelong_args(tiny_config, "finetune", out),
                 after=("dell_rl.study.protocol:evaluate", 2))
     study = load_checkpoint(out / "checkpoint.pt")["study"]
