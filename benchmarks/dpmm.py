@@ -6,8 +6,11 @@ Cases (the issue's acceptance sizes):
   sklearn's, wall time <= 1/3 of sklearn's.
 * ``hd2816``: 2816-d, 30 well-separated clusters, 10k points. Target: ARI >= 0.95 in <= 60 s
   (on 2 CPU cores).
-* ``lifelong``: the 20-d families, two new ones per task over 5 tasks, no old data kept.
-  Target: >= 9/10 families survive, ARI on all seen data >= 0.6.
+* ``lifelong``: the lifelong suite of :data:`dell_rl.dpmm.synthetic.LIFELONG_CASES` at a
+  held-out seed (default 5, never used while tuning; ``benchmarks/dpmm_sweep.py`` tunes on
+  seeds 0 and 2), default arguments, ``max_components=64``, no old data kept. Target per
+  case: >= 90 % of the families kept, ARI on fresh points of all seen families >= 0.6,
+  K <= 3 x families.
 
 Usage::
 
@@ -28,8 +31,9 @@ from sklearn.metrics import adjusted_rand_score
 
 from dell_rl.dpmm import DPMM
 from dell_rl.dpmm.synthetic import (
-    TASK_FAMILIES,
-    family_survival,
+    LIFELONG_CASES,
+    lifelong_case,
+    run_lifelong,
     separated_clusters,
     trajectory_families,
 )
@@ -97,24 +101,19 @@ def case_hd2816(args) -> dict:
 
 
 def case_lifelong(args) -> dict:
-    m = DPMM(dim=20, device=args.device)
-    xs, ys, per_task = [], [], []
+    rows = []
     t0 = time.perf_counter()
-    for i, fams in enumerate(TASK_FAMILIES):
-        x, y = trajectory_families(4000, fams, seed=100 + i)
-        m.fit(x.to(args.device))
-        m.end_task()
-        xs.append(x)
-        ys.append(y)
-        xa, ya = torch.cat(xs), torch.cat(ys)
-        p = m.predict(xa.to(args.device))
-        s = family_survival(ya, p)
-        per_task.append({"task": i, "k": m.n_components, "ari_seen": _ari(ya, p),
-                         "survivors": sum(v >= 0.8 for v in s.values()), "seen": len(s)})
-    out = {"time_s": time.perf_counter() - t0, "tasks": per_task,
-           "final": per_task[-1]}
-    out["pass"] = per_task[-1]["survivors"] >= 9 and per_task[-1]["ari_seen"] >= 0.6
-    return out
+    for name in LIFELONG_CASES:
+        case = lifelong_case(name, args.lifelong_seed)
+        t1 = time.perf_counter()
+        r = run_lifelong(case, DPMM(dim=case.dim, max_components=64, device=args.device))
+        r.pop("survival")
+        r["time_s"] = time.perf_counter() - t1
+        r["pass"] = (r["kept"] >= 0.9 * r["families"] and r["ari"] >= 0.6
+                     and r["k"] <= 3 * r["families"])
+        rows.append(r)
+    return {"seed": args.lifelong_seed, "time_s": time.perf_counter() - t0, "cases": rows,
+            "pass": all(r["pass"] for r in rows)}
 
 
 CASES = {"traj20": case_traj20, "hd2816": case_hd2816, "lifelong": case_lifelong}
@@ -128,6 +127,8 @@ def main(argv=None) -> dict:
                     help="CPU threads for torch, and for sklearn's BLAS (default: torch's)")
     ap.add_argument("--no-sklearn", action="store_true", help="skip the sklearn reference runs")
     ap.add_argument("--sklearn-max-iter", type=int, default=100)
+    ap.add_argument("--lifelong-seed", type=int, default=5,
+                    help="seed of the lifelong cases (held out from tuning: not 0 or 2)")
     ap.add_argument("--json", default=None, help="write the results to this JSON file")
     args = ap.parse_args(argv)
     if args.threads:
@@ -137,10 +138,11 @@ def main(argv=None) -> dict:
         r = CASES[name](args)
         results[name] = r
         if name == "lifelong":
-            for t in r["tasks"]:
-                print(f"[lifelong] task {t['task']}: K={t['k']} ARI(seen)={t['ari_seen']:.3f} "
-                      f"survivors={t['survivors']}/{t['seen']}")
-            print(f"[lifelong] {r['time_s']:.1f}s pass={r['pass']}")
+            for c in r["cases"]:
+                print(f"[lifelong] {c['case']:10s} seed {c['seed']}: kept {c['kept']}/"
+                      f"{c['families']} ARI={c['ari']:.3f} K={c['k']} per task {c['k_per_task']} "
+                      f"{c['time_s']:.1f}s pass={c['pass']}")
+            print(f"[lifelong] {r['time_s']:.1f}s pass={r['pass']}", flush=True)
             continue
         o = r["ours"]
         line = f"[{name}] ours: {o['time_s']:.2f}s K={o['k']} ARI={o['ari']:.3f} laps={o['laps']}"

@@ -9,10 +9,16 @@ Memos (see :mod:`dell_rl.dpmm.stats`):
   treats its ``x`` as the whole data of the current task and rebuilds this memo, one memo
   batch at a time, lap after lap (Hughes & Sudderth 2013).
 
+Births are judged by the ELBO after a density-valley test of their children
+(:mod:`dell_rl.dpmm.valley`), and the first fit of a new task starts from one component of
+its own (``fresh_task``); together they keep K near the number of families (issue 18).
+
 The feature map (standardisation, rotation) is fitted on the first data. With
 ``refit_features`` the frozen memo also keeps full second moments, and the first ``fit`` of
 each later task refits the map on all data seen so far and carries the memo exactly into the
-new space (:meth:`FeatureMap.refit`, :meth:`Stats.affine`); within a fit the map never moves.
+new space (:meth:`FeatureMap.refit`, :meth:`Stats.affine`), and the prior with it
+(:meth:`NormalGammaPrior.affine`: a prior left in the first task's units collapsed the
+mixture to one component, issue 18); within a fit the map never moves.
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ from dell_rl.dpmm.posterior import (
 from dell_rl.dpmm.prior import NormalGammaPrior, estimate_within_variance
 from dell_rl.dpmm.standardize import FeatureMap
 from dell_rl.dpmm.stats import Stats
+from dell_rl.dpmm.valley import child_groups
 
 __all__ = ["DPMM", "Components"]
 
@@ -122,7 +129,11 @@ class DPMM:
             (births in high dimensions must be able to set up components of a few hundred
             points; a Normal-Wishart's ``dim + 2`` would swamp them).
         prior_variance: expected within-component variance in standardised units (scalar or
-            ``[D]``); ``None`` estimates it from the first data (k-means residuals).
+            ``[D]``); ``None`` estimates it from the first data: ``prior_scale`` times the
+            residual variance of a 16-cell k-means, capped at the data's variance per axis.
+            The prior then follows every feature refit (:meth:`NormalGammaPrior.affine`).
+        prior_scale: see ``prior_variance`` (the sweep in ``notes/dpmm.md``: 4 keeps the
+            lifelong suite's families whole; 1 shatters curved families, 8 merges close ones).
         max_components: hard cap on the number of components.
         init_components: components seeded by k-means++ when fitting from scratch.
         births, merges, deletes: enable the moves.
@@ -146,6 +157,13 @@ class DPMM:
         tol: relative ELBO change per lap below which a lap without moves ends the fit.
         device: where the statistics live (``"cpu"``, ``"cuda"``...).
         seed: seeds every random choice (batches, seeds of births); saved in the state.
+        split_valley: a birth's children stay apart only where a density valley at most this
+            deep (valley / lower peak, :mod:`dell_rl.dpmm.valley`) separates them; children
+            without one are joined before the ELBO judges the birth. ``None`` lets the ELBO
+            alone decide (diagonal components then cut curved families into many pieces).
+        fresh_task: the first :meth:`fit` after :meth:`end_task` starts the task's rows in
+            one new component, so births carve the new families out of the task's own data
+            instead of from the old components that happened to absorb them.
 
     >>> import torch
     >>> g = torch.Generator().manual_seed(0)
@@ -164,6 +182,7 @@ class DPMM:
         kappa0: float = 1e-3,
         nu0: float | None = None,
         prior_variance: float | Tensor | None = None,
+        prior_scale: float = 4.0,
         max_components: int = 100,
         init_components: int = 1,
         births: bool = True,
@@ -180,10 +199,13 @@ class DPMM:
         tol: float = 1e-7,
         device: str | torch.device = "cpu",
         seed: int = 0,
+        split_valley: float | None = 0.45,
+        fresh_task: bool = True,
     ):
         if int(dim) < 1:
             raise ValueError(f"dim must be >= 1, got {dim}")
-        for name, v in (("gamma0", gamma0), ("kappa0", kappa0), ("nu0", 1.0 if nu0 is None else nu0)):
+        for name, v in (("gamma0", gamma0), ("kappa0", kappa0), ("nu0", 1.0 if nu0 is None else nu0),
+                        ("prior_scale", prior_scale)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
         if int(max_components) < 1:
@@ -201,6 +223,7 @@ class DPMM:
         elif prior_variance is not None:
             prior_variance = float(prior_variance)
         self.prior_variance = prior_variance
+        self.prior_scale = float(prior_scale)
         self.max_components = int(max_components)
         self.init_components = max(1, int(init_components))
         self.births, self.merges, self.deletes = bool(births), bool(merges), bool(deletes)
@@ -220,6 +243,11 @@ class DPMM:
         self.tol = float(tol)
         self.device = torch.device(device)
         self.seed = int(seed)
+        if split_valley is not None and not (isinstance(split_valley, (int, float))
+                                             and 0.0 < split_valley <= 1.0):
+            raise ValueError(f"split_valley must be in (0, 1] or None, got {split_valley!r}")
+        self.split_valley = None if split_valley is None else float(split_valley)
+        self.fresh_task = bool(fresh_task)
         self._gen = torch.Generator().manual_seed(self.seed)
         self._fmap: FeatureMap | None = None
         self._prior: NormalGammaPrior | None = None
@@ -308,7 +336,11 @@ class DPMM:
         z = self._fmap.transform(x)
         d = self._fmap.out_dim
         if self.prior_variance is None:
-            var = estimate_within_variance(z, self._gen)
+            # a component is expected prior_scale times broader than a k-means cell, but not
+            # broader than all of the data along that axis
+            est = estimate_within_variance(z, self._gen)
+            total = z.var(0, unbiased=False) if z.shape[0] > 1 else est
+            var = torch.maximum(est, torch.minimum(self.prior_scale * est, total))
         elif isinstance(self.prior_variance, Tensor):
             var = self.prior_variance.to(self.device).expand(d).clone()
         else:
@@ -337,6 +369,7 @@ class DPMM:
         if new.has_nan() or not bool(torch.isfinite(a).all() & torch.isfinite(b).all()):
             return
         self._fmap, self._frozen = fmap, new
+        self._prior = self._prior.affine(a, b)
 
     def _require_fitted(self) -> None:
         if not self.is_fitted:
@@ -400,7 +433,8 @@ class DPMM:
         for b in self._batches:
             self._local(b, global_step(self._total(), self._prior, self.gamma0))
 
-    def _init_batches(self, z: Tensor, z2: Tensor, warm: list[Stats]) -> None:
+    def _init_batches(self, z: Tensor, z2: Tensor, warm: list[Stats], fresh: bool = False,
+                      ) -> None:
         n = z.shape[0]
         nb = max(1, math.ceil(n / self.batch_size))
         perm = torch.randperm(n, generator=self._gen).to(self.device)
@@ -420,6 +454,16 @@ class DPMM:
             self._frozen = Stats.zeros(k0, d, self.device, with_c=True, with_f=self.refit_features)
             self._task = None
             rs = None
+        elif fresh and self.n_components < self.max_components:
+            # a new task starts in one new component of its own: births carve its families
+            # out of it (judged by their valleys, not spread over the old components that
+            # happen to be nearest), and the next local step hands old families back
+            self._ids = self._ids + self._new_ids(1)
+            self._set_fixed(lambda m: m.append(1))
+            k = self.n_components
+            r_all = torch.zeros(n, k, dtype=torch.float64, device=self.device)
+            r_all[:, -1] = 1.0
+            rs = None
         else:
             post = global_step(_sum(warm), self._prior, self.gamma0)
             terms = local_terms(post)
@@ -433,9 +477,10 @@ class DPMM:
                 r = torch.softmax(local_logits(zb, z2b, rs), 1)
             self._batches.append(_Batch(zb, z2b, r, Stats.from_resp(zb, z2b, r)))
 
-    def _run(self, z: Tensor, z2: Tensor, n_laps: int, warm: list[Stats]) -> Stats:
+    def _run(self, z: Tensor, z2: Tensor, n_laps: int, warm: list[Stats], fresh: bool = False,
+             ) -> Stats:
         """Laps of memoVB over ``z`` (the active memo) with moves; returns its statistics."""
-        self._init_batches(z, z2, warm)
+        self._init_batches(z, z2, warm, fresh)
         fail: dict[int, float] = {}
         last = None
         try:
@@ -562,6 +607,11 @@ class DPMM:
         s = restricted_split(x, x2, w, self._prior, self.gamma0, n_children, self._gen,
                              fixed0=fixed0, first=first)
         j = s.shape[1]
+        if j >= 2 and self.split_valley is not None:
+            group = child_groups(x, w, s, self.split_valley, fixed0=fixed0, generator=self._gen)
+            j = int(group.max()) + 1
+            if j < s.shape[1]:
+                s = s @ torch.nn.functional.one_hot(group, j).to(s.dtype)
         if j < 2:
             return None
         new_r, new_stats = [], []
@@ -703,9 +753,11 @@ class DPMM:
         warm = self._stored()
         self._fixed_names = ["_frozen"]
         task_before = self._task
+        # the first fit of a task after end_task: the task starts in a component of its own
+        fresh = self.fresh_task and task_before is None and self.is_fitted
         self._task = None
         try:
-            self._task = self._run(z, z2, int(n_laps), warm)
+            self._task = self._run(z, z2, int(n_laps), warm, fresh)
         except BaseException:
             if self._task is None:
                 self._task = task_before
@@ -824,6 +876,7 @@ class DPMM:
         return dict(
             dim=self.dim, gamma0=self.gamma0, kappa0=self.kappa0, nu0=self.nu0,
             prior_variance=pv.clone() if isinstance(pv, Tensor) else pv,
+            prior_scale=self.prior_scale,
             max_components=self.max_components, init_components=self.init_components,
             births=self.births, merges=self.merges, deletes=self.deletes,
             birth_children=self.birth_children, births_per_lap=self.births_per_lap,
@@ -831,7 +884,8 @@ class DPMM:
             decorrelate=self.decorrelate,
             standardize=self.standardize, refit_features=self.refit_features,
             batch_size=self.batch_size, tol=self.tol,
-            device=str(self.device), seed=self.seed,
+            device=str(self.device), seed=self.seed, split_valley=self.split_valley,
+            fresh_task=self.fresh_task,
         )
 
     def state_dict(self) -> dict:

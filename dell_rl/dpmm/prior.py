@@ -74,6 +74,24 @@ class NormalGammaPrior:
         t = self.beta.new_tensor
         return ng_log_normalizer(t(self.nu), t(self.kappa), self.beta)
 
+    def affine(self, a: Tensor, b: Tensor) -> NormalGammaPrior:
+        """The same belief after the change of features ``z -> z @ a + b`` (diagonal kept).
+
+        The prior mean moves with the features and the expected component covariance
+        ``diag(beta0 / nu0)`` becomes ``a^T diag(beta0 / nu0) a``, of which the diagonal is kept
+        (exact for a scaling, the closest diagonal for a rotation). Without this, a prior fixed
+        in the first task's units means something else after :meth:`FeatureMap.refit`.
+
+        >>> import torch
+        >>> p = NormalGammaPrior.from_variance(torch.tensor([1.0, 4.0]), kappa=1e-3, nu=3.0)
+        >>> p.affine(torch.diag(torch.tensor([2.0, 0.5], dtype=torch.float64)),
+        ...          torch.zeros(2, dtype=torch.float64)).beta.tolist()
+        [12.0, 3.0]
+        """
+        var = self.beta / self.nu
+        return NormalGammaPrior(self.mean @ a + b, self.kappa, self.nu,
+                                self.nu * (a * a * var[:, None]).sum(0))
+
     def to(self, device: torch.device | str) -> NormalGammaPrior:
         return NormalGammaPrior(self.mean.to(device), self.kappa, self.nu, self.beta.to(device))
 
