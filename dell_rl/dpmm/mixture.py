@@ -611,7 +611,7 @@ class DPMM:
             group = child_groups(x, w, s, self.split_valley, fixed0=fixed0, generator=self._gen)
             j = int(group.max()) + 1
             if j < s.shape[1]:
-                s = s @ torch.nn.functional.one_hot(group, j).to(s.dtype)
+                s = s @ torch.nn.functional.one_hot(group.to(s.device), j).to(s.dtype)
         if j < 2:
             return None
         new_r, new_stats = [], []
