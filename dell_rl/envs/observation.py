@@ -123,11 +123,12 @@ class ObservationBuilder:
     # --- observation -------------------------------------------------------------------------
     def build(self, world: World) -> dict[tuple[str, str], np.ndarray]:
         bev = keys.encode_bev(self._bev(world))
-        objects, boxes, mask = self._objects(world)
+        perceived = world.nearest_agents(self.spec.object_range, self.spec.max_objects)
+        objects, boxes, mask = self._objects(world, perceived)
         return {
             keys.OBS_BEV: bev,
             keys.OBS_OBJECTS: objects,
-            keys.OBS_EGO: self._ego(world),
+            keys.OBS_EGO: self._ego(world, perceived),
             keys.AUX_BEV_SEMANTIC: self._semantic(bev),
             keys.AUX_BOXES: boxes,
             keys.AUX_BOXES_MASK: mask,
@@ -187,7 +188,7 @@ class ObservationBuilder:
             ok = (row >= 0) & (row < n) & (col >= 0) & (col < n)
             bev[_C["stop"], row[ok], col[ok]] = 1.0
 
-    def _objects(self, world: World):
+    def _objects(self, world: World, order: list[int]):
         m = self.spec.max_objects
         objects = np.zeros((m, len(keys.OBJECT_FEATURES)), dtype=np.float32)
         boxes = np.zeros((m, len(keys.BOX_FEATURES)), dtype=np.float32)
@@ -196,7 +197,6 @@ class ObservationBuilder:
             return objects, boxes, mask
         pos = np.array([a.position for a in world.agents])
         local = self.to_ego(world, pos)
-        order = world.nearest_agents(self.spec.object_range, m)
         ego_h = world.ego.heading
         for row, i in enumerate(order):
             a = world.agents[i]
@@ -208,7 +208,7 @@ class ObservationBuilder:
             mask[row] = True
         return objects, boxes, mask
 
-    def _ego(self, world: World) -> np.ndarray:
+    def _ego(self, world: World, perceived: list[int]) -> np.ndarray:
         ego, route = world.ego, world.route
         front = world.route_s + ego.LENGTH / 2.0
         target = route.position(min(world.route_s + 30.0, route.length))
@@ -230,15 +230,15 @@ class ObservationBuilder:
                 state = line.light.state(world.time)
                 feats["light_red" if state == RED else "light_yellow" if state == YELLOW else "light_green"] = 1.0
         feats["must_yield"] = float(any(front < gw.s_line + 0.5 and gw.s_line - front < _CLIP for gw in world.give_ways))
-        feats.update(self._by_lane(world))
+        feats.update(self._by_lane(world, perceived))
         return np.array([feats[k] for k in keys.EGO_FEATURES], dtype=np.float32)
 
-    def _by_lane(self, world: World) -> dict[str, float]:
+    def _by_lane(self, world: World, perceived: list[int]) -> dict[str, float]:
         """:data:`~dell_rl.data.keys.NEIGHBOUR_FEATURES`: leader and follower of the ego's lane
         and of the nearest drivable lane on each side, among the perceived agents (the object
         list's set), measured along each lane."""
         ego = world.ego
-        agents = [world.agents[i] for i in world.nearest_agents(self.spec.object_range, self.spec.max_objects)]
+        agents = [world.agents[i] for i in perceived]
         pos = np.array([ego.position] + [a.position for a in agents], dtype=np.float64)
         heading = np.array([ego.heading] + [a.heading for a in agents])
         speed = np.array([ego.speed] + [a.speed for a in agents])
