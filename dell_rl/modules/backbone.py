@@ -34,6 +34,8 @@ __all__ = [
     "BackboneOutput",
     "PerceptionBackbone",
     "normalize_ego",
+    "EGO_KINEMATIC_FEATURES",
+    "ego_kinematics",
     "normalize_objects",
 ]
 
@@ -101,6 +103,53 @@ def normalize_ego(ego: torch.Tensor) -> torch.Tensor:
             f"({', '.join(keys.EGO_FEATURES)})"
         )
     return ego / _scale_tensor(keys.EGO_FEATURES, EGO_SCALES, ego)
+
+
+#: the derived ego features of ``model.ego_kinematics`` (:func:`ego_kinematics`), in order
+EGO_KINEMATIC_FEATURES: tuple[str, ...] = (
+    "stop_near",  # exp(-stop_dist / NEAR_RANGE_M): resolves the last metres before a line
+    "lead_near",  # exp(-lead_gap / NEAR_RANGE_M)
+    "stop_decel",  # speed² / (2 · stop_dist): the deceleration that stops at the line, / max brake
+    "lead_decel",  # closing speed² / (2 · lead_gap): the deceleration that matches the leader
+)
+#: length scale (m) of the near-range encoding of a distance
+NEAR_RANGE_M = 10.0
+_NOBODY_M = 99.0  # a lead gap at the contract's clip (100 m) means nobody ahead
+_IDX = {name: i for i, name in enumerate(keys.EGO_FEATURES)}
+
+
+def ego_kinematics(ego: torch.Tensor) -> torch.Tensor:
+    """:data:`EGO_KINEMATIC_FEATURES` ``[..., 4]`` of ``obs/ego`` ``[..., E]`` (SI units in).
+
+    Divided by 100 m, the distances of ``obs/ego`` put the last 10 m before a stop line or a
+    leader within 0.1 of each other, and the deceleration a stop needs, ``v² / 2d``, is a
+    product and a quotient a small MLP approximates badly where it matters most (``d → 0``).
+    These four numbers give it directly; the decelerations are divided by the contract's
+    strongest brake and clipped to ``[0, 2]`` (0 for a leader at the 100 m clip: nobody).
+
+    Example:
+        >>> import torch
+        >>> from dell_rl.data import keys
+        >>> from dell_rl.modules.backbone import ego_kinematics
+        >>> ego = torch.zeros(len(keys.EGO_FEATURES))
+        >>> ego[keys.EGO_FEATURES.index("speed")] = 8.0
+        >>> ego[keys.EGO_FEATURES.index("stop_dist")] = 8.0  # 8 m/s, 8 m before a line: 4 m/s²
+        >>> ego[keys.EGO_FEATURES.index("lead_gap")] = 100.0  # nobody ahead
+        >>> [round(float(x), 3) for x in ego_kinematics(ego)]
+        [0.449, 0.0, 0.5, 0.0]
+    """
+    speed = ego[..., _IDX["speed"]].clamp(min=0.0)
+    stop = ego[..., _IDX["stop_dist"]].clamp(min=0.0)
+    gap = ego[..., _IDX["lead_gap"]].clamp(min=0.0)
+    closing = (speed - ego[..., _IDX["lead_speed"]]).clamp(min=0.0)
+    brake = -keys.ACCELERATION_RANGE[0]
+    stop_decel = speed.square() / (2.0 * stop.clamp(min=0.5)) / brake
+    lead_decel = closing.square() / (2.0 * gap.clamp(min=0.5)) / brake
+    lead_decel = torch.where(gap < _NOBODY_M, lead_decel, torch.zeros_like(lead_decel))
+    return torch.stack(
+        [(-stop / NEAR_RANGE_M).exp(), (-gap / NEAR_RANGE_M).exp(),
+         stop_decel.clamp(max=2.0), lead_decel.clamp(max=2.0)], dim=-1,
+    )
 
 
 class _ResBlock(nn.Module):

@@ -66,6 +66,10 @@ class ModelConfig:
             ``speed``). False hides it (the relative head still decodes with it): a network
             that sees its speed learns "keep the current speed" from the many cruising frames
             and brakes late (the inertia problem, Codevilla et al. 2019).
+        ego_kinematics: the ego token also reads the near-range encoding of the stop-line and
+            leader distances and the decelerations that stop at the line / match the leader
+            (:func:`~dell_rl.modules.backbone.ego_kinematics`), computed from the ego as the
+            network sees it (no speed without ``ego_speed_input``).
         waypoint_modes: paths of the waypoint head (the baseline's, and DeLL's without the
             evolutionary decoder). 1: one regressed path (TF++). ``M > 1``: ``M`` fixed lane
             anchors (stay, one lane left, right, ...) plus regressed offsets and a score each;
@@ -105,6 +109,7 @@ class ModelConfig:
     decoder_objects: bool = False
     speed_head: str = "absolute"
     ego_speed_input: bool = True
+    ego_kinematics: bool = False
     waypoint_modes: int = 1
     object_layers: int = 1
     fusion_heads: int = 4

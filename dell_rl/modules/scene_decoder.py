@@ -2,7 +2,9 @@
 
 As in TransFuser++ (``team_code``): the 8×8 BEV map is flattened to 64 tokens with a learned
 positional embedding, one more token encodes the ego state (speed, target point and the rest of
-``obs/ego``, normalised by :data:`~dell_rl.modules.backbone.EGO_SCALES`), and a pre-norm
+``obs/ego``, normalised by :data:`~dell_rl.modules.backbone.EGO_SCALES`, and with
+``ModelConfig.ego_kinematics`` the near-range distances and stopping decelerations of
+:func:`~dell_rl.modules.backbone.ego_kinematics`), and a pre-norm
 ``nn.TransformerDecoder`` with 11 learnable queries (10 waypoints + 1 target speed) pools
 them into the fused scene representation. The ego embedding is also added to every query
 (a small departure from TF++: the ego speed and target point decide most of a highway plan, and
@@ -25,7 +27,7 @@ import torch
 from torch import nn
 
 from dell_rl.data import keys
-from dell_rl.modules.backbone import normalize_ego
+from dell_rl.modules.backbone import EGO_KINEMATIC_FEATURES, ego_kinematics, normalize_ego
 from dell_rl.modules.config import NUM_QUERIES, ModelConfig
 
 __all__ = ["SceneDecoder"]
@@ -40,9 +42,9 @@ class SceneDecoder(nn.Module):
         self.queries = nn.Parameter(torch.randn(1, NUM_QUERIES, d) * 0.02)
         self.bev_pos = nn.Parameter(torch.randn(1, 64, d) * 0.02)
         self.ego_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02)
-        self.ego = nn.Sequential(
-            nn.Linear(len(keys.EGO_FEATURES), d), nn.GELU(), nn.Linear(d, d)
-        )
+        self.kinematics = bool(cfg.ego_kinematics)
+        width = len(keys.EGO_FEATURES) + (len(EGO_KINEMATIC_FEATURES) if self.kinematics else 0)
+        self.ego = nn.Sequential(nn.Linear(width, d), nn.GELU(), nn.Linear(d, d))
         layer = nn.TransformerDecoderLayer(
             d, cfg.decoder_heads, cfg.ffn_ratio * d, dropout=cfg.dropout, activation="gelu",
             batch_first=True, norm_first=True,
@@ -53,7 +55,10 @@ class SceneDecoder(nn.Module):
     def forward(self, bev_map: torch.Tensor, ego: torch.Tensor, objects: torch.Tensor | None = None,
                 padding: torch.Tensor | None = None) -> torch.Tensor:
         tokens = bev_map.flatten(2).transpose(1, 2) + self.bev_pos
-        ego_emb = self.ego(normalize_ego(ego)).unsqueeze(1)
+        ego_in = normalize_ego(ego)
+        if self.kinematics:
+            ego_in = torch.cat([ego_in, ego_kinematics(ego)], dim=-1)
+        ego_emb = self.ego(ego_in).unsqueeze(1)
         memory = [tokens, ego_emb + self.ego_pos]
         mask = None
         if self.object_pos is not None:

@@ -80,9 +80,10 @@ def speed_two_hot(target: torch.Tensor, classes: torch.Tensor | None = None) -> 
 
 
 def speed_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor | None = None,
-               ego_speed: torch.Tensor | None = None) -> torch.Tensor:
+               ego_speed: torch.Tensor | None = None, weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean cross-entropy of speed logits ``[B, S]`` against the two-hot encoding of target
-    speeds in m/s, shaped ``[B]`` or ``[B, 1]``.
+    speeds in m/s, shaped ``[B]`` or ``[B, 1]``; with per-frame ``weight`` ``[B]`` the weighted
+    mean (``sum(w · ce) / sum(w)``, as ``F.cross_entropy`` does with class weights).
 
     ``bins`` are the logits' bins (default :data:`~dell_rl.data.keys.TARGET_SPEED_CLASSES`);
     with ``ego_speed`` ``[B]`` they are changes of the ego speed (a relative
@@ -108,8 +109,11 @@ def speed_loss(logits: torch.Tensor, target: torch.Tensor, bins: torch.Tensor | 
         raise ValueError(f"{keys.EXPERT_TARGET_SPEED} must hold finite speeds >= 0 m/s")
     if ego_speed is not None:
         target = target.float() - ego_speed.float().reshape(target.shape)
-    weights = speed_two_hot(target, bins)
-    return -(weights * F.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
+    ce = -(speed_two_hot(target, bins) * F.log_softmax(logits.float(), dim=-1)).sum(-1)
+    if weight is None:
+        return ce.mean()
+    weight = weight.float().reshape(ce.shape)
+    return (weight * ce).sum() / weight.sum()
 
 
 @torch.no_grad()

@@ -53,6 +53,29 @@ def total_loss(losses: TensorDictBase) -> torch.Tensor:
     return torch.stack(terms).sum()
 
 
+#: a label that asks to slow down by more than this (m/s below the ego speed, i.e. 2 m/s² at
+#: the controller's gain) marks a braking frame for ``brake_weight``
+BRAKE_LABEL_MS = 1.0
+
+
+def braking_weights(target_speed: torch.Tensor, ego_speed: torch.Tensor, brake_weight: float) -> torch.Tensor:
+    """Per-frame weights ``[B]`` of the speed loss: ``1 + brake_weight`` where the expert's
+    target is more than :data:`BRAKE_LABEL_MS` below the ego speed, 1 elsewhere.
+
+    Braking frames are a few percent of the data and their labels the extreme ones, so an
+    unweighted cross-entropy learns to brake too gently (TransFuser++ weights its brake class
+    for the same reason); the closed loop then arrives at a stop line too fast.
+
+    Example:
+        >>> import torch
+        >>> from dell_rl.objectives.driving import braking_weights
+        >>> braking_weights(torch.tensor([2.0, 8.0]), torch.tensor([6.0, 8.0]), 4.0).tolist()
+        [5.0, 1.0]
+    """
+    target = target_speed.float().reshape(ego_speed.shape)
+    return 1.0 + brake_weight * (target < ego_speed.float() - BRAKE_LABEL_MS).float()
+
+
 class _DrivingLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
@@ -90,6 +113,7 @@ class _DrivingLoss(LossModule):
         speed_coef: float = 1.0,
         aux_only: bool = False,
         keep_outputs: bool = False,
+        brake_weight: float = 0.0,
     ) -> None:
         if not isinstance(model, BaselineModel):
             raise TypeError(
@@ -106,6 +130,10 @@ class _DrivingLoss(LossModule):
         self.speed_coef = 0.0 if aux_only else float(speed_coef)
         #: write the model's outputs into the input tensordict (see the module docs)
         self.keep_outputs = bool(keep_outputs)
+        if brake_weight < 0:
+            raise ValueError(f"brake_weight must be >= 0, got {brake_weight}")
+        #: extra weight of the braking frames in the speed loss (see :func:`braking_weights`)
+        self.brake_weight = float(brake_weight)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -191,8 +219,11 @@ class _DrivingLoss(LossModule):
         speed_target = self._need(td, t.target_speed)
         if self.speed_coef:
             head = self.model.speed_head
-            ego_speed = td.get(keys.OBS_EGO)[..., keys.EGO_FEATURES.index("speed")] if head.relative else None
-            out["loss_speed"] = self.speed_coef * speed_loss(logits, speed_target, head.bins, ego_speed)
+            speed = td.get(keys.OBS_EGO)[..., keys.EGO_FEATURES.index("speed")]
+            weight = braking_weights(speed_target, speed, self.brake_weight) if self.brake_weight else None
+            out["loss_speed"] = self.speed_coef * speed_loss(
+                logits, speed_target, head.bins, speed if head.relative else None, weight
+            )
         with torch.no_grad():
             out["ade"] = average_displacement_error(td.get(keys.MODEL_WAYPOINTS), target)
             st = speed_target.float().reshape(logits.shape[:-1])

@@ -66,6 +66,8 @@ class TrainConfig:
             trains (the paper: 1). 0 trains the plan alone and skips the aux heads' forward (the
             ``cpu`` config's choice, as in the probes it was tuned with); it needs
             ``epochs_aux: 0``.
+        brake_weight: extra weight of the braking frames in the speed loss
+            (:func:`~dell_rl.objectives.driving.braking_weights`; 0: unweighted).
     """
 
     batch_size: int = 32
@@ -82,6 +84,7 @@ class TrainConfig:
     refit: RefitConfig = RefitConfig()
     fks_samples_per_task: int = 200
     aux_coef: float = 1.0
+    brake_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "epochs", "log_every"):
@@ -94,6 +97,8 @@ class TrainConfig:
         if self.aux_coef < 0 or (self.aux_coef == 0 and self.epochs_aux):
             raise ValueError(f"train.aux_coef must be >= 0, and > 0 while train.epochs_aux > 0 (an aux-only "
                              f"stage would train nothing); got aux_coef={self.aux_coef}, epochs_aux={self.epochs_aux}")
+        if self.brake_weight < 0:
+            raise ValueError(f"train.brake_weight must be >= 0, got {self.brake_weight}")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"train.logger must be csv, tensorboard or none, got {self.logger!r}")
         if self.device not in ("auto", "cpu", "cuda"):
