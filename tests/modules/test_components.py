@@ -130,3 +130,39 @@ def test_new_anchor_adds_a_token_and_no_parameter():
     after = dec(x, anchors, mask)
     assert sum(p.numel() for p in dec.parameters()) == n_params
     assert before["logits"][:, 3].isinf().all() and torch.isfinite(after["logits"][:, 3]).all()
+
+
+def _ego(**values) -> torch.Tensor:
+    ego = torch.zeros(len(keys.EGO_FEATURES))
+    ego[keys.EGO_FEATURES.index("lead_gap")] = 100.0
+    ego[keys.EGO_FEATURES.index("stop_dist")] = 100.0
+    for name, v in values.items():
+        ego[keys.EGO_FEATURES.index(name)] = v
+    return ego
+
+
+def test_ego_kinematics_give_the_deceleration_a_stop_needs():
+    from dell_rl.modules.backbone import EGO_KINEMATIC_FEATURES, ego_kinematics
+
+    brake = -keys.ACCELERATION_RANGE[0]
+    k = dict(zip(EGO_KINEMATIC_FEATURES, ego_kinematics(_ego(speed=10.0, stop_dist=10.0)).tolist()))
+    assert k["stop_decel"] == pytest.approx(5.0 / brake)  # 100 / (2 · 10) m/s²
+    assert k["stop_near"] == pytest.approx(float(torch.tensor(-1.0).exp()))
+    assert k["lead_decel"] == 0.0 and k["lead_near"] < 1e-4  # nobody ahead
+    # a leader 20 m ahead, 6 m/s slower: 36 / 40 m/s² to match it; standing at the line: clipped
+    k = dict(zip(EGO_KINEMATIC_FEATURES, ego_kinematics(_ego(speed=10.0, lead_gap=20.0, lead_speed=4.0,
+                                                              stop_dist=0.0)).tolist()))
+    assert k["lead_decel"] == pytest.approx(0.9 / brake)
+    assert k["stop_decel"] == 2.0 and k["stop_near"] == 1.0
+    # batched, and finite at speed 0 and distance 0
+    batch = torch.stack([_ego(), _ego(stop_dist=0.0, lead_gap=0.0)])
+    out = ego_kinematics(batch)
+    assert out.shape == (2, len(EGO_KINEMATIC_FEATURES)) and torch.isfinite(out).all()
+
+
+def test_scene_decoder_reads_the_kinematics_when_asked(obs):
+    td = obs(2)
+    bev_map = torch.rand(2, CFG.dim, 8, 8)
+    plain, kin = SceneDecoder(CFG), SceneDecoder(CFG.replace(ego_kinematics=True))
+    assert kin.ego[0].in_features == plain.ego[0].in_features + 4
+    assert kin(bev_map, td[keys.OBS_EGO]).shape == plain(bev_map, td[keys.OBS_EGO]).shape

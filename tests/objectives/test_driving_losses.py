@@ -112,3 +112,18 @@ def test_multi_path_baseline_loss_trains_the_nearest_anchor():
     chosen = paths[torch.arange(len(target)), assigned]
     torch.testing.assert_close(out["traj_best"], (chosen - target).abs().mean())
     total_loss(out).backward()
+
+
+def test_brake_weight_reweights_only_the_speed_term():
+    frames = FRAMES.clone()
+    speed = frames[keys.OBS_EGO][:, keys.EGO_FEATURES.index("speed")]
+    frames.set(keys.EXPERT_TARGET_SPEED, (speed - 3.0).clamp(min=0.0))  # every frame brakes...
+    frames[keys.EXPERT_TARGET_SPEED][:4] = speed[:4]  # ...but the first four
+    torch.manual_seed(0)
+    model = BaselineModel(TINY).eval()
+    plain, weighted = BaselineLoss(model), BaselineLoss(model, brake_weight=3.0)
+    a, b = plain(frames.clone()), weighted(frames.clone())
+    torch.testing.assert_close(a["loss_traj"], b["loss_traj"])
+    assert not torch.allclose(a["loss_speed"], b["loss_speed"])
+    with pytest.raises(ValueError, match="brake_weight"):
+        BaselineLoss(model, brake_weight=-1.0)

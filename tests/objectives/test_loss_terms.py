@@ -189,3 +189,20 @@ def test_a_rare_lane_change_survives_in_a_multi_path_head_and_not_in_one_path():
     assert float(paths[0, 1, -1, 1]) == pytest.approx(3.5, abs=0.3)
     probs = logits.softmax(-1)[0]
     assert float(probs[1]) == pytest.approx(0.3, abs=0.05) and float(probs[2]) < 0.05
+
+
+def test_weighted_speed_loss_is_the_weighted_mean_and_ones_change_nothing():
+    logits = torch.randn(4, keys.NUM_SPEED_CLASSES)
+    target = torch.tensor([0.0, 3.5, 12.0, 2.0])
+    torch.testing.assert_close(speed_loss(logits, target, weight=torch.ones(4)), speed_loss(logits, target))
+    each = torch.stack([speed_loss(logits[i:i + 1], target[i:i + 1]) for i in range(4)])
+    w = torch.tensor([5.0, 1.0, 1.0, 1.0])
+    torch.testing.assert_close(speed_loss(logits, target, weight=w), (w * each).sum() / w.sum())
+
+
+def test_braking_weights_mark_the_frames_whose_label_slows_down():
+    from dell_rl.objectives.driving import BRAKE_LABEL_MS, braking_weights
+
+    ego = torch.tensor([8.0, 8.0, 8.0, 0.0])
+    target = torch.tensor([8.0 - BRAKE_LABEL_MS - 0.1, 8.0 - BRAKE_LABEL_MS + 0.1, 10.0, 0.0])
+    assert braking_weights(target[:, None], ego, 3.0).tolist() == [4.0, 1.0, 1.0, 1.0]

@@ -117,6 +117,13 @@ def test_aux_coef_zero_trains_the_plan_without_the_aux_heads():
         TrainConfig(epochs_aux=1, aux_coef=0.0)
 
 
+def test_brake_weight_reaches_the_loss():
+    cfg = TrainConfig(batch_size=8, epochs=1, logger="none", threads=1, brake_weight=4.0)
+    assert LifelongTrainer(model(), Strategy(), cfg, progress=False).loss.brake_weight == 4.0
+    with pytest.raises(ValueError, match="train.brake_weight"):
+        TrainConfig(brake_weight=-1.0)
+
+
 @pytest.mark.parametrize("arch", ["baseline", "dell"])
 def test_resume_from_an_epoch_checkpoint_gives_the_same_weights(arch):
     data = frames(24, 0)
