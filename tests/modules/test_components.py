@@ -141,17 +141,22 @@ def _ego(**values) -> torch.Tensor:
     return ego
 
 
+def _kinematics(ego: torch.Tensor) -> dict[str, float]:
+    from dell_rl.modules.backbone import EGO_KINEMATIC_FEATURES, ego_kinematics
+
+    return dict(zip(EGO_KINEMATIC_FEATURES, ego_kinematics(ego).tolist(), strict=True))
+
+
 def test_ego_kinematics_give_the_deceleration_a_stop_needs():
     from dell_rl.modules.backbone import EGO_KINEMATIC_FEATURES, ego_kinematics
 
     brake = -keys.ACCELERATION_RANGE[0]
-    k = dict(zip(EGO_KINEMATIC_FEATURES, ego_kinematics(_ego(speed=10.0, stop_dist=10.0)).tolist()))
+    k = _kinematics(_ego(speed=10.0, stop_dist=10.0))
     assert k["stop_decel"] == pytest.approx(5.0 / brake)  # 100 / (2 · 10) m/s²
     assert k["stop_near"] == pytest.approx(float(torch.tensor(-1.0).exp()))
     assert k["lead_decel"] == 0.0 and k["lead_near"] < 1e-4  # nobody ahead
     # a leader 20 m ahead, 6 m/s slower: 36 / 40 m/s² to match it; standing at the line: clipped
-    k = dict(zip(EGO_KINEMATIC_FEATURES, ego_kinematics(_ego(speed=10.0, lead_gap=20.0, lead_speed=4.0,
-                                                              stop_dist=0.0)).tolist()))
+    k = _kinematics(_ego(speed=10.0, lead_gap=20.0, lead_speed=4.0, stop_dist=0.0))
     assert k["lead_decel"] == pytest.approx(0.9 / brake)
     assert k["stop_decel"] == 2.0 and k["stop_near"] == 1.0
     # batched, and finite at speed 0 and distance 0
