@@ -50,6 +50,7 @@ from dell_rl.evaluation import evaluate
 from dell_rl.lifelong import Strategy, lifelong_metrics, make_strategy, summary
 from dell_rl.modules import BaselineModel, DeLLModel, make_model
 from dell_rl.study.config import StudyConfig, load_config
+from dell_rl.study.probes import PlanProbes
 from dell_rl.study.report import RESULTS_FILE as REPORT_RESULTS_FILE
 from dell_rl.study.report import machine_description, write_report
 from dell_rl.trainers import (
@@ -152,8 +153,12 @@ class _Run:
         self.trainer = LifelongTrainer(self.model, self.strategy, cfg.train, seed=self.seed,
                                        log_dir=self.out / "logs", save_checkpoint=self._save,
                                        dagger=self.dagger, progress=progress)
+        n_probe = cfg.train.probe_frames
+        self.probes = (PlanProbes({a: self.storages[a] for a in cfg.abilities}, n_probe, self.seed)
+                       if n_probe and not self.strategy.joint else None)
         self.state: dict[str, Any] = {"task": 0, "phase": "train", "stages": [], "sr": [], "ds": [],
-                                      "train": [], "fks": [], "anchors": []}
+                                      "train": [], "fks": [], "anchors": [], "probes": [],
+                                      "probe_state": None}
 
     # --- checkpoints ---------------------------------------------------------------------------
     def _save(self, trainer_payload: dict[str, Any]) -> None:
@@ -163,12 +168,16 @@ class _Run:
                         config_hash=self.hash)
 
     def save(self) -> None:
+        if self.probes is not None:
+            self.state["probe_state"] = self.probes.state_dict()
         self._save({"trainer": self.trainer.state_dict(), "task_progress": None})
 
     def restore(self) -> dict | None:
         ckpt = load_checkpoint(self.out / CHECKPOINT_FILE, config_hash=self.hash)
         self.trainer.load_state_dict(ckpt["trainer"])
-        self.state = ckpt["study"]
+        self.state = {"probes": [], "probe_state": None, **ckpt["study"]}
+        if self.probes is not None and self.state["probe_state"] is not None:
+            self.probes.load_state_dict(self.state["probe_state"])
         return ckpt.get("task_progress")
 
     # --- the protocol --------------------------------------------------------------------------
@@ -189,6 +198,8 @@ class _Run:
                 stats = self.trainer.train_task(i, ability, data, history, stream=stream, resume=resume)
                 self.state["train"].append(stats)
                 self._artifacts(i, ability, data)
+                if self.probes is not None:
+                    self.state["probes"].append(self.probes.after_task(self.model, ability))
                 self.state["phase"] = "eval"
                 self.save()
             self._evaluate(i, ability)
@@ -227,7 +238,9 @@ class _Run:
                                  "route_completion", "ability_success_rate", "ability_driving_score",
                                  "num_routes", "infraction_counts")},
             "knowledge_spaces": train["knowledge_spaces"],
-            "train": {"frames_seen": train["frames_seen"], "wall_time_s": train["wall_time_s"]},
+            "train": {"frames_seen": train["frames_seen"], "wall_time_s": train["wall_time_s"],
+                      "trainable_params": train.get("trainable_params")},
+            "probes": self.state["probes"][i] if i < len(self.state["probes"]) else None,
             "eval_wall_time_s": result.config["wall_time"],
         }
         self.state["stages"].append(stage)

@@ -25,6 +25,7 @@ from dell_rl.trainers.trainer import (
     make_optimizer,
     protocol_stages,
     resolve_device,
+    trainable_parameters,
 )
 
 __all__ = [
@@ -43,4 +44,5 @@ __all__ = [
     "refit_trajectory_space",
     "resolve_device",
     "save_checkpoint",
+    "trainable_parameters",
 ]

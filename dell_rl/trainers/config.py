@@ -62,6 +62,8 @@ class TrainConfig:
         logger: ``"csv"`` (torchrl ``CSVLogger``), ``"tensorboard"`` or ``"none"``.
         refit: the DPMM refit schedule (:class:`RefitConfig`).
         fks_samples_per_task: frames per task whose fused features are kept for the report's t-SNE.
+        probe_frames: expert frames per ability of the forgetting probes
+            (:class:`~dell_rl.study.probes.PlanProbes`; 0: no probes).
         aux_coef: weight of the auxiliary losses (semantic BEV, CenterNet) wherever the backbone
             trains (the paper: 1). 0 trains the plan alone and skips the aux heads' forward (the
             ``cpu`` config's choice, as in the probes it was tuned with); it needs
@@ -83,6 +85,7 @@ class TrainConfig:
     logger: str = "csv"
     refit: RefitConfig = RefitConfig()
     fks_samples_per_task: int = 200
+    probe_frames: int = 64
     aux_coef: float = 1.0
     brake_weight: float = 0.0
 
@@ -90,8 +93,9 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "log_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.epochs_aux < 0 or self.threads < 0 or self.fks_samples_per_task < 0:
-            raise ValueError("train.epochs_aux, train.threads, train.fks_samples_per_task must be >= 0")
+        if min(self.epochs_aux, self.threads, self.fks_samples_per_task, self.probe_frames) < 0:
+            raise ValueError("train.epochs_aux, train.threads, train.fks_samples_per_task, train.probe_frames "
+                             "must be >= 0")
         if not 0 < self.lr_min <= self.lr:
             raise ValueError(f"train needs 0 < lr_min <= lr, got lr={self.lr}, lr_min={self.lr_min}")
         if self.aux_coef < 0 or (self.aux_coef == 0 and self.epochs_aux):

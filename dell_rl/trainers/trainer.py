@@ -88,6 +88,26 @@ def make_optimizer(params, cfg: TrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
 
+def trainable_parameters(model: torch.nn.Module) -> dict[str, int]:
+    """Trainable (``requires_grad``) parameter count of each direct child module of ``model``,
+    children with none left out, and their ``"total"``.
+
+    Example:
+        >>> import torch
+        >>> from dell_rl.trainers import trainable_parameters
+        >>> net = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.Linear(3, 1))
+        >>> net[0].requires_grad_(False)
+        Linear(in_features=2, out_features=3, bias=True)
+        >>> trainable_parameters(net)
+        {'1': 4, 'total': 4}
+    """
+    counts = {name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+              for name, child in model.named_children()}
+    counts = {k: v for k, v in counts.items() if v}
+    counts["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return counts
+
+
 def protocol_stages(index: int, cfg: TrainConfig, joint: bool = False) -> list[Stage]:
     """The paper's stages: task 1 (or joint training) aux-only then all losses; later tasks one
     stage with the backbone frozen."""
@@ -198,9 +218,11 @@ class LifelongTrainer:
         else:
             prog = dict(resume)
         t_start = time.perf_counter() - prog["wall_time_s"]
+        trainable = prog.setdefault("trainable_params", {})
         for s_idx in range(prog["stage"], len(stages)):
             stage = stages[s_idx]
             self._configure(stage)
+            trainable[stage.name] = trainable_parameters(self.model)
             params = [p for p in self.model.parameters() if p.requires_grad]
             opt = make_optimizer(params, self.cfg)
             sched = CosineSchedule(opt, self.cfg.lr, self.cfg.lr_min, stage.epochs)
@@ -239,6 +261,7 @@ class LifelongTrainer:
             "stages": [s.name for s in stages],
             "wall_time_s": time.perf_counter() - t_start,
             "knowledge_spaces": self.refit.sizes(),
+            "trainable_params": trainable,
         }
 
     def _dagger_round(self, ctx: TaskContext, stage: Stage, epoch: int) -> None:

@@ -37,6 +37,15 @@ def test_finetune_runs_the_protocol(finetune_run, tiny_config):
     sizes = [json.loads((cfg.data_dir / a / "meta.json").read_text())["frames"] for a in cfg.abilities]
     assert res["cost"]["frames_seen"] == sum(e * f for e, f in zip(epochs, sizes, strict=True))
     assert res["cost"]["data_ratio"] == pytest.approx(1.0)
+    # forgetting probes: each stage measures every ability learned so far against its own task
+    for i, s in enumerate(res["stages"]):
+        assert list(s["probes"]) == list(cfg.abilities[:i + 1])
+        assert s["probes"][cfg.abilities[i]] == {"plan_change_m": 0.0, "speed_change_ms": 0.0,
+                                                 "choice_changed": 0.0}
+    assert res["stages"][1]["probes"][cfg.abilities[0]]["plan_change_m"] > 0  # fine-tuning moved it
+    # what each stage trains: task 1 the whole model, later tasks the heads (backbone frozen)
+    first, later = (s["train"]["trainable_params"]["main"] for s in res["stages"][:2])
+    assert "backbone" in first and "backbone" not in later and first["total"] > later["total"] > 0
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["sr_matrix"] == res["sr_matrix"]
     assert (out / "eval" / "stage_4.json").exists() and (out / "logs").is_dir()
@@ -65,6 +74,10 @@ def test_dell_grows_knowledge_spaces(dell_run):
     anchors = np.load(out / "trajectory_anchors.npz")
     assert anchors["stage_4"].shape[1:] == (10, 2)
     assert res["cost"]["extra_memory_bytes"] > 0
+    drift = [s["probes"]["trajectory_anchors"] for s in res["stages"]]
+    assert drift[0]["mean_drift_m"] == 0.0 and all(d["alive"] == k["K_t"] for d, k in zip(drift, sizes, strict=True))
+    assert all(d["born"] >= d["alive"] for d in drift)
+    assert {"ffem", "tfem"} <= set(res["stages"][1]["train"]["trainable_params"]["main"])
     assert {p.name for p in (out / "plots").iterdir()} == {
         "sr_matrix_dell.png", "per_stage.png", "knowledge_spaces.png", "fks_tsne_dell.png", "anchors_dell.png"}
     # the run's checkpoint rebuilds its DeLL model, anchor tables included (dell eval --run)
