@@ -16,6 +16,9 @@ model:
   speed_head: relative
   # three paths on fixed lane anchors (stay / left / right) and a score each (MultiPath)
   waypoint_modes: 3
+  # near-range stop-line / leader distances and the decelerations that stop there, into the ego
+  # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with)
+  ego_kinematics: true
   ffem: true
   tfem: true
   evolutionary_decoder: true
