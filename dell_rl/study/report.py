@@ -505,6 +505,36 @@ def _table1(group: _Group) -> str:
     return f"{stages}\n\nLifelong metrics:\n\n{metrics}"
 
 
+def _probe_table(group: _Group) -> str | None:
+    """Forgetting probes of one strategy (mean over seeds): per stage and earlier ability, the
+    executed plan's displacement (m), the target speed's change (m/s) and the share of frames
+    that now select another anchor / mode, since that ability's own task; then the trainable
+    parameters of each stage. None when the runs recorded no probes."""
+    stages = group.runs[0]["stages"]
+    if group.is_joint or not all(s.get("probes") for r in group.runs for s in r["stages"]):
+        return None
+    abilities = group.abilities
+    rows = []
+    for i in range(len(stages)):
+        cells = []
+        for j, ability in enumerate(abilities):
+            if j >= i:
+                cells.append("")
+                continue
+            got = [r["stages"][i]["probes"][ability] for r in group.runs]
+            mean = {k: float(np.mean([g[k] for g in got])) for k in got[0]}
+            cells.append(f"{mean['plan_change_m']:.2f} m, {mean['speed_change_ms']:.2f} m/s, "
+                         f"{100 * mean['choice_changed']:.0f} %")
+        anchors = [r["stages"][i]["probes"].get("trajectory_anchors") for r in group.runs]
+        drift = (f"{np.mean([a['mean_drift_m'] for a in anchors]):.2f} / "
+                 f"{np.mean([a['max_drift_m'] for a in anchors]):.2f} m" if all(anchors) else "—")
+        trainable = [(r["stages"][i].get("train") or {}).get("trainable_params") or {} for r in group.runs]
+        main = trainable[0].get("main") or next(iter(trainable[0].values()), {})
+        params = f"{main.get('total', 0):,}" if main else "—"
+        rows.append([_stage_label(group, i), *cells, drift, params])
+    return md_table(["After task", *abilities, "TKS anchor drift mean / max", "Trainable params"], rows)
+
+
 def _time_ratios(group: _Group, finetune: _Group | None) -> list[float | None]:
     """Train wall time / finetune's (same seed when it ran, else finetune's mean), per seed."""
     if finetune is None:
@@ -884,6 +914,11 @@ def write_report(run_dirs_or_results, out_dir: str | os.PathLike, title: str = "
     for g in groups:
         md += [f"### {g.label} ({len(g.runs)} seed(s): {', '.join(str(s) for s in g.seeds)})", "",
                _table1(g), "", link(_plot_sr_matrix(g, plots), f"SR matrix {g.label}"), ""]
+        probes = _probe_table(g)
+        if probes:
+            md += ["Forgetting probes (open loop, fixed expert frames per ability; per earlier ability: "
+                   "plan displacement, target-speed change, frames selecting another anchor or mode, "
+                   "since its own task; mean over seeds):", "", probes, ""]
 
     md += ["## Figures", "", "### DS, SR and multi-ability SR per stage", ""]
     per_stage = _plot_per_stage(groups, plots)

@@ -54,6 +54,8 @@ def test_finetune_runs_the_protocol(finetune_run, tiny_config):
     assert report.startswith("# dell-rl lifelong run: finetune, seed 0 (tiny config)")
     assert {p.name for p in (out / "plots").iterdir()} == {"sr_matrix_finetune.png", "per_stage.png"}
     assert "Behind each number: each SR is over 1 evaluation route(s) per ability" in " ".join(report.split())
+    probes = report[report.index("Forgetting probes"):]
+    assert " m/s, " in probes.split("\n\n")[1] and "Trainable params" in probes
 
 
 @pytest.fixture(scope="module")
