@@ -87,6 +87,9 @@ class ModelConfig:
             anchor tables of the feature and trajectory knowledge spaces.
         enhancement_heads: heads of the FFEM / TFEM attentions.
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
+        planner_anchor_attention: its anchor tokens attend to each other (our default; issue
+            21's deviation 2). False: paper eq. 5, each anchor token scored on its own, so a
+            new anchor leaves the old ones' logits and offsets unchanged.
         temperature: ``τ`` of the anchor softmax (eq. 5 and eq. 8).
         smooth_l1_beta: the SmoothL1 transition (metres) of the anchor trajectory loss (eq. 7,
             9): errors below it get a quadratic, above it a linear penalty.
@@ -125,6 +128,7 @@ class ModelConfig:
     enhancement_heads: int = 4
     planner_layers: int = 2
     planner_heads: int = 4
+    planner_anchor_attention: bool = True
     temperature: float = 1.0
     smooth_l1_beta: float = 1.0
     top_k: int = 1

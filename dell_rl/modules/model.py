@@ -235,6 +235,7 @@ class DeLLModel(BaselineModel):
             self.trajectory_decoder = EvolutionaryTrajectoryDecoder(
                 d, cfg.planner_heads, cfg.planner_layers, temperature=cfg.temperature,
                 top_k=cfg.top_k, ffn_ratio=cfg.ffn_ratio, dropout=cfg.dropout,
+                anchor_attention=cfg.planner_anchor_attention,
             )
             del self.waypoint_head
             self.waypoint_head = None

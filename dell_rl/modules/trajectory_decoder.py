@@ -62,16 +62,23 @@ class AnchorEmbedding(nn.Module):
 class PlanningLayer(nn.Module):
     """Pre-norm transformer layer: anchor self-attention, cross-attention to context, FFN.
 
+    With ``self_attention=False`` the layer has no anchor self-attention (paper eq. 5 scores
+    each anchor token on its own; with it, a new anchor changes the logits and offsets of every
+    old one).
+
     ``forward(tokens [B or 1, K, D], context [B, T, D]) -> (tokens [B, K, D], cross_attn [B, K, T]
     or None)``. Tokens of batch 1 (the first layer's: every sample starts from the same anchor
     embeddings) run the self-attention once and are broadcast to the context's batch after it.
     ``need_weights=False`` skips the head-averaged cross-attention weights (and returns None).
     """
 
-    def __init__(self, dim: int, heads: int, ffn_ratio: int = 2, dropout: float = 0.0) -> None:
+    def __init__(self, dim: int, heads: int, ffn_ratio: int = 2, dropout: float = 0.0,
+                 self_attention: bool = True) -> None:
         super().__init__()
-        self.n1, self.n2, self.n3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
-        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.n2, self.n3 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.n1 = nn.LayerNorm(dim) if self_attention else None
+        self.self_attn = (nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+                          if self_attention else None)
         self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
         self.ffn = nn.Sequential(
             nn.Linear(dim, ffn_ratio * dim), nn.GELU(), nn.Linear(ffn_ratio * dim, dim)
@@ -80,8 +87,9 @@ class PlanningLayer(nn.Module):
     def forward(
         self, tokens: torch.Tensor, context: torch.Tensor, need_weights: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        x = self.n1(tokens)
-        tokens = tokens + self.self_attn(x, x, x, need_weights=False)[0]
+        if self.self_attn is not None:
+            x = self.n1(tokens)
+            tokens = tokens + self.self_attn(x, x, x, need_weights=False)[0]
         tokens = tokens.expand(context.shape[0], -1, -1)
         upd, attn = self.cross_attn(self.n2(tokens), context, context, need_weights=need_weights)
         tokens = tokens + upd
@@ -98,6 +106,8 @@ class EvolutionaryTrajectoryDecoder(nn.Module):
         temperature: ``τ`` of the softmax.
         top_k: candidates blended into the executed plan.
         ffn_ratio: feed-forward width multiple.
+        anchor_attention: self-attention among the anchor tokens in every planning layer
+            (False: eq. 5 as written, each token scored independently of the others).
 
     ``forward(traj [B, 10, D], anchors [K_max, 20], mask [K_max]) -> dict`` with
     ``waypoints [B, 10, 2]``, ``logits [B, K_max]``, ``probs [B, K_max]``, ``offsets``
@@ -106,14 +116,14 @@ class EvolutionaryTrajectoryDecoder(nn.Module):
 
     def __init__(
         self, dim: int, heads: int, layers: int, *, temperature: float = 1.0, top_k: int = 1,
-        ffn_ratio: int = 2, dropout: float = 0.0,
+        ffn_ratio: int = 2, dropout: float = 0.0, anchor_attention: bool = True,
     ) -> None:
         super().__init__()
         self.temperature = float(temperature)
         self.top_k = int(top_k)
         self.embed = AnchorEmbedding(dim)
         self.layers = nn.ModuleList(
-            PlanningLayer(dim, heads, ffn_ratio, dropout) for _ in range(layers)
+            PlanningLayer(dim, heads, ffn_ratio, dropout, anchor_attention) for _ in range(layers)
         )
         self.norm = nn.LayerNorm(dim)
         self.logit_head = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 1))

@@ -9,6 +9,7 @@ from dell_rl.modules import (
     FFEM,
     TFEM,
     AuxiliaryHeads,
+    DeLLModel,
     EvolutionaryTrajectoryDecoder,
     ModelConfig,
     PerceptionBackbone,
@@ -171,3 +172,23 @@ def test_scene_decoder_reads_the_kinematics_when_asked(obs):
     plain, kin = SceneDecoder(CFG), SceneDecoder(CFG.replace(ego_kinematics=True))
     assert kin.ego[0].in_features == plain.ego[0].in_features + 4
     assert kin(bev_map, td[keys.OBS_EGO]).shape == plain(bev_map, td[keys.OBS_EGO]).shape
+
+
+def test_planner_without_anchor_attention_scores_each_anchor_on_its_own():
+    """Paper eq. 5: adding an anchor leaves the logits and offsets of the old ones unchanged."""
+    torch.manual_seed(0)
+    dec = EvolutionaryTrajectoryDecoder(dim=32, heads=2, layers=2, anchor_attention=False).eval()
+    with torch.no_grad():
+        for p in dec.offset_head.parameters():  # zero-initialised: make the offsets depend on the token
+            p.normal_(0.0, 0.1)
+    anchors, traj = torch.randn(6, 20), torch.randn(3, 10, 32)
+    four = dec(traj, anchors, torch.tensor([True] * 4 + [False] * 2))
+    five = dec(traj, anchors, torch.tensor([True] * 5 + [False]))
+    torch.testing.assert_close(four["logits"][:, :4], five["logits"][:, :4])
+    torch.testing.assert_close(four["offsets"][:, :4], five["offsets"][:, :4])
+    mixing = EvolutionaryTrajectoryDecoder(dim=32, heads=2, layers=2).eval()  # today's default
+    a = mixing(traj, anchors, torch.tensor([True] * 4 + [False] * 2))["logits"][:, :4]
+    b = mixing(traj, anchors, torch.tensor([True] * 5 + [False]))["logits"][:, :4]
+    assert not torch.allclose(a, b)
+    model = DeLLModel(CFG.replace(planner_anchor_attention=False))
+    assert all(layer.self_attn is None for layer in model.trajectory_decoder.layers)
