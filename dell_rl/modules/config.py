@@ -87,6 +87,9 @@ class ModelConfig:
             anchor tables of the feature and trajectory knowledge spaces.
         enhancement_heads: heads of the FFEM / TFEM attentions.
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
+        executed_plan_loss: ``DeLLLoss`` also regresses the executed plan ``Ŷ_traj`` (paper eq.
+            9 as written; issue 21's deviation 3). Off by default: ``L_best`` trains the
+            candidate nearest the expert, the text's reading.
         planner_anchor_attention: its anchor tokens attend to each other (our default; issue
             21's deviation 2). False: paper eq. 5, each anchor token scored on its own, so a
             new anchor leaves the old ones' logits and offsets unchanged.
@@ -131,6 +134,7 @@ class ModelConfig:
     planner_anchor_attention: bool = True
     temperature: float = 1.0
     smooth_l1_beta: float = 1.0
+    executed_plan_loss: bool = False
     top_k: int = 1
     dropout: float = 0.0
     dpmm_gamma0: float = 5.0

@@ -313,6 +313,7 @@ class DeLLLoss(_DrivingLoss):
         self.temperature = float(model.cfg.temperature if temperature is None else temperature)
         self.smooth_l1_beta = float(model.cfg.smooth_l1_beta)
         self.evolutionary = model.trajectory_decoder is not None
+        self.executed_plan_loss = bool(model.cfg.executed_plan_loss)
 
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
         if not self.evolutionary:
@@ -320,5 +321,6 @@ class DeLLLoss(_DrivingLoss):
         terms = anchor_trajectory_loss(
             td.get(outputs.MODEL_TRAJECTORY_CANDIDATES), td.get(keys.MODEL_ANCHOR_LOGITS),
             td.get(outputs.MODEL_ANCHOR_MASK), target, self.temperature, self.smooth_l1_beta,
+            executed=td.get(keys.MODEL_WAYPOINTS) if self.executed_plan_loss else None,
         )
         return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}

@@ -48,8 +48,12 @@ def anchor_trajectory_loss(
     target: torch.Tensor,
     temperature: float = 1.0,
     beta: float = 1.0,
+    executed: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """``prob``, ``best`` and ``weighted`` terms of eq. 7–9.
+    """``prob``, ``best`` and ``weighted`` terms of eq. 7–9, and with ``executed`` an
+    ``executed`` term: SmoothL1 of the executed plan ``Ŷ_traj`` itself (eq. 9 as written; the
+    text's ``L_best`` regresses the candidate nearest the expert, which need not be the one the
+    policy executes).
 
     Args:
         candidates: ``[B, K, 20]`` candidate trajectories (``model/trajectory_candidates``).
@@ -58,6 +62,7 @@ def anchor_trajectory_loss(
         target: ``[B, 10, 2]`` or ``[B, 20]`` expert waypoints.
         temperature: ``τ``.
         beta: SmoothL1 transition in metres (0: L1).
+        executed: ``[B, 10, 2]`` or ``[B, 20]`` executed plan (``model/waypoints``), or None.
     """
     b, k, _ = candidates.shape
     target = target.reshape(b, 1, keys.NUM_WAYPOINTS * 2).to(candidates.dtype)
@@ -76,7 +81,11 @@ def anchor_trajectory_loss(
     ).mean(-1)  # [B, K]
     best = per_cand.gather(1, dist.masked_fill(~mask, -neg_inf).argmin(-1, keepdim=True))
     weighted = (y_probs * per_cand.masked_fill(~mask, 0.0)).sum(-1)
-    return {"prob": kl.mean(), "best": best.mean(), "weighted": weighted.mean()}
+    terms = {"prob": kl.mean(), "best": best.mean(), "weighted": weighted.mean()}
+    if executed is not None:
+        plan = executed.reshape(b, keys.NUM_WAYPOINTS * 2).to(candidates.dtype)
+        terms["executed"] = F.smooth_l1_loss(plan, target[:, 0], beta=beta)
+    return terms
 
 
 def multi_path_loss(paths: torch.Tensor, logits: torch.Tensor, target: torch.Tensor,

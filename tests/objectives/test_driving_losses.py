@@ -127,3 +127,17 @@ def test_brake_weight_reweights_only_the_speed_term():
     assert not torch.allclose(a["loss_speed"], b["loss_speed"])
     with pytest.raises(ValueError, match="brake_weight"):
         BaselineLoss(model, brake_weight=-1.0)
+
+
+def test_executed_plan_term_of_eq_9_when_asked():
+    frames = FRAMES.clone()
+    plain = DeLLLoss(dell_model())(frames.clone())
+    assert "traj_executed" not in plain.keys()
+    model = dell_model(executed_plan_loss=True).eval()
+    out = DeLLLoss(model)(frames.clone())
+    plan = model(FRAMES.clone())[keys.MODEL_WAYPOINTS]
+    want = torch.nn.functional.smooth_l1_loss(plan.reshape(len(plan), -1),
+                                              FRAMES[keys.EXPERT_WAYPOINTS].reshape(len(plan), -1))
+    torch.testing.assert_close(out["traj_executed"], want)
+    torch.testing.assert_close(out["loss_traj"], out["traj_prob"] + out["traj_best"] + out["traj_weighted"]
+                               + out["traj_executed"])
