@@ -1,9 +1,11 @@
 """The `dell` CLI: parser structure, `dell eval` output and errors."""
 
 import json
+import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -96,14 +98,53 @@ def test_console_entry_with_workers(tmp_path):
     assert [r["ability"] for r in data["routes"]] == [ABILITIES[0], ABILITIES[2]]
 
 
-def test_module_entry_lists_every_command():
-    """`python -m dell_rl.cli` registers the study commands too (the entry guard once sat
-    above them, so only eval, collect and data existed)."""
-    proc = subprocess.run([sys.executable, "-m", "dell_rl.cli", "--help"], capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    for name in ("eval", "collect", "data", "lifelong", "benchmark", "task", "dagger-study", "report"):
-        assert f"    {name}" in proc.stdout, name
+#: every ``dell`` subcommand; the entry points must register them all
+COMMANDS = ("eval", "collect", "data", "lifelong", "benchmark", "task", "dagger-study", "report")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _entry_point(kind: str) -> list[str]:
+    """``python -m dell_rl.cli``, or the ``dell`` console script ([project.scripts]) installed
+    beside the interpreter running the tests."""
+    if kind == "module":
+        return [sys.executable, "-m", "dell_rl.cli"]
+    script = Path(sys.executable).parent / "dell"
+    if not script.is_file():
+        pytest.skip(f"no dell console script at {script} (dell-rl is not installed in this environment)")
+    return [str(script)]
+
+
+def _run_all(argvs: list[list[str]]) -> list[tuple[int, str, str]]:
+    """``(returncode, stdout, stderr)`` of each ``argv``, run side by side in subprocesses that
+    import this checkout's dell_rl, help at a fixed width."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+           "COLUMNS": "100"}
+    procs = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+             for argv in argvs]
+    try:
+        outputs = [p.communicate(timeout=600) for p in procs]
+        return [(p.returncode, out, err) for p, (out, err) in zip(procs, outputs, strict=True)]
+    finally:
+        for p in procs:
+            p.kill()
+
+
+@pytest.mark.parametrize("kind", ["module", "script"])
+def test_entry_points_register_every_command(kind, monkeypatch):
+    """Both entry points list every subcommand, as the in-process parser does, and each
+    subcommand's ``--help`` works (the ``__main__`` guard once sat above the study commands,
+    so ``python -m dell_rl.cli lifelong`` was an invalid choice)."""
+    entry = _entry_point(kind)
+    monkeypatch.setenv("COLUMNS", "100")
+    in_process = build_parser().format_help()
+    listed = {m[1] for m in re.finditer(r"^    (\S+)", in_process, re.MULTILINE)}  # not the wrapped help
+    assert listed == set(COMMANDS)
+    (code, out, err), *subs = _run_all([[*entry, "--help"], *([*entry, name, "--help"] for name in COMMANDS)])
+    assert code == 0, err
+    assert out == in_process
+    for name, (code, out, err) in zip(COMMANDS, subs, strict=True):
+        assert code == 0, f"{name}: {err}"
+        assert out.startswith(f"usage: dell {name} "), out[:200]
 
 
 def test_atomic_write_keeps_old_file_on_error(tmp_path):
