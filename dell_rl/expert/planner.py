@@ -42,6 +42,7 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -64,6 +65,14 @@ class ExpertPlan:
     lane: int  # index of the chosen ego path
 
 
+class _Neighbour(NamedTuple):
+    """The nearest agent ahead of (or behind) the ego in a lane."""
+
+    gap: float  # m between the two bumpers
+    speed: float  # m/s along the lane
+    index: int  # into ``world.agents``
+
+
 @dataclass
 class _Lane:
     """One ego path seen from the ego: coordinates of everyone projected onto it."""
@@ -76,35 +85,40 @@ class _Lane:
     lat: np.ndarray
     along: np.ndarray  # agents' speed along the path direction
     length: np.ndarray
-    v_ego: float = 0.0
+    v_ego: float
+    ego_length: float
+
+    def contact_distance(self) -> np.ndarray:
+        """Half the sum of each agent's and the ego's length: the distance between their
+        centres at which the two touch, bumper to bumper."""
+        return (self.length + self.ego_length) / 2.0
 
     def ahead(self) -> np.ndarray:
         return (np.abs(self.lat) < LANE_CAPTURE) & (self.s > self.s_ego)
 
-    def leader(self):
-        """(gap, speed, agent index) of the nearest agent ahead in this lane, or None.
+    def leader(self) -> _Neighbour | None:
+        """The nearest agent ahead in this lane, or None.
 
         On an oncoming lane, oncoming vehicles count only when a collision is under 2 s away
         (the pass logic keeps clear of them otherwise).
         """
         mask = self.ahead()
         if self.spec.kind == "opposing":
-            gap = self.s - self.s_ego - (self.length + 5.0) / 2.0
+            gap = self.s - self.s_ego - self.contact_distance()
             closing = np.maximum(self.v_ego - self.along, 1e-3)
             mask &= (self.along > -0.5) | (gap / closing < 2.0)
         if not mask.any():
             return None
         k = int(np.where(mask, self.s, np.inf).argmin())
-        gap = self.s[k] - self.s_ego - (self.length[k] + 5.0) / 2.0
-        return gap, self.along[k], k
+        return _Neighbour(self.s[k] - self.s_ego - self.contact_distance()[k], self.along[k], k)
 
-    def follower(self):
+    def follower(self) -> _Neighbour | None:
+        """The nearest agent behind (or level with) the ego in this lane, or None."""
         mask = (np.abs(self.lat) < LANE_CAPTURE) & (self.s <= self.s_ego)
         if not mask.any():
             return None
         k = int(np.where(mask, self.s, -np.inf).argmax())
-        gap = self.s_ego - self.s[k] - (self.length[k] + 5.0) / 2.0
-        return gap, self.along[k], k
+        return _Neighbour(self.s_ego - self.s[k] - self.contact_distance()[k], self.along[k], k)
 
 
 @dataclass
@@ -203,7 +217,8 @@ class ExpertPlanner:
             s, lat = spec.path.project(pos)
             lat = np.where(np.concatenate([[True], self._seen(world)]), lat, np.inf)  # unseen: in no lane
             along = speed * np.cos(head - spec.path.heading(s))
-            out.append(_Lane(i, spec, float(s[0]), float(lat[0]), s[1:], lat[1:], along[1:], length[1:], float(along[0])))
+            out.append(_Lane(i, spec, float(s[0]), float(lat[0]), s[1:], lat[1:], along[1:], length[1:],
+                             v_ego=float(along[0]), ego_length=float(length[0])))
         return out
 
     # --- speed -------------------------------------------------------------------------------
@@ -308,7 +323,7 @@ class ExpertPlanner:
         if midway is not None:
             return midway
         leader = current.leader()
-        if leader is not None and world.agents[leader[2]].acceleration < -self.emergency_decel:
+        if leader is not None and world.agents[leader.index].acceleration < -self.emergency_decel:
             return current  # brake in lane behind a hard-braking leader; do not swerve
         best, best_gain = current, self.change_threshold
         acc_current = self._acceleration(world, current, lanes)
@@ -360,7 +375,7 @@ class ExpertPlanner:
     @staticmethod
     def _passed(own: _Lane) -> bool:
         """Nothing in the own lane overlaps the ego or is just ahead of it."""
-        near = (np.abs(own.lat) < LANE_CAPTURE) & (own.s > own.s_ego - (own.length + 5.0) / 2.0 - 1.0) & (own.s < own.s_ego + 25.0)
+        near = (np.abs(own.lat) < LANE_CAPTURE) & (own.s > own.s_ego - own.contact_distance() - 1.0) & (own.s < own.s_ego + 25.0)
         return not near.any()
 
     @staticmethod
@@ -376,7 +391,7 @@ class ExpertPlanner:
         """MOBIL's safety criterion, with room beside; relaxed once the change is under way."""
         v = world.ego.speed
         committed = abs(lane.lat_ego) < LANE_CAPTURE + 0.2
-        beside = (np.abs(lane.lat) < LANE_CAPTURE) & (np.abs(lane.s - lane.s_ego) < (lane.length + 5.0) / 2.0 + 1.0)
+        beside = (np.abs(lane.lat) < LANE_CAPTURE) & (np.abs(lane.s - lane.s_ego) < lane.contact_distance() + 1.0)
         if beside.any():
             return False
         safe = 6.0 if committed else self.mandatory_decel if self._blocked(world, current) else self.safe_decel
@@ -424,7 +439,7 @@ class ExpertPlanner:
                 s_front = lane.s[front] - lane.length[front] / 2.0 if front is not None else np.inf
                 speeds = [lane.along[i] for i in (rear, front) if i is not None]
                 v_gap = float(np.mean(speeds)) if speeds else desired
-                need = 5.0 + 2.0 * (self.idm.min_gap + self.idm.headway * v_gap)
+                need = lane.ego_length + 2.0 * (self.idm.min_gap + self.idm.headway * v_gap)
                 if s_front - s_rear < need:
                     continue
                 # a spot just far enough behind the front car and ahead of the rear car
@@ -447,7 +462,7 @@ class ExpertPlanner:
     def _blocked(world: World, lane: _Lane) -> bool:
         """A standing vehicle or obstacle ahead in ``lane`` within 120 m."""
         leader = lane.leader()
-        return leader is not None and leader[0] < 120.0 and world.agents[leader[2]].static
+        return leader is not None and leader.gap < 120.0 and world.agents[leader.index].static
 
     def _overtake_wanted(self, world: World, current: _Lane) -> bool:
         leader = current.leader()
@@ -466,7 +481,7 @@ class ExpertPlanner:
         if started and gap < max(0.0, v - v_slow) ** 2 / (2.0 * 5.0) + 3.0:
             return True  # too close to fall back behind it any more: committed, complete the pass
         v_pass = max(self._desired_speed(world), v_slow + 5.0)
-        rel_needed = gap + world.agents[k].LENGTH + 5.0 + 12.0  # get fully past, with room to return
+        rel_needed = gap + world.agents[k].LENGTH + own.ego_length + 12.0  # get fully past, with room to return
         t, travelled, rel, vel = 0.0, 0.0, 0.0, v
         while rel < rel_needed and t < 30.0:
             vel = min(v_pass, vel + self.pass_acceleration * 0.1)
@@ -477,7 +492,7 @@ class ExpertPlanner:
         on = (np.abs(opposing.lat) < LANE_CAPTURE) & (opposing.s > opposing.s_ego - 5.0) & (opposing.along < 0.5)
         static = on & (np.abs(opposing.along) < 0.5)
         for j in np.nonzero(on)[0]:
-            dist = opposing.s[j] - opposing.s_ego - (opposing.length[j] + 5.0) / 2.0
+            dist = opposing.s[j] - opposing.s_ego - opposing.contact_distance()[j]
             if static[j]:
                 if dist < travelled + 10.0:
                     return False

@@ -206,3 +206,25 @@ class TestPerception:
                 break
             obs, *_ = env.step(seeing.plan(world).action)
         assert first_brake is not None and first_brake > 100.0
+
+
+class TestLaneView:
+    def test_gaps_are_bumper_to_bumper_with_the_ego_length(self):
+        """The leader's gap subtracts half of its and of the ego's own length (not a fixed
+        5 m): an ego 3 m longer sees the same leader 1.5 m closer."""
+        env = gym.make(env_id("EmgBrake"), config={"scenario": {"blocked_probability": 1.0,
+                                                                "obstacle_distance": [60.0, 60.0]}})
+        env.reset(seed=3)
+        world, planner = env.unwrapped.world, ExpertPlanner()
+
+        def own_lane():
+            return min(planner._lanes(world), key=lambda ln: abs(ln.lat_ego))
+
+        lane = own_lane()
+        leader = lane.leader()
+        k = leader.index
+        assert leader.gap == lane.s[k] - lane.s_ego - (world.agents[k].LENGTH + world.ego.LENGTH) / 2.0
+        assert leader.speed == lane.along[k]
+        world.ego.LENGTH += 3.0
+        longer = own_lane().leader()
+        assert longer.index == k and longer.gap == pytest.approx(leader.gap - 1.5)
