@@ -180,7 +180,8 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def run(args: argparse.Namespace) -> int:
-        from dell_rl.evaluation import evaluate, make_policy, write_json_atomic
+        from dell_rl.data.atomic import write_json_atomic
+        from dell_rl.evaluation import evaluate, make_policy
 
         if args.out is not None and args.out.is_dir():
             raise _CommandError(f"--out {args.out} is a directory; give a file path")

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from dell_rl.cli import build_parser, main
+from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import ABILITIES
-from dell_rl.evaluation import write_json_atomic
 
 SUMMARY_KEYS = {"driving_score", "success_rate", "ability_success_rate", "multi_ability_success_rate"}
 

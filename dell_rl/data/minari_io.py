@@ -162,7 +162,6 @@ COLLECTOR_KEY_MAP: dict[str, str] = {
 REQUIRED = ("obs/bev", "obs/objects", "obs/ego", "expert/waypoints", "expert/target_speed")
 _STEP_KEYS = ("action", "next/reward", "next/terminated", "next/truncated")  # exactly T entries
 _NEXT = {"next/reward": "rewards", "next/terminated": "terminations", "next/truncated": "truncations"}
-_DTYPES = keys.STORED_DTYPES
 _FILLED = (keys.TASK,)  # never read: from the ability
 _META_KEPT_BY_CREATE = ("env_config", "config_hash", "target_frames")
 _META_NOT_RESTORED = {"format", "contract_version", "package_version", "torchrl_version", "ability", "task",
@@ -367,7 +366,7 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
             keys.check_frames(k, a)
         except ValueError as err:
             raise StorageError(f"{path}: {ep.name}: '{hp}': {err}") from None
-        dtype = _DTYPES.get(k)
+        dtype = keys.STORED_DTYPES.get(k)
         if k in ("obs/bev", "expert/target_speed"):
             try:
                 if k == "obs/bev":
@@ -391,10 +390,7 @@ def _frames(ep: _Episode, ability: str, path: Path) -> TensorDict:
     fields[keys.EPISODE] = torch.full((n,), ep.episode, dtype=torch.int64)
     fields.setdefault(keys.STEP, torch.arange(n, dtype=torch.int64))
     fields.setdefault(keys.SOURCE, torch.zeros(n, dtype=torch.int64))
-    td = TensorDict({}, batch_size=[n])
-    for name, value in fields.items():
-        td.set(tuple(name.split(_SEP)) if _SEP in name else name, value)
-    return td
+    return TensorDict(fields, batch_size=[n]).unflatten_keys(_SEP)
 
 
 def _shape(shape: tuple | None) -> str:

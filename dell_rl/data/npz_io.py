@@ -51,7 +51,6 @@ _SEP = "/"
 REQUIRED = (keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO, keys.EXPERT_WAYPOINTS, keys.EXPERT_TARGET_SPEED)
 OPTIONAL = (keys.EXPERT_ACTION, keys.AUX_BEV_SEMANTIC, keys.AUX_BOXES, keys.AUX_BOXES_MASK, keys.ACTION)
 _NAMES = {_SEP.join(k) if isinstance(k, tuple) else k: k for k in REQUIRED + OPTIONAL}
-_DTYPES = {name: keys.STORED_DTYPES[name] for name in _NAMES}
 
 
 def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, ability: str) -> TaskStorage:
@@ -86,15 +85,13 @@ def import_npz(src_dir: str | os.PathLike, storage_dir: str | os.PathLike, abili
             keys.check_target_speed(arrays["expert/target_speed"])
         except ValueError as err:
             raise StorageError(f"{path}: {err}") from None
-        fields = {_NAMES[name]: torch.from_numpy(np.ascontiguousarray(a, dtype=_DTYPES[name])) for name, a in arrays.items()}
+        fields = {name: torch.from_numpy(np.ascontiguousarray(a, dtype=keys.STORED_DTYPES[name]))
+                  for name, a in arrays.items()}
         fields[keys.TASK] = torch.full((n,), keys.task_id(ability), dtype=torch.int64)
         fields[keys.EPISODE] = torch.full((n,), i, dtype=torch.int64)
         fields[keys.STEP] = torch.arange(n, dtype=torch.int64)
         fields[keys.SOURCE] = torch.zeros(n, dtype=torch.int64)
-        td = TensorDict({}, batch_size=[n])
-        for key, value in fields.items():
-            td.set(key, value)
-        episodes.append(td)
+        episodes.append(TensorDict(fields, batch_size=[n]).unflatten_keys(_SEP))
     total = sum(e.shape[0] for e in episodes)
     with building(storage_dir) as tmp:  # complete or absent, even if the import is killed
         st = TaskStorage.create(tmp, ability, capacity=max(total, 1), target_frames=total)

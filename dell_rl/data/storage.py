@@ -58,9 +58,10 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from dell_rl.data import keys
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import CONTRACT_VERSION
+from dell_rl.data.provenance import dist_version
 
-__all__ = ["TaskStorage", "StorageError", "building", "check_new_storage", "read_meta", "write_json_atomic",
-           "disk_usage", "frames_schema", "FORMAT", "META_FILE", "STORAGE_DIR"]
+__all__ = ["TaskStorage", "StorageError", "building", "check_new_storage", "read_meta", "disk_usage",
+           "frames_schema", "FORMAT", "META_FILE", "STORAGE_DIR"]
 
 FORMAT = "dell-rl task storage"
 META_FILE = "meta.json"
@@ -85,15 +86,6 @@ def _schema(td: TensorDictBase) -> dict[str, dict]:
     for key, value in td.items(include_nested=True, leaves_only=True):
         out[_key_name(key)] = {"shape": list(value.shape[1:]), "dtype": str(value.dtype).replace("torch.", "")}
     return dict(sorted(out.items()))
-
-
-def _package_version() -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version("dell-rl")
-    except metadata.PackageNotFoundError:
-        return None
 
 
 @contextmanager
@@ -189,8 +181,8 @@ class TaskStorage:
         meta = {
             "format": FORMAT,
             "contract_version": CONTRACT_VERSION,
-            "package_version": _package_version(),
-            "torchrl_version": _dist_version("torchrl"),
+            "package_version": dist_version("dell-rl"),
+            "torchrl_version": dist_version("torchrl"),
             "ability": ability,
             "task": task,
             "capacity": int(capacity),
@@ -441,15 +433,6 @@ class TaskStorage:
         meta = {**self.meta, **fields, "updated": time.time()}
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
-
-
-def _dist_version(dist: str) -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
 
 
 def read_meta(root: str | os.PathLike) -> dict:

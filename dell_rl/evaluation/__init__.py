@@ -6,7 +6,6 @@ Example:
     100.0
 """
 
-from dell_rl.data.atomic import write_json_atomic
 from dell_rl.evaluation.evaluate import EvaluationResult, evaluate, route_jobs
 from dell_rl.evaluation.policies import (
     MODEL_TARGET_SPEED,
@@ -33,7 +32,6 @@ __all__ = [
     "EvaluationResult",
     "evaluate",
     "route_jobs",
-    "write_json_atomic",
     "MODEL_TARGET_SPEED",
     "ExpertPlanPolicy",
     "ExpertPolicy",

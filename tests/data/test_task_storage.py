@@ -8,13 +8,9 @@ import torch
 from storage_frames import episodes
 
 from dell_rl.data import keys
-from dell_rl.data.storage import (
-    META_FILE,
-    STORAGE_DIR,
-    StorageError,
-    TaskStorage,
-    write_json_atomic,
-)
+from dell_rl.data.atomic import write_json_atomic
+from dell_rl.data.provenance import dist_version
+from dell_rl.data.storage import META_FILE, STORAGE_DIR, StorageError, TaskStorage
 
 
 @pytest.fixture
@@ -86,7 +82,7 @@ class TestMeta:
         assert meta["capacity"] == 200 and meta["target_frames"] == 150
         assert meta["keys"]["obs/bev"] == {"shape": [3, 8, 8], "dtype": "float32"}
         assert meta["keys"]["expert/target_speed"] == {"shape": [], "dtype": "float32"}
-        assert "package_version" in meta
+        assert meta["package_version"] == dist_version("dell-rl") and meta["torchrl_version"] == dist_version("torchrl")
 
     def test_no_temp_files_left(self, stored):
         root, _ = stored
