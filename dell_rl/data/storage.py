@@ -215,15 +215,14 @@ class TaskStorage:
             sdir = root / STORAGE_DIR
             _check_files(sdir, meta)
             record = sdir / _TORCHRL_META
-            want = {"metadata": {}, "is_pytree": False, "len": meta["frames"]}
             try:
                 have = json.loads(record.read_text())
             except (OSError, json.JSONDecodeError):
                 have = None
-            if have != want:
+            if have != _torchrl_record(meta["frames"]):
                 if not os.access(sdir, os.W_OK):
                     raise StorageError(f"{record} disagrees with {root / META_FILE} and the directory is read-only")
-                write_json_atomic(record, want)  # repair: meta.json is the commit record
+                _write_torchrl_record(sdir, meta["frames"])  # repair: meta.json is the commit record
             try:
                 storage.loads(sdir)
             except Exception as err:
@@ -358,8 +357,7 @@ class TaskStorage:
                 if part.shape[0]:
                     self.storage.set(slice(at, at + part.shape[0]), part)
                     at += part.shape[0]
-            write_json_atomic(self.root / STORAGE_DIR / _TORCHRL_META,
-                              {"metadata": {}, "is_pytree": False, "len": start + n})
+            _write_torchrl_record(self.root / STORAGE_DIR, start + n)
         meta = dict(self.meta)
         meta["keys"] = schema
         meta["frames"] = start + n
@@ -419,8 +417,7 @@ class TaskStorage:
                 "episode_ids": self.meta["episode_ids"][:k], "episode_lengths": lengths[:k],
                 "seeds": self.meta["seeds"][:k], "rounds": rounds[:n],
                 "next_route": int(rounds[n]["first_route"]), "updated": time.time()}
-        write_json_atomic(self.root / STORAGE_DIR / _TORCHRL_META,
-                          {"metadata": {}, "is_pytree": False, "len": frames})
+        _write_torchrl_record(self.root / STORAGE_DIR, frames)
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
 
@@ -433,6 +430,22 @@ class TaskStorage:
         meta = {**self.meta, **fields, "updated": time.time()}
         write_json_atomic(self.root / META_FILE, meta)
         self.meta = meta
+
+
+def _torchrl_record(frames: int) -> dict:
+    """torchrl's ``storage_metadata.json`` for a TensorDict storage of ``frames`` rows, as its
+    ``TensorStorageCheckpointer.dumps`` writes it; ``LazyMemmapStorage.loads`` takes the
+    storage's length from it."""
+    return {"metadata": {}, "is_pytree": False, "len": int(frames)}
+
+
+def _write_torchrl_record(sdir: Path, frames: int) -> None:
+    """Commit torchrl's record of ``frames`` rows in the scratch directory ``sdir``.
+
+    Written by hand, atomically: ``storage.dumps`` writes it in place (a kill could truncate it)
+    and refreshes every memmap file's record on each commit.
+    """
+    write_json_atomic(sdir / _TORCHRL_META, _torchrl_record(frames))
 
 
 def read_meta(root: str | os.PathLike) -> dict:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from storage_frames import episodes
+from torchrl.data import LazyMemmapStorage
 
 from dell_rl.data import keys
 from dell_rl.data.atomic import write_json_atomic
@@ -67,6 +68,31 @@ class TestRoundTrip:
         st = TaskStorage.open(root)
         assert st.episode_ids == [0, 1, 2, 7] and st.meta["next_route"] == 8
         assert st[:][keys.EPISODE][-5:].tolist() == [7] * 5
+
+
+class TestTorchrlRecord:
+    """torchrl's own ``storage_metadata.json``, which every commit rewrites with meta.json."""
+
+    def test_it_is_what_torchrl_dumps(self, stored, tmp_path):
+        root, frames = stored
+        theirs = LazyMemmapStorage(200, scratch_dir=tmp_path / "scratch")
+        theirs.set(torch.arange(len(frames)), frames)
+        theirs.dumps(tmp_path / "dump")
+        record = "storage_metadata.json"
+        assert json.loads((root / STORAGE_DIR / record).read_text()) == json.loads((tmp_path / "dump" / record).read_text())
+
+    def test_keep_rounds_rewinds_it_with_the_commit(self, stored):
+        root, frames = stored
+        st = TaskStorage.open(root)
+        st.update_meta(rounds=[{"frames_before": 0, "first_route": 0}, {"frames_before": 70, "first_route": 2}])
+        st.keep_rounds(1)
+        assert json.loads((root / STORAGE_DIR / "storage_metadata.json").read_text())["len"] == 70
+        loaded = LazyMemmapStorage(200, scratch_dir=root / STORAGE_DIR, existsok=True)
+        loaded.loads(root / STORAGE_DIR)
+        assert len(loaded) == 70
+        st = TaskStorage.open(root)
+        assert len(st) == 70 and st.episode_ids == [0, 1] and st.meta["next_route"] == 2
+        assert torch.equal(st[:]["obs", "ego"], frames[:70]["obs", "ego"])
 
 
 class TestMeta:
