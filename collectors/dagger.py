@@ -7,15 +7,13 @@ made with room for every round. A thin program over :func:`dell_rl.collectors.co
 (``dell lifelong --dagger`` runs the same rounds inside training)::
 
     python collectors/dagger.py                                  # collectors/dagger.yaml
-    python collectors/dagger.py run=runs/task-default/finetune/Merge/seed_0 rounds=3
+    python collectors/dagger.py --set run=runs/task-default/finetune/Merge/seed_0 --set rounds=3
 """
 
 import sys
 from pathlib import Path
 
-from expert import parse_config
-
-from dell_rl.collectors import collect_dagger
+from dell_rl.collectors import collect_dagger, program_config
 from dell_rl.data.storage import TaskStorage
 from dell_rl.study.run_policy import load_run
 
@@ -23,7 +21,7 @@ HERE = Path(__file__).resolve().parent
 
 
 def main() -> int:
-    cfg = parse_config(__doc__, HERE / "dagger.yaml")
+    cfg = program_config(__doc__.split("\n")[0], HERE / "dagger.yaml")
     run = load_run(cfg["run"])
     env = dict(run["config"].data.env)
     target = Path(cfg["out"]) / cfg["ability"]

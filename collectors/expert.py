@@ -4,41 +4,19 @@ A thin program over :func:`dell_rl.collectors.collect_task`, the function ``dell
 
     python collectors/expert.py                          # collectors/expert.yaml
     python collectors/expert.py --config my.yaml         # your copy of it
-    python collectors/expert.py out=data/mine workers=1  # KEY=VALUE overrides (values as YAML)
+    python collectors/expert.py --set out=data/mine --set workers=1  # overrides, as `dell --set`
 """
 
-import argparse
 import sys
 from pathlib import Path
 
-import yaml
-
-from dell_rl.collectors import collect_task, task_frames
+from dell_rl.collectors import collect_task, program_config, task_frames
 
 HERE = Path(__file__).resolve().parent
 
 
-def load(path: Path, overrides: list[str]) -> dict:
-    cfg = yaml.safe_load(path.read_text()) or {}
-    for text in overrides:
-        key, sep, value = text.partition("=")
-        if not sep or key not in cfg:
-            sys.exit(f"{text!r}: write KEY=VALUE with a key of {path} ({', '.join(cfg)})")
-        cfg[key] = yaml.safe_load(value)
-    return cfg
-
-
-def parse_config(doc: str, default: Path) -> dict:
-    """The program's config: ``--config`` (default ``default``) with the command line's KEY=VALUE overrides."""
-    p = argparse.ArgumentParser(description=doc.split("\n")[0])
-    p.add_argument("--config", type=Path, default=default)
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
-    args = p.parse_args()
-    return load(args.config, args.overrides)
-
-
 def main() -> int:
-    cfg = parse_config(__doc__, HERE / "expert.yaml")
+    cfg = program_config(__doc__.split("\n")[0], HERE / "expert.yaml")
     for ability in cfg["abilities"]:
         frames = cfg["frames"] or max(cfg["min_frames"], task_frames(ability, cfg["scale"]))
         st = collect_task(ability, frames, cfg["out"], workers=cfg["workers"], seed=cfg["seed"],

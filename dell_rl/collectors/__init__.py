@@ -10,6 +10,7 @@ from dell_rl.collectors.collect import (
 )
 from dell_rl.collectors.dagger import BetaMixture, collect_dagger
 from dell_rl.collectors.env_factory import EnvFactory, TrainingRoutes, config_hash
+from dell_rl.collectors.program import program_config
 
 __all__ = [
     "BetaMixture",
@@ -22,5 +23,6 @@ __all__ = [
     "collect_task",
     "config_hash",
     "expert_policy",
+    "program_config",
     "task_frames",
 ]

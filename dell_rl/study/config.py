@@ -37,6 +37,7 @@ from dell_rl.collectors.collect import PAPER_FRAMES
 from dell_rl.collectors.perturbation import Perturbation
 from dell_rl.data.atomic import non_finite
 from dell_rl.data.keys import ABILITIES, ObservationSpec, task_id
+from dell_rl.data.overrides import apply_overrides
 from dell_rl.data.sections import section_from_dict, section_to_dict
 from dell_rl.envs.config import EnvConfig
 from dell_rl.lifelong import available_strategies, strategy_config_from_dict
@@ -197,30 +198,15 @@ class StudyConfig:
         return StudyConfig.from_dict(d, self.name)
 
     def override(self, assignments: Sequence[str]) -> StudyConfig:
-        """A copy with dotted keys set from ``KEY=VALUE`` strings (values parsed as YAML), as
-        ``--set`` gives them: ``cfg.override(["model.smooth_l1_beta=0.1", "train.refit.max_points=800"])``.
+        """A copy with dotted keys set from ``SECTION.KEY=VALUE`` strings (values parsed as YAML;
+        :func:`~dell_rl.data.overrides.apply_overrides`), as ``--set`` gives them.
 
         Example:
             >>> cfg = StudyConfig().override(["train.epochs=5", "train.refit.max_points=800"])
             >>> cfg.train.epochs, cfg.train.refit.max_points
             (5, 800)
         """
-        d = self.to_dict()
-        for text in assignments:
-            key, sep, value = str(text).partition("=")
-            path = [p for p in key.strip().split(".") if p]
-            if not sep or len(path) < 2 or path[0] not in _SECTIONS:
-                raise ValueError(f"--set {text!r}: write SECTION.KEY=VALUE with a section of "
-                                 f"{', '.join(_SECTIONS)}, e.g. model.smooth_l1_beta=0.1")
-            node = d
-            for i, part in enumerate(path[:-1]):
-                node = node.setdefault(part, {}) if isinstance(node, dict) else None
-                if not isinstance(node, dict):
-                    raise ValueError(f"--set {text!r}: {'.'.join(path[:i + 1])} is not a section")
-            try:
-                node[path[-1]] = yaml.safe_load(value)
-            except yaml.YAMLError as err:
-                raise ValueError(f"--set {text!r}: the value is not valid YAML ({err})") from None
+        d = apply_overrides(self.to_dict(), assignments, sections=_SECTIONS)
         try:
             return StudyConfig.from_dict(d, self.name)
         except ValueError as err:

@@ -13,7 +13,8 @@ PROGRAMS = Path(__file__).resolve().parents[2] / "collectors"
 
 
 def _run(program: str, *overrides: str) -> str:
-    done = subprocess.run([sys.executable, str(PROGRAMS / program), *overrides], capture_output=True,
+    sets = [arg for text in overrides for arg in ("--set", text)]
+    done = subprocess.run([sys.executable, str(PROGRAMS / program), *sets], capture_output=True,
                           text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     return done.stdout
