@@ -54,6 +54,8 @@ from dell_rl.dpmm.valley import child_groups
 __all__ = ["DPMM", "Components"]
 
 _STATE_VERSION = 1
+#: frames' worth of a finished task's mass that makes a component "frozen" for ``merge_frozen``
+_FROZEN_MASS = 0.5
 
 
 class Components(NamedTuple):
@@ -137,6 +139,10 @@ class DPMM:
         max_components: hard cap on the number of components.
         init_components: components seeded by k-means++ when fitting from scratch.
         births, merges, deletes: enable the moves.
+        merge_frozen: merges may take a component that holds a finished task's statistics (its
+            mean then moves to the posterior over old and new data). False: such components are
+            never merged, so an old task's anchor only moves by its own frozen mass and the new
+            data assigned to it (issue 21's deviation 5).
         birth_children: children proposed per birth; births_per_lap: targets tried per lap;
         min_birth_size: smallest current-task mass a birth target may have.
         projection_dim: optional PCA projection (fitted on the first data, kept in the state)
@@ -188,6 +194,7 @@ class DPMM:
         births: bool = True,
         merges: bool = True,
         deletes: bool = True,
+        merge_frozen: bool = True,
         birth_children: int = 6,
         births_per_lap: int = 8,
         min_birth_size: int = 16,
@@ -227,6 +234,7 @@ class DPMM:
         self.max_components = int(max_components)
         self.init_components = max(1, int(init_components))
         self.births, self.merges, self.deletes = bool(births), bool(merges), bool(deletes)
+        self.merge_frozen = bool(merge_frozen)
         self.birth_children = max(2, int(birth_children))
         self.births_per_lap = int(births_per_lap)
         self.min_birth_size = int(min_birth_size)
@@ -658,6 +666,8 @@ class DPMM:
             if a_id in used or b_id in used:
                 continue
             ja, jb = self._ids.index(a_id), self._ids.index(b_id)
+            if not self.merge_frozen and self._holds_frozen(ja, jb):
+                continue
             tot = self._total()
             keep, gone = (ja, jb) if float(tot.N[ja]) >= float(tot.N[jb]) else (jb, ja)
             fixed_new = [m.merged(keep, gone) for m in self._fixed()]
@@ -680,6 +690,11 @@ class DPMM:
                 used.update((a_id, b_id))
                 accepted += 1
         return accepted
+
+    def _holds_frozen(self, *rows: int) -> bool:
+        """Whether any of these components holds statistics of a finished task."""
+        fr = self._frozen
+        return fr is not None and any(float(fr.N[j]) > _FROZEN_MASS for j in rows)
 
     def _adopt(self, fixed_new, batch_new, removed: int, perm) -> float:
         """Take an accepted merge/delete proposal: new memos and batch assignments, component
@@ -879,7 +894,7 @@ class DPMM:
             prior_scale=self.prior_scale,
             max_components=self.max_components, init_components=self.init_components,
             births=self.births, merges=self.merges, deletes=self.deletes,
-            birth_children=self.birth_children, births_per_lap=self.births_per_lap,
+            merge_frozen=self.merge_frozen, birth_children=self.birth_children, births_per_lap=self.births_per_lap,
             min_birth_size=self.min_birth_size, projection_dim=self.projection_dim,
             decorrelate=self.decorrelate,
             standardize=self.standardize, refit_features=self.refit_features,

@@ -100,6 +100,9 @@ class ModelConfig:
         dropout: dropout of every transformer layer.
         dpmm_gamma0: DP concentration ``γ0`` of both knowledge spaces' DPMMs.
         dpmm_n_laps: memoVB laps per :meth:`refit`.
+        dpmm_merge_frozen: the knowledge spaces' DPMMs may merge components that hold a
+            finished task's statistics (today's default). False: never (issue 21's deviation 5:
+            a merge pulls an old task's anchor toward the new data).
         dpmm_feature_projection_dim: PCA dimension the feature space's DPMM clusters in
             (``None``: the full ``11·D`` space, where a diagonal DPMM tends to collapse to one
             cluster; see ``notes/dpmm.md``).
@@ -139,6 +142,7 @@ class ModelConfig:
     dropout: float = 0.0
     dpmm_gamma0: float = 5.0
     dpmm_n_laps: int = 10
+    dpmm_merge_frozen: bool = True
     dpmm_feature_projection_dim: int | None = 32
     size: str = "default"
 

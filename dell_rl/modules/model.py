@@ -224,10 +224,12 @@ class DeLLModel(BaselineModel):
         self.feature_space = FeatureKnowledgeSpace(
             cfg.fused_dim, cfg.feature_anchors_max, gamma0=cfg.dpmm_gamma0,
             n_laps=cfg.dpmm_n_laps,
-            dpmm_kwargs={"projection_dim": cfg.dpmm_feature_projection_dim},
+            dpmm_kwargs={"projection_dim": cfg.dpmm_feature_projection_dim,
+                         "merge_frozen": cfg.dpmm_merge_frozen},
         )
         self.trajectory_space = TrajectoryKnowledgeSpace(
             cfg.trajectory_anchors_max, gamma0=cfg.dpmm_gamma0, n_laps=cfg.dpmm_n_laps,
+            dpmm_kwargs={"merge_frozen": cfg.dpmm_merge_frozen},
         )
         self.ffem = FFEM(d, cfg.enhancement_heads) if cfg.ffem else None
         self.tfem = TFEM(d, cfg.enhancement_heads) if cfg.tfem else None

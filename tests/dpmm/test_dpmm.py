@@ -384,3 +384,25 @@ class TestCUDA:
         b = DPMM(dim=2, device="cuda").fit(x.cuda())
         assert a.n_components == b.n_components
         assert torch.allclose(a.predict_proba(x), b.predict_proba(x).cpu(), atol=1e-6)
+
+
+def test_merge_frozen_off_keeps_a_finished_tasks_component_out_of_merges():
+    """Task 2's data lies next to task 1's: by default task 2's component merges into the old
+    one; with merge_frozen=False no merge takes it. (The old mean still moves: most new frames
+    are assigned to it, 0.31 m against 0.36 m with the merge on these blobs.)"""
+    def two_tasks(merge_frozen: bool) -> tuple[DPMM, float]:
+        torch.manual_seed(0)
+        d = DPMM(dim=2, merge_frozen=merge_frozen, seed=0)
+        d.fit(torch.randn(400, 2) * 0.5, n_laps=10)
+        d.end_task()
+        old = d.components().means[0].clone()
+        d.fit(torch.randn(400, 2) * 0.5 + torch.tensor([0.8, 0.0]), n_laps=10)
+        comps = d.components()
+        return d, float((comps.means[comps.ids.tolist().index(0)] - old).norm())
+
+    merged, drift_merged = two_tasks(True)
+    assert any(m.kind == "merge" for m in merged._history) and merged.n_components == 1
+    kept, drift_kept = two_tasks(False)
+    assert not any(m.kind == "merge" for m in kept._history) and kept.n_components == 2
+    assert drift_kept < drift_merged
+    assert DPMM(dim=2).load_state_dict(kept.state_dict()).merge_frozen is False
