@@ -90,6 +90,9 @@ class ModelConfig:
         executed_plan_loss: ``DeLLLoss`` also regresses the executed plan ``Ŷ_traj`` (paper eq.
             9 as written; issue 21's deviation 3). Off by default: ``L_best`` trains the
             candidate nearest the expert, the text's reading.
+        target_temperature: ``"fixed"`` (τ in metres on the candidates' L2 distances, the
+            paper's reading) or ``"spread"`` (τ times each frame's spread of those distances;
+            :func:`~dell_rl.objectives.trajectory.anchor_trajectory_loss`).
         planner_anchor_attention: its anchor tokens attend to each other (our default; issue
             21's deviation 2). False: paper eq. 5, each anchor token scored on its own, so a
             new anchor leaves the old ones' logits and offsets unchanged.
@@ -138,6 +141,7 @@ class ModelConfig:
     temperature: float = 1.0
     smooth_l1_beta: float = 1.0
     executed_plan_loss: bool = False
+    target_temperature: str = "fixed"
     top_k: int = 1
     dropout: float = 0.0
     dpmm_gamma0: float = 5.0
@@ -163,6 +167,8 @@ class ModelConfig:
                 )
         if self.bev_stem_stride not in (2, 4):
             raise ValueError(f"model.bev_stem_stride must be 2 or 4, got {self.bev_stem_stride!r}")
+        if self.target_temperature not in ("fixed", "spread"):
+            raise ValueError(f"model.target_temperature must be 'fixed' or 'spread', got {self.target_temperature!r}")
         if self.speed_head not in ("absolute", "relative"):
             raise ValueError(f"model.speed_head must be 'absolute' or 'relative', got {self.speed_head!r}")
         if self.fusion_scales not in (1, 2):

@@ -314,6 +314,7 @@ class DeLLLoss(_DrivingLoss):
         self.smooth_l1_beta = float(model.cfg.smooth_l1_beta)
         self.evolutionary = model.trajectory_decoder is not None
         self.executed_plan_loss = bool(model.cfg.executed_plan_loss)
+        self.target_temperature = model.cfg.target_temperature
 
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
         if not self.evolutionary:
@@ -322,5 +323,6 @@ class DeLLLoss(_DrivingLoss):
             td.get(outputs.MODEL_TRAJECTORY_CANDIDATES), td.get(keys.MODEL_ANCHOR_LOGITS),
             td.get(outputs.MODEL_ANCHOR_MASK), target, self.temperature, self.smooth_l1_beta,
             executed=td.get(keys.MODEL_WAYPOINTS) if self.executed_plan_loss else None,
+            target_temperature=self.target_temperature,
         )
         return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}

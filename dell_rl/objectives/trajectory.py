@@ -49,6 +49,7 @@ def anchor_trajectory_loss(
     temperature: float = 1.0,
     beta: float = 1.0,
     executed: torch.Tensor | None = None,
+    target_temperature: str = "fixed",
 ) -> dict[str, torch.Tensor]:
     """``prob``, ``best`` and ``weighted`` terms of eq. 7–9, and with ``executed`` an
     ``executed`` term: SmoothL1 of the executed plan ``Ŷ_traj`` itself (eq. 9 as written; the
@@ -63,7 +64,14 @@ def anchor_trajectory_loss(
         temperature: ``τ``.
         beta: SmoothL1 transition in metres (0: L1).
         executed: ``[B, 10, 2]`` or ``[B, 20]`` executed plan (``model/waypoints``), or None.
+        target_temperature: ``"fixed"``: the target ``Y_probs = softmax(-dist / τ)`` with τ in
+            metres (with τ = 1 m over 20 coordinates nearly one-hot, so rarely-closest candidates
+            get almost no weight); ``"spread"``: τ times each frame's standard deviation of the
+            candidates' distances (issue 21's deviation 3), a target as soft for a frame whose
+            candidates all lie near the expert as for one whose candidates lie far.
     """
+    if target_temperature not in ("fixed", "spread"):
+        raise ValueError(f"target_temperature must be 'fixed' or 'spread', got {target_temperature!r}")
     b, k, _ = candidates.shape
     target = target.reshape(b, 1, keys.NUM_WAYPOINTS * 2).to(candidates.dtype)
     mask = mask.expand(b, k) if mask.ndim == 1 else mask
@@ -72,7 +80,13 @@ def anchor_trajectory_loss(
     dist = (candidates - target).norm(dim=-1)  # [B, K]
     neg_inf = torch.finfo(candidates.dtype).min
     with torch.no_grad():
-        y_log = (-dist / temperature).masked_fill(~mask, float("-inf")).log_softmax(-1)
+        tau = torch.full_like(dist[:, :1], temperature)
+        if target_temperature == "spread":
+            n = mask.sum(-1, keepdim=True).clamp(min=1)
+            mean = torch.where(mask, dist, 0.0).sum(-1, keepdim=True) / n
+            var = torch.where(mask, (dist - mean) ** 2, 0.0).sum(-1, keepdim=True) / n
+            tau = tau * var.sqrt().clamp(min=1e-3)
+        y_log = (-dist / tau).masked_fill(~mask, float("-inf")).log_softmax(-1)
         y_probs = y_log.exp()
     pred_log = (logits / temperature).masked_fill(~mask, float("-inf")).log_softmax(-1)
     kl = torch.where(mask, y_probs * (y_log - pred_log), torch.zeros_like(dist)).sum(-1)

@@ -41,6 +41,8 @@ def test_bad_configs_have_clear_errors(tmp_path):
         ModelConfig.from_size("tiny", decoder_heads=3)
     with pytest.raises(ValueError, match="architecture"):
         ModelConfig.from_size("tiny", architecture="tfpp")
+    with pytest.raises(ValueError, match="target_temperature must be 'fixed' or 'spread'"):
+        ModelConfig.from_size("tiny", target_temperature="soft")
     with pytest.raises(ValueError, match="unknown model size"):
         ModelConfig.from_size("huge")
 

@@ -206,3 +206,19 @@ def test_braking_weights_mark_the_frames_whose_label_slows_down():
     ego = torch.tensor([8.0, 8.0, 8.0, 0.0])
     target = torch.tensor([8.0 - BRAKE_LABEL_MS - 0.1, 8.0 - BRAKE_LABEL_MS + 0.1, 10.0, 0.0])
     assert braking_weights(target[:, None], ego, 3.0).tolist() == [4.0, 1.0, 1.0, 1.0]
+
+
+def test_spread_target_temperature_softens_the_kl_target():
+    """Candidates 3, 6 and 9 m from the expert: with τ = 1 m the target is nearly one-hot on
+    the closest (KL against uniform logits ≈ log 3); scaled by the spread (2.45 m) it is softer."""
+    target = torch.zeros(1, 10, 2)
+    cands = torch.zeros(1, 3, 20)
+    for i, d in enumerate((3.0, 6.0, 9.0)):
+        cands[0, i, 0] = d  # one coordinate off by d: L2 distance d
+    logits, mask = torch.zeros(1, 3), torch.ones(3, dtype=torch.bool)
+    fixed = anchor_trajectory_loss(cands, logits, mask, target, 1.0)["prob"]
+    spread = anchor_trajectory_loss(cands, logits, mask, target, 1.0, target_temperature="spread")["prob"]
+    assert float(fixed) == pytest.approx(math.log(3) - 0.16, abs=0.05)
+    assert float(spread) < 0.5 * float(fixed)
+    with pytest.raises(ValueError, match="target_temperature"):
+        anchor_trajectory_loss(cands, logits, mask, target, 1.0, target_temperature="adaptive")
