@@ -39,7 +39,7 @@ data:
     observation:
       semantic_stride: 4
 
-# train: plan losses only (aux_coef 0), 10 epochs with DAgger rounds after 2, 4, 6, 8
+# train: plan losses only (aux_coef 0), braking frames weighted, 10 epochs with DAgger rounds after 2, 4, 6, 8
 train:
   batch_size: 64
   epochs_aux: 0
@@ -47,6 +47,9 @@ train:
   lr: 1.0e-3
   lr_min: 1.0e-5
   aux_coef: 0.0
+  # braking frames x5 in the speed cross-entropy (TSign run seeds 1-3, eval seed 1, 50 routes:
+  # 98 / 86 / 96 % with it, 98 / 64 / 88 % without)
+  brake_weight: 4.0
   threads: 2
   log_every: 50
   refit:
