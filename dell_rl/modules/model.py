@@ -43,6 +43,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from collections.abc import Iterator
 
@@ -137,6 +138,19 @@ class BaselineModel(TensorDictModuleBase):
         """A copy for driving on the CPU (evaluation, DAgger rollouts) in eval mode; this model
         is left as it is."""
         return copy.deepcopy(self, self._driving_memo()).cpu().eval()
+
+    @contextlib.contextmanager
+    def planning(self) -> Iterator[BaselineModel]:
+        """Eval mode without the auxiliary heads for the ``with`` block, the previous mode and
+        :attr:`compute_aux` restored after it (driving, refits, probes)."""
+        was_training, had_aux = self.training, self.compute_aux
+        self.eval()
+        self.compute_aux = False
+        try:
+            yield self
+        finally:
+            self.train(was_training)
+            self.compute_aux = had_aux
 
     def _driving_memo(self) -> dict:
         """``deepcopy`` memo of the state the copy leaves behind (None for everything here)."""

@@ -68,14 +68,8 @@ class DrivingPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        was_training, had_aux = self.model.training, self.model.compute_aux
-        self.model.eval()
-        self.model.compute_aux = False
-        try:
+        with self.model.planning():
             out = self.model(tensordict.select(*self.in_keys, strict=True).clone(False))
-        finally:
-            self.model.train(was_training)
-            self.model.compute_aux = had_aux
         waypoints = out.get(keys.MODEL_WAYPOINTS)
         speed_target = out.get(outputs.MODEL_TARGET_SPEED)
         ego_speed = tensordict.get(keys.OBS_EGO)[..., _SPEED]

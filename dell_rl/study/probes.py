@@ -72,15 +72,9 @@ class PlanProbes:
     def outputs(self, model: BaselineModel, ability: str) -> dict[str, torch.Tensor]:
         """``plan [n, 10, 2]``, ``speed [n]`` and ``choice [n]`` (the selected anchor's DPMM id,
         the selected mode, or -1 for a single-path head) of ``model`` on ``ability``'s probes."""
-        was_training, had_aux = model.training, model.compute_aux
-        model.eval()
-        model.compute_aux = False
-        try:
+        with model.planning():
             device = next(model.parameters()).device
             td = model(self.frames[ability].select(*model.in_keys).to(device))
-        finally:
-            model.train(was_training)
-            model.compute_aux = had_aux
         plan = td.get(keys.MODEL_WAYPOINTS).float().cpu()
         choice = torch.full((plan.shape[0],), -1, dtype=torch.int64)
         if isinstance(model, DeLLModel) and outputs.MODEL_ANCHOR_PROBS in td.keys(True):

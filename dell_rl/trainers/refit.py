@@ -60,18 +60,12 @@ def read_key(data, rows: torch.Tensor, key) -> torch.Tensor:
 @torch.no_grad()
 def fused_features(model: BaselineModel, data, rows: torch.Tensor, batch_size: int = 64) -> torch.Tensor:
     """``model/fused`` ``[len(rows), 11, D]`` of the frames ``rows`` of ``data`` (eval mode, no aux)."""
-    was_training, had_aux = model.training, model.compute_aux
-    model.eval()
-    model.compute_aux = False
     device = next(model.parameters()).device
     out = []
-    try:
+    with model.planning():
         for i in range(0, len(rows), batch_size):
             td = data[rows[i:i + batch_size]].select(*model.in_keys).to(device)
             out.append(model.perceive(td)[1].cpu())
-    finally:
-        model.train(was_training)
-        model.compute_aux = had_aux
     return torch.cat(out)
 
 
