@@ -28,8 +28,9 @@ import numpy as np
 #: 2: obs/bev and aux/bev_semantic are uint8; 3: expert/target_speed in m/s (float), agents
 #: perceived within object_range; 4: the waypoints spaced along the path (WAYPOINT_SPACING);
 #: 5: obs/ego holds the gaps and speeds of the leader and follower in the ego's and the
-#: neighbouring lanes (NEIGHBOUR_FEATURES)
-CONTRACT_VERSION = 5
+#: neighbouring lanes (NEIGHBOUR_FEATURES); 6: obs/ego holds the distance to the next give-way
+#: line and the arrival time of the first priority vehicle at its conflicts (YIELD_FEATURES)
+CONTRACT_VERSION = 6
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -155,6 +156,11 @@ EGO_FEATURES: tuple[str, ...] = (
     "light_yellow",
     "light_green",
     "must_yield",  # 1 if the route crosses priority traffic ahead (give-way junction)
+    # contract 6: a give-way line is a stop line whose "light" is the priority traffic
+    "yield_dist",  # m to the next give-way line on the route, clipped to 100 (100: none)
+    "yield_eta",  # s until the first perceived priority vehicle reaches a conflict the ego has
+    # not yet cleared (0: one is in it), clipped to YIELD_ETA_CLIP (the clip: none coming)
+    "yield_clear",  # s until that vehicle's rear leaves the conflict, clipped the same way
     # the perceived agents by lane (NEIGHBOUR_FEATURES): gaps bumper to bumper in m along the
     # lane, clipped to 100 (100 and speed 0: nobody there); speeds in m/s along the lane
     # (negative: oncoming); a side with no drivable lane has lane 0 and every gap 0
@@ -171,6 +177,12 @@ EGO_FEATURES: tuple[str, ...] = (
     "right_rear_gap",
     "right_rear_speed",
 )
+#: the entries of ``obs/ego`` for give-way junctions (contract 6): ``must_yield`` alone told a
+#: learner neither how far the line is nor whether anyone comes, and a traced GiveWay route
+#: reached the line at 4.5 m/s where the expert asked 0.5
+YIELD_FEATURES: tuple[str, ...] = ("yield_dist", "yield_eta", "yield_clear")
+#: seconds at which ``yield_eta`` and ``yield_clear`` are clipped: nobody arriving sooner
+YIELD_ETA_CLIP = 10.0
 #: the entries of ``obs/ego`` that describe the traffic by lane (contract 5): a lane change
 #: hinges on the gap behind in the target lane, which the distance-sorted object list holds
 #: only implicitly (an MLP on it predicted the expert's lane change of a blocked ego with AUC

@@ -230,8 +230,34 @@ class ObservationBuilder:
                 state = line.light.state(world.time)
                 feats["light_red" if state == RED else "light_yellow" if state == YELLOW else "light_green"] = 1.0
         feats["must_yield"] = float(any(front < gw.s_line + 0.5 and gw.s_line - front < _CLIP for gw in world.give_ways))
+        feats.update(self._yield(world, perceived, front))
         feats.update(self._by_lane(world, perceived))
         return np.array([feats[k] for k in keys.EGO_FEATURES], dtype=np.float32)
+
+    @staticmethod
+    def _yield(world: World, perceived: list[int], front: float) -> dict[str, float]:
+        """:data:`~dell_rl.data.keys.YIELD_FEATURES`: the next give-way line ahead on the route;
+        among the perceived, moving priority vehicles not yet through a conflict (of any
+        give-way line) that the ego has not driven through, the first to arrive there: when it
+        arrives and when its rear leaves (constant speed, at least 1 m/s, as the expert
+        predicts them)."""
+        ahead = [gw.s_line - front for gw in world.give_ways if front < gw.s_line + 0.5]
+        first = (keys.YIELD_ETA_CLIP, keys.YIELD_ETA_CLIP)
+        rear_of_ego = front - world.ego.LENGTH
+        for gw in world.give_ways:
+            for c in gw.conflicts:
+                if rear_of_ego > c.s_out:
+                    continue  # the whole ego is through this conflict
+                for i in perceived:
+                    a = world.agents[i]
+                    if a.path is not c.path or a.static or a.s - a.LENGTH / 2.0 > c.p_out:
+                        continue
+                    v = max(a.speed, 1.0)
+                    arrive = max(0.0, (c.p_in - a.s - a.LENGTH / 2.0) / v)
+                    first = min(first, (arrive, (c.p_out - a.s + a.LENGTH / 2.0) / v))
+        eta, clear = (min(t, keys.YIELD_ETA_CLIP) for t in first)
+        return {"yield_dist": float(np.clip(min(ahead, default=_CLIP), 0.0, _CLIP)),
+                "yield_eta": float(eta), "yield_clear": float(clear)}
 
     def _by_lane(self, world: World, perceived: list[int]) -> dict[str, float]:
         """:data:`~dell_rl.data.keys.NEIGHBOUR_FEATURES`: leader and follower of the ego's lane

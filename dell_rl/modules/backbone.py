@@ -70,6 +70,9 @@ EGO_SCALES: dict[str, float] = {
     "light_yellow": 1.0,
     "light_green": 1.0,
     "must_yield": 1.0,
+    "yield_dist": 100.0,
+    "yield_eta": keys.YIELD_ETA_CLIP,
+    "yield_clear": keys.YIELD_ETA_CLIP,
     "lead_gap": 50.0,
     "lead_speed": 30.0,
     **{f"{side}_{name}": scale for side in ("left", "right")
@@ -111,6 +114,10 @@ EGO_KINEMATIC_FEATURES: tuple[str, ...] = (
     "lead_near",  # exp(-lead_gap / NEAR_RANGE_M)
     "stop_decel",  # speed² / (2 · stop_dist): the deceleration that stops at the line, / max brake
     "lead_decel",  # closing speed² / (2 · lead_gap): the deceleration that matches the leader
+    "yield_near",  # exp(-yield_dist / NEAR_RANGE_M)
+    "yield_decel",  # speed² / (2 · yield_dist): the deceleration that stops at the give-way line
+    "left_rear_decel",  # closing² / (2 · gap) of the follower in that lane: how hard it would
+    "right_rear_decel",  # brake if the ego changed in front of it now (0: no lane, nobody)
 )
 #: length scale (m) of the near-range encoding of a distance
 NEAR_RANGE_M = 10.0
@@ -119,37 +126,52 @@ _IDX = {name: i for i, name in enumerate(keys.EGO_FEATURES)}
 
 
 def ego_kinematics(ego: torch.Tensor) -> torch.Tensor:
-    """:data:`EGO_KINEMATIC_FEATURES` ``[..., 4]`` of ``obs/ego`` ``[..., E]`` (SI units in).
+    """:data:`EGO_KINEMATIC_FEATURES` ``[..., 8]`` of ``obs/ego`` ``[..., E]`` (SI units in).
 
     Divided by 100 m, the distances of ``obs/ego`` put the last 10 m before a stop line or a
     leader within 0.1 of each other, and the deceleration a stop needs, ``v² / 2d``, is a
     product and a quotient a small MLP approximates badly where it matters most (``d → 0``).
-    These four numbers give it directly; the decelerations are divided by the contract's
-    strongest brake and clipped to ``[0, 2]`` (0 for a leader at the 100 m clip: nobody).
+    These numbers give it directly: for the stop line, the give-way line and the leader, and
+    for the follower in each neighbouring lane the braking a lane change would force on it
+    (the Merge rule: a highway vehicle made to brake harder than 3 m/s² was not yielded to).
+    The decelerations are divided by the contract's strongest brake and clipped to ``[0, 2]``
+    (0 for a gap at the contract's 100 m clip, nobody there, or a side without a lane).
 
     Example:
         >>> import torch
         >>> from dell_rl.data import keys
-        >>> from dell_rl.modules.backbone import ego_kinematics
+        >>> from dell_rl.modules.backbone import EGO_KINEMATIC_FEATURES, ego_kinematics
         >>> ego = torch.zeros(len(keys.EGO_FEATURES))
         >>> ego[keys.EGO_FEATURES.index("speed")] = 8.0
         >>> ego[keys.EGO_FEATURES.index("stop_dist")] = 8.0  # 8 m/s, 8 m before a line: 4 m/s²
-        >>> ego[keys.EGO_FEATURES.index("lead_gap")] = 100.0  # nobody ahead
-        >>> [round(float(x), 3) for x in ego_kinematics(ego)]
-        [0.449, 0.0, 0.5, 0.0]
+        >>> for name in ("lead_gap", "yield_dist"):
+        ...     ego[keys.EGO_FEATURES.index(name)] = 100.0  # nobody ahead, no give-way line
+        >>> feats = dict(zip(EGO_KINEMATIC_FEATURES, ego_kinematics(ego).tolist()))
+        >>> round(feats["stop_near"], 3), round(feats["stop_decel"], 3), feats["lead_decel"]
+        (0.449, 0.5, 0.0)
     """
     speed = ego[..., _IDX["speed"]].clamp(min=0.0)
-    stop = ego[..., _IDX["stop_dist"]].clamp(min=0.0)
-    gap = ego[..., _IDX["lead_gap"]].clamp(min=0.0)
-    closing = (speed - ego[..., _IDX["lead_speed"]]).clamp(min=0.0)
     brake = -keys.ACCELERATION_RANGE[0]
-    stop_decel = speed.square() / (2.0 * stop.clamp(min=0.5)) / brake
-    lead_decel = closing.square() / (2.0 * gap.clamp(min=0.5)) / brake
-    lead_decel = torch.where(gap < _NOBODY_M, lead_decel, torch.zeros_like(lead_decel))
-    return torch.stack(
-        [(-stop / NEAR_RANGE_M).exp(), (-gap / NEAR_RANGE_M).exp(),
-         stop_decel.clamp(max=2.0), lead_decel.clamp(max=2.0)], dim=-1,
-    )
+
+    def decel(closing: torch.Tensor, gap: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        need = closing.clamp(min=0.0).square() / (2.0 * gap.clamp(min=0.5)) / brake
+        return torch.where(present, need, torch.zeros_like(need)).clamp(max=2.0)
+
+    def gap_of(name: str) -> torch.Tensor:
+        return ego[..., _IDX[name]].clamp(min=0.0)
+
+    stop, lead, line = gap_of("stop_dist"), gap_of("lead_gap"), gap_of("yield_dist")
+    always = torch.ones_like(speed, dtype=torch.bool)
+    feats = [
+        (-stop / NEAR_RANGE_M).exp(), (-lead / NEAR_RANGE_M).exp(),
+        decel(speed, stop, always), decel(speed - ego[..., _IDX["lead_speed"]], lead, lead < _NOBODY_M),
+        (-line / NEAR_RANGE_M).exp(), decel(speed, line, line < _NOBODY_M),
+    ]
+    for side in ("left", "right"):
+        rear = gap_of(f"{side}_rear_gap")
+        there = (ego[..., _IDX[f"{side}_lane"]] > 0.5) & (rear < _NOBODY_M)
+        feats.append(decel(ego[..., _IDX[f"{side}_rear_speed"]] - speed, rear, there))
+    return torch.stack(feats, dim=-1)
 
 
 class _ResBlock(nn.Module):

@@ -159,6 +159,29 @@ class TestEgoFeatures:
         assert obs[keys.OBS_EGO][EGO["must_yield"]] == 1.0
         obs, _ = next(frames("EmgBrake", seed=0, steps=0))
         assert obs[keys.OBS_EGO][EGO["must_yield"]] == 0.0
+        assert obs[keys.OBS_EGO][EGO["yield_dist"]] == 100.0
+        assert obs[keys.OBS_EGO][EGO["yield_eta"]] == obs[keys.OBS_EGO][EGO["yield_clear"]] == keys.YIELD_ETA_CLIP
+
+    def test_yield_features_count_down_to_the_line_and_time_the_priority_traffic(self):
+        """GiveWay: ``yield_dist`` is the give-way line's distance from the ego's front while it
+        lies ahead; ``yield_eta`` the arrival time at a conflict of the nearest perceived
+        priority vehicle, as recomputed here from the world."""
+        seen_eta = []
+        for obs, env in frames("GiveWay", seed=0, steps=60):
+            ego, world = obs[keys.OBS_EGO], env.world
+            (gw,) = world.give_ways
+            front = world.route_s + world.ego.LENGTH / 2.0
+            if front < gw.s_line + 0.5:
+                assert ego[EGO["yield_dist"]] == pytest.approx(max(0.0, min(gw.s_line - front, 100.0)), abs=1e-3)
+            else:
+                assert ego[EGO["yield_dist"]] == 100.0
+            assert 0.0 <= ego[EGO["yield_eta"]] <= ego[EGO["yield_clear"]] <= keys.YIELD_ETA_CLIP
+            seen_eta.append(float(ego[EGO["yield_eta"]]))
+            perceived = world.nearest_agents(env.obs_builder.spec.object_range, env.obs_builder.spec.max_objects)
+            on_conflict = [world.agents[i] for i in perceived for c in gw.conflicts if world.agents[i].path is c.path]
+            if not on_conflict:
+                assert ego[EGO["yield_eta"]] == keys.YIELD_ETA_CLIP
+        assert min(seen_eta) < keys.YIELD_ETA_CLIP  # priority traffic comes on this route
 
     def test_stop_sign(self):
         """TSign seed 0 has a stop sign: flagged until served, distance counts down to it,

@@ -137,6 +137,7 @@ def _ego(**values) -> torch.Tensor:
     ego = torch.zeros(len(keys.EGO_FEATURES))
     ego[keys.EGO_FEATURES.index("lead_gap")] = 100.0
     ego[keys.EGO_FEATURES.index("stop_dist")] = 100.0
+    ego[keys.EGO_FEATURES.index("yield_dist")] = 100.0
     for name, v in values.items():
         ego[keys.EGO_FEATURES.index(name)] = v
     return ego
@@ -160,17 +161,30 @@ def test_ego_kinematics_give_the_deceleration_a_stop_needs():
     k = _kinematics(_ego(speed=10.0, lead_gap=20.0, lead_speed=4.0, stop_dist=0.0))
     assert k["lead_decel"] == pytest.approx(0.9 / brake)
     assert k["stop_decel"] == 2.0 and k["stop_near"] == 1.0
+    # 12 m/s, a give-way line 18 m ahead: 4 m/s² to stop there; no line: nothing
+    k = _kinematics(_ego(speed=12.0, yield_dist=18.0))
+    assert k["yield_decel"] == pytest.approx(4.0 / brake) and k["yield_near"] > 0.1
+    assert _kinematics(_ego(speed=12.0, yield_dist=100.0))["yield_decel"] == 0.0
+    # a follower 10 m behind in the left lane, 8 m/s faster: it would brake 64 / 20 m/s²;
+    # the same numbers with no lane there (the contract writes gap 0) mean nothing
+    k = _kinematics(_ego(speed=10.0, left_lane=1.0, left_rear_gap=10.0, left_rear_speed=18.0))
+    assert k["left_rear_decel"] == pytest.approx(3.2 / brake) and k["right_rear_decel"] == 0.0
+    assert _kinematics(_ego(speed=10.0, left_rear_gap=10.0, left_rear_speed=18.0))["left_rear_decel"] == 0.0
+    # a slower follower closes on nobody
+    assert _kinematics(_ego(speed=10.0, right_lane=1.0, right_rear_gap=5.0, right_rear_speed=8.0))["right_rear_decel"] == 0.0
     # batched, and finite at speed 0 and distance 0
-    batch = torch.stack([_ego(), _ego(stop_dist=0.0, lead_gap=0.0)])
+    batch = torch.stack([_ego(), _ego(stop_dist=0.0, lead_gap=0.0, yield_dist=0.0)])
     out = ego_kinematics(batch)
     assert out.shape == (2, len(EGO_KINEMATIC_FEATURES)) and torch.isfinite(out).all()
 
 
 def test_scene_decoder_reads_the_kinematics_when_asked(obs):
+    from dell_rl.modules.backbone import EGO_KINEMATIC_FEATURES
+
     td = obs(2)
     bev_map = torch.rand(2, CFG.dim, 8, 8)
     plain, kin = SceneDecoder(CFG), SceneDecoder(CFG.replace(ego_kinematics=True))
-    assert kin.ego[0].in_features == plain.ego[0].in_features + 4
+    assert kin.ego[0].in_features == plain.ego[0].in_features + len(EGO_KINEMATIC_FEATURES)
     assert kin(bev_map, td[keys.OBS_EGO]).shape == plain(bev_map, td[keys.OBS_EGO]).shape
 
 
