@@ -128,6 +128,20 @@ def test_compute_aux_off_skips_the_aux_heads():
     assert out.get(keys.MODEL_WAYPOINTS).shape == (2, 10, 2)
 
 
+def test_planning_is_eval_without_aux_and_leaves_an_eval_model_untouched(monkeypatch):
+    model = dell()
+    with model.planning():
+        assert not model.training and not model.compute_aux
+        assert not any(m.training for m in model.modules())
+    assert model.training and model.compute_aux
+    model.eval()
+    walks = []
+    monkeypatch.setattr(type(model), "train", lambda self, mode=True: walks.append(mode) or self)
+    with model.planning():
+        assert not model.compute_aux
+    assert walks == [] and not model.training and model.compute_aux
+
+
 def test_wrong_observation_shape_is_named():
     td = random_obs(2)
     td.set(keys.OBS_EGO, torch.zeros(2, 5))
