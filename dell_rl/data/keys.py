@@ -161,6 +161,7 @@ EGO_FEATURES: tuple[str, ...] = (
     "yield_eta",  # s until the first perceived priority vehicle reaches a conflict the ego has
     # not yet cleared (0: one is in it), clipped to YIELD_ETA_CLIP (the clip: none coming)
     "yield_clear",  # s until that vehicle's rear leaves the conflict, clipped the same way
+    "yield_next_eta",  # s until the second such vehicle arrives (the gap behind the first)
     # the perceived agents by lane (NEIGHBOUR_FEATURES): gaps bumper to bumper in m along the
     # lane, clipped to 100 (100 and speed 0: nobody there); speeds in m/s along the lane
     # (negative: oncoming); a side with no drivable lane has lane 0 and every gap 0
@@ -180,8 +181,8 @@ EGO_FEATURES: tuple[str, ...] = (
 #: the entries of ``obs/ego`` for give-way junctions (contract 6): ``must_yield`` alone told a
 #: learner neither how far the line is nor whether anyone comes, and a traced GiveWay route
 #: reached the line at 4.5 m/s where the expert asked 0.5
-YIELD_FEATURES: tuple[str, ...] = ("yield_dist", "yield_eta", "yield_clear")
-#: seconds at which ``yield_eta`` and ``yield_clear`` are clipped: nobody arriving sooner
+YIELD_FEATURES: tuple[str, ...] = ("yield_dist", "yield_eta", "yield_clear", "yield_next_eta")
+#: seconds at which the times of :data:`YIELD_FEATURES` are clipped: nobody arriving sooner
 YIELD_ETA_CLIP = 10.0
 #: the entries of ``obs/ego`` that describe the traffic by lane (contract 5): a lane change
 #: hinges on the gap behind in the target lane, which the distance-sorted object list holds

@@ -238,11 +238,11 @@ class ObservationBuilder:
     def _yield(world: World, perceived: list[int], front: float) -> dict[str, float]:
         """:data:`~dell_rl.data.keys.YIELD_FEATURES`: the next give-way line ahead on the route;
         among the perceived, moving priority vehicles not yet through a conflict (of any
-        give-way line) that the ego has not driven through, the first to arrive there: when it
-        arrives and when its rear leaves (constant speed, at least 1 m/s, as the expert
-        predicts them)."""
+        give-way line) that the ego has not driven through, the first to arrive there (when it
+        arrives, when its rear leaves) and the second (when it arrives: the gap the ego may
+        take behind the first), at constant speed, at least 1 m/s, as the expert predicts them."""
         ahead = [gw.s_line - front for gw in world.give_ways if front < gw.s_line + 0.5]
-        first = (keys.YIELD_ETA_CLIP, keys.YIELD_ETA_CLIP)
+        times = []
         rear_of_ego = front - world.ego.LENGTH
         for gw in world.give_ways:
             for c in gw.conflicts:
@@ -253,11 +253,12 @@ class ObservationBuilder:
                     if a.path is not c.path or a.static or a.s - a.LENGTH / 2.0 > c.p_out:
                         continue
                     v = max(a.speed, 1.0)
-                    arrive = max(0.0, (c.p_in - a.s - a.LENGTH / 2.0) / v)
-                    first = min(first, (arrive, (c.p_out - a.s + a.LENGTH / 2.0) / v))
-        eta, clear = (min(t, keys.YIELD_ETA_CLIP) for t in first)
+                    times.append((max(0.0, (c.p_in - a.s - a.LENGTH / 2.0) / v), (c.p_out - a.s + a.LENGTH / 2.0) / v))
+        times.sort()
+        times += [(keys.YIELD_ETA_CLIP, keys.YIELD_ETA_CLIP)] * 2
+        (eta, clear), (next_eta, _) = ((min(a, keys.YIELD_ETA_CLIP), min(b, keys.YIELD_ETA_CLIP)) for a, b in times[:2])
         return {"yield_dist": float(np.clip(min(ahead, default=_CLIP), 0.0, _CLIP)),
-                "yield_eta": float(eta), "yield_clear": float(clear)}
+                "yield_eta": float(eta), "yield_clear": float(clear), "yield_next_eta": float(next_eta)}
 
     def _by_lane(self, world: World, perceived: list[int]) -> dict[str, float]:
         """:data:`~dell_rl.data.keys.NEIGHBOUR_FEATURES`: leader and follower of the ego's lane

@@ -311,7 +311,10 @@ class ExpertPlanner:
         if g <= 0.0:
             return -max(4.0, 2.0 * v)
         need = v * v / (2.0 * g)
-        if need < (self.stop_onset if onset is None else onset) * self.idm.b_comf:
+        # ``<=``: a standing ego always creeps towards a stop point with room before it, also
+        # with onset 0 (the wait before a conflict past the give-way line), where ``<`` held it
+        # still wherever it stood, 8 m short of the wait point and, from there, never clear
+        if need <= (self.stop_onset if onset is None else onset) * self.idm.b_comf:
             return np.inf
         return -need
 

@@ -73,6 +73,7 @@ EGO_SCALES: dict[str, float] = {
     "yield_dist": 100.0,
     "yield_eta": keys.YIELD_ETA_CLIP,
     "yield_clear": keys.YIELD_ETA_CLIP,
+    "yield_next_eta": keys.YIELD_ETA_CLIP,
     "lead_gap": 50.0,
     "lead_speed": 30.0,
     **{f"{side}_{name}": scale for side in ("left", "right")

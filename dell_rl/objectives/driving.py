@@ -56,24 +56,35 @@ def total_loss(losses: TensorDictBase) -> torch.Tensor:
 #: a label that asks to slow down by more than this (m/s below the ego speed, i.e. 2 m/s² at
 #: the controller's gain) marks a braking frame for ``brake_weight``
 BRAKE_LABEL_MS = 1.0
+#: an ego slower than this (m/s) whose label asks for at least this much more marks a start
+#: frame for ``start_weight``
+START_LABEL_MS = 0.5
 
 
-def braking_weights(target_speed: torch.Tensor, ego_speed: torch.Tensor, brake_weight: float) -> torch.Tensor:
+def speed_change_weights(target_speed: torch.Tensor, ego_speed: torch.Tensor, brake_weight: float,
+                         start_weight: float = 0.0) -> torch.Tensor:
     """Per-frame weights ``[B]`` of the speed loss: ``1 + brake_weight`` where the expert's
-    target is more than :data:`BRAKE_LABEL_MS` below the ego speed, 1 elsewhere.
+    target is more than :data:`BRAKE_LABEL_MS` below the ego speed, ``1 + start_weight`` where
+    the ego stands (below :data:`START_LABEL_MS`) and the target moves it off, 1 elsewhere.
 
     Braking frames are a few percent of the data and their labels the extreme ones, so an
     unweighted cross-entropy learns to brake too gently (TransFuser++ weights its brake class
-    for the same reason); the closed loop then arrives at a stop line too fast.
+    for the same reason); the closed loop then arrives at a stop line too fast. Start frames
+    are rarer still, and at a standstill the ego speed predicts "stay" almost always: the
+    inertia failure of behaviour cloning (Codevilla et al. 2019), a policy that waits at a
+    give-way line after the gap it should take has opened.
 
     Example:
         >>> import torch
-        >>> from dell_rl.objectives.driving import braking_weights
-        >>> braking_weights(torch.tensor([2.0, 8.0]), torch.tensor([6.0, 8.0]), 4.0).tolist()
-        [5.0, 1.0]
+        >>> from dell_rl.objectives.driving import speed_change_weights
+        >>> speed_change_weights(torch.tensor([2.0, 8.0, 1.0]), torch.tensor([6.0, 8.0, 0.0]), 4.0, 2.0).tolist()
+        [5.0, 1.0, 3.0]
     """
     target = target_speed.float().reshape(ego_speed.shape)
-    return 1.0 + brake_weight * (target < ego_speed.float() - BRAKE_LABEL_MS).float()
+    ego = ego_speed.float()
+    braking = (target < ego - BRAKE_LABEL_MS).float()
+    starting = ((ego < START_LABEL_MS) & (target >= ego + START_LABEL_MS)).float()
+    return 1.0 + brake_weight * braking + start_weight * starting
 
 
 class _DrivingLoss(LossModule):
@@ -114,6 +125,7 @@ class _DrivingLoss(LossModule):
         aux_only: bool = False,
         keep_outputs: bool = False,
         brake_weight: float = 0.0,
+        start_weight: float = 0.0,
     ) -> None:
         if not isinstance(model, BaselineModel):
             raise TypeError(
@@ -130,10 +142,12 @@ class _DrivingLoss(LossModule):
         self.speed_coef = 0.0 if aux_only else float(speed_coef)
         #: write the model's outputs into the input tensordict (see the module docs)
         self.keep_outputs = bool(keep_outputs)
-        if brake_weight < 0:
-            raise ValueError(f"brake_weight must be >= 0, got {brake_weight}")
-        #: extra weight of the braking frames in the speed loss (see :func:`braking_weights`)
+        if brake_weight < 0 or start_weight < 0:
+            raise ValueError(f"brake_weight and start_weight must be >= 0, got {brake_weight}, {start_weight}")
+        #: extra weights of the braking and the start frames in the speed loss (see
+        #: :func:`speed_change_weights`)
         self.brake_weight = float(brake_weight)
+        self.start_weight = float(start_weight)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -220,7 +234,8 @@ class _DrivingLoss(LossModule):
         if self.speed_coef:
             head = self.model.speed_head
             speed = td.get(keys.OBS_EGO)[..., keys.EGO_FEATURES.index("speed")]
-            weight = braking_weights(speed_target, speed, self.brake_weight) if self.brake_weight else None
+            weight = (speed_change_weights(speed_target, speed, self.brake_weight, self.start_weight)
+                      if self.brake_weight or self.start_weight else None)
             out["loss_speed"] = self.speed_coef * speed_loss(
                 logits, speed_target, head.bins, speed if head.relative else None, weight
             )

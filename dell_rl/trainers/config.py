@@ -69,7 +69,9 @@ class TrainConfig:
             ``cpu`` config's choice, as in the probes it was tuned with); it needs
             ``epochs_aux: 0``.
         brake_weight: extra weight of the braking frames in the speed loss
-            (:func:`~dell_rl.objectives.driving.braking_weights`; 0: unweighted).
+            (:func:`~dell_rl.objectives.driving.speed_change_weights`; 0: unweighted).
+        start_weight: extra weight of the start frames (standing ego, label moves it off) in
+            the speed loss (the same function; 0: unweighted).
     """
 
     batch_size: int = 32
@@ -88,6 +90,7 @@ class TrainConfig:
     probe_frames: int = 64
     aux_coef: float = 1.0
     brake_weight: float = 0.0
+    start_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "epochs", "log_every"):
@@ -101,8 +104,9 @@ class TrainConfig:
         if self.aux_coef < 0 or (self.aux_coef == 0 and self.epochs_aux):
             raise ValueError(f"train.aux_coef must be >= 0, and > 0 while train.epochs_aux > 0 (an aux-only "
                              f"stage would train nothing); got aux_coef={self.aux_coef}, epochs_aux={self.epochs_aux}")
-        if self.brake_weight < 0:
-            raise ValueError(f"train.brake_weight must be >= 0, got {self.brake_weight}")
+        for name in ("brake_weight", "start_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
         if self.logger not in ("csv", "tensorboard", "none"):
             raise ValueError(f"train.logger must be csv, tensorboard or none, got {self.logger!r}")
         if self.device not in ("auto", "cpu", "cuda"):

@@ -146,6 +146,7 @@ class LifelongTrainer:
         self.loss.sem_coef *= cfg.aux_coef
         self.loss.det_coef *= cfg.aux_coef
         self.loss.brake_weight = cfg.brake_weight
+        self.loss.start_weight = cfg.start_weight
         self._coefs = {n: getattr(self.loss, n) for n in ("sem_coef", "det_coef", "traj_coef", "speed_coef")}
         r = cfg.refit
         self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)

@@ -164,8 +164,8 @@ class TestEgoFeatures:
 
     def test_yield_features_count_down_to_the_line_and_time_the_priority_traffic(self):
         """GiveWay: ``yield_dist`` is the give-way line's distance from the ego's front while it
-        lies ahead; ``yield_eta`` the arrival time at a conflict of the nearest perceived
-        priority vehicle, as recomputed here from the world."""
+        lies ahead; the times are ordered (first arrival, its clearing, the second arrival), within
+        the clip, and at the clip while no priority vehicle is perceived."""
         seen_eta = []
         for obs, env in frames("GiveWay", seed=0, steps=60):
             ego, world = obs[keys.OBS_EGO], env.world
@@ -176,6 +176,7 @@ class TestEgoFeatures:
             else:
                 assert ego[EGO["yield_dist"]] == 100.0
             assert 0.0 <= ego[EGO["yield_eta"]] <= ego[EGO["yield_clear"]] <= keys.YIELD_ETA_CLIP
+            assert ego[EGO["yield_eta"]] <= ego[EGO["yield_next_eta"]] <= keys.YIELD_ETA_CLIP
             seen_eta.append(float(ego[EGO["yield_eta"]]))
             perceived = world.nearest_agents(env.obs_builder.spec.object_range, env.obs_builder.spec.max_objects)
             on_conflict = [world.agents[i] for i in perceived for c in gw.conflicts if world.agents[i].path is c.path]

@@ -228,3 +228,13 @@ class TestLaneView:
         world.ego.LENGTH += 3.0
         longer = own_lane().leader()
         assert longer.index == k and longer.gap == pytest.approx(leader.gap - 1.5)
+
+
+def test_a_standing_ego_creeps_to_a_wait_point_ahead():
+    """The wait before a conflict past the give-way line has onset 0 (brake from now on): an ego
+    already standing short of it must still roll up to it (it was held still where it stood, and
+    a learner that stopped 2 m past the line waited there for the rest of the route)."""
+    planner = ExpertPlanner()
+    assert planner._stop_at(0.0, 8.0, onset=0.0) == np.inf  # free: the IDM moves it off
+    assert planner._stop_at(3.0, 8.0, onset=0.0) < 0.0  # moving: brakes to stop at the point
+    assert planner._stop_at(0.0, planner.stop_margin - 0.1, onset=0.0) < 0.0  # at it: stays

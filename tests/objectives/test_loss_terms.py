@@ -200,12 +200,15 @@ def test_weighted_speed_loss_is_the_weighted_mean_and_ones_change_nothing():
     torch.testing.assert_close(speed_loss(logits, target, weight=w), (w * each).sum() / w.sum())
 
 
-def test_braking_weights_mark_the_frames_whose_label_slows_down():
-    from dell_rl.objectives.driving import BRAKE_LABEL_MS, braking_weights
+def test_speed_change_weights_mark_the_braking_and_the_start_frames():
+    from dell_rl.objectives.driving import BRAKE_LABEL_MS, START_LABEL_MS, speed_change_weights
 
-    ego = torch.tensor([8.0, 8.0, 8.0, 0.0])
-    target = torch.tensor([8.0 - BRAKE_LABEL_MS - 0.1, 8.0 - BRAKE_LABEL_MS + 0.1, 10.0, 0.0])
-    assert braking_weights(target[:, None], ego, 3.0).tolist() == [4.0, 1.0, 1.0, 1.0]
+    ego = torch.tensor([8.0, 8.0, 8.0, 0.0, 0.0, 0.0, 2.0])
+    target = torch.tensor([8.0 - BRAKE_LABEL_MS - 0.1, 8.0 - BRAKE_LABEL_MS + 0.1, 10.0, 0.0,
+                           START_LABEL_MS, START_LABEL_MS - 0.1, 4.0])
+    assert speed_change_weights(target[:, None], ego, 3.0).tolist() == [4.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+    # standing and told to go: the start weight; rolling at 2 m/s and told to speed up: not a start
+    assert speed_change_weights(target, ego, 3.0, 2.0).tolist() == [4.0, 1.0, 1.0, 1.0, 3.0, 1.0, 1.0]
 
 
 def test_spread_target_temperature_softens_the_kl_target():

@@ -118,10 +118,13 @@ def test_aux_coef_zero_trains_the_plan_without_the_aux_heads():
 
 
 def test_brake_weight_reaches_the_loss():
-    cfg = TrainConfig(batch_size=8, epochs=1, logger="none", threads=1, brake_weight=4.0)
-    assert LifelongTrainer(model(), Strategy(), cfg, progress=False).loss.brake_weight == 4.0
+    cfg = TrainConfig(batch_size=8, epochs=1, logger="none", threads=1, brake_weight=4.0, start_weight=2.0)
+    loss = LifelongTrainer(model(), Strategy(), cfg, progress=False).loss
+    assert (loss.brake_weight, loss.start_weight) == (4.0, 2.0)
     with pytest.raises(ValueError, match="train.brake_weight"):
         TrainConfig(brake_weight=-1.0)
+    with pytest.raises(ValueError, match="train.start_weight"):
+        TrainConfig(start_weight=-1.0)
 
 
 @pytest.mark.parametrize("arch", ["baseline", "dell"])
