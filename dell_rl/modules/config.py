@@ -62,6 +62,9 @@ class ModelConfig:
             the queries at the object list's precision instead of through an 8 m BEV cell.
         speed_head: ``"absolute"`` (bins are target speeds, TransFuser++) or ``"relative"``
             (bins are changes of the ego speed; :class:`~dell_rl.modules.SpeedHead`).
+        speed_hold: below 1 m/s the relative speed head stands unless more than half its
+            probability speeds up, instead of driving the probability-weighted speed
+            (:class:`~dell_rl.modules.SpeedHead` ``hold``); needs ``speed_head: relative``.
         ego_speed_input: the ego's own speed reaches the network as an input (``obs/ego``'s
             ``speed``). False hides it (the relative head still decodes with it): a network
             that sees its speed learns "keep the current speed" from the many cruising frames
@@ -120,6 +123,7 @@ class ModelConfig:
     fusion_scales: int = 2
     decoder_objects: bool = False
     speed_head: str = "absolute"
+    speed_hold: bool = False
     ego_speed_input: bool = True
     ego_kinematics: bool = False
     waypoint_modes: int = 1
@@ -171,6 +175,8 @@ class ModelConfig:
             raise ValueError(f"model.target_temperature must be 'fixed' or 'spread', got {self.target_temperature!r}")
         if self.speed_head not in ("absolute", "relative"):
             raise ValueError(f"model.speed_head must be 'absolute' or 'relative', got {self.speed_head!r}")
+        if self.speed_hold and self.speed_head != "relative":
+            raise ValueError("model.speed_hold needs model.speed_head: relative (it decides on speed changes)")
         if self.fusion_scales not in (1, 2):
             raise ValueError(f"model.fusion_scales must be 1 or 2, got {self.fusion_scales!r}")
         if len(self.bev_channels) != 3 or len(self.bev_blocks) != 3:

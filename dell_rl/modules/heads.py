@@ -34,7 +34,7 @@ from torch import nn
 
 from dell_rl.data import keys
 
-__all__ = ["ANCHOR_LENGTH_M", "MODE_SPACING_M", "WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed",
+__all__ = ["ANCHOR_LENGTH_M", "HOLD_BELOW_MS", "MODE_SPACING_M", "WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed",
            "lane_anchors", "select_path"]
 
 #: waypoint outputs are ``WAYPOINT_SCALE_M ×`` the linear readout (order-one activations)
@@ -114,6 +114,10 @@ def select_path(paths: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
     return paths[torch.arange(paths.shape[0], device=paths.device), idx]
 
 
+#: ego speed (m/s) below which a ``hold`` speed head stands still unless it is sure to move off
+HOLD_BELOW_MS = 1.0
+
+
 class SpeedHead(nn.Module):
     """``forward(token [B, D]) -> logits [B, S]`` over :attr:`bins`.
 
@@ -121,6 +125,11 @@ class SpeedHead(nn.Module):
         dim: token width.
         relative: bins are changes of the ego speed (``keys.SPEED_CHANGE_BINS``) instead of
             target speeds (``keys.TARGET_SPEED_CLASSES``).
+        hold: (relative bins only) below :data:`HOLD_BELOW_MS` the head decides before it
+            averages: if the bins that do not speed up (change <= 0) hold more than half the
+            probability, the target is 0 (stand), otherwise the probability-weighted speed.
+            Waiting at a give-way line and moving off are two modes; their average is a creep
+            of 0.5-1.5 m/s that rolls the ego over the line into the priority traffic.
 
     Example:
         >>> head = SpeedHead(32, relative=True)
@@ -129,11 +138,19 @@ class SpeedHead(nn.Module):
         ([6.0], [0.0])
         >>> head.encode(torch.tensor([6.0]), torch.tensor([10.0])).tolist()
         [-4.0]
+        >>> held = SpeedHead(32, relative=True, hold=True)  # 60 % "stay", 40 % "+1 m/s"
+        >>> split = torch.full((1, len(keys.SPEED_CHANGE_BINS)), -1e9)
+        >>> split[0, 7], split[0, 10] = torch.tensor(0.6).log(), torch.tensor(0.4).log()
+        >>> [round(x, 2) for x in head.decode(split, torch.tensor([0.2])).tolist()], held.decode(split, torch.tensor([0.2])).tolist()
+        ([0.6], [0.0])
     """
 
-    def __init__(self, dim: int, relative: bool = False) -> None:
+    def __init__(self, dim: int, relative: bool = False, hold: bool = False) -> None:
         super().__init__()
+        if hold and not relative:
+            raise ValueError("SpeedHead(hold=True) needs relative bins (model.speed_head: relative)")
         self.relative = bool(relative)
+        self.hold = bool(hold)
         bins = keys.SPEED_CHANGE_BINS if self.relative else keys.TARGET_SPEED_CLASSES
         self.register_buffer("bins", torch.as_tensor(bins, dtype=torch.float32), persistent=False)
         self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, len(bins)))
@@ -143,8 +160,17 @@ class SpeedHead(nn.Module):
 
     def decode(self, logits: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
         """Target speed (m/s, >= 0) of logits ``[..., S]`` at ego speeds ``[...]``."""
-        value = (logits.softmax(-1) * self.bins.to(logits.dtype)).sum(-1)
-        return (value + ego_speed.to(value.dtype)).clamp(min=0.0) if self.relative else value
+        probs = logits.softmax(-1)
+        bins = self.bins.to(logits.dtype)
+        value = (probs * bins).sum(-1)
+        if not self.relative:
+            return value
+        ego_speed = ego_speed.to(value.dtype).reshape(value.shape)
+        target = (value + ego_speed).clamp(min=0.0)
+        if self.hold:
+            stays = probs[..., bins <= 0.0].sum(-1) > 0.5
+            target = torch.where(stays & (ego_speed < HOLD_BELOW_MS), torch.zeros_like(target), target)
+        return target
 
     def encode(self, target_speed: torch.Tensor, ego_speed: torch.Tensor) -> torch.Tensor:
         """The label in bin units: the target speed, or its difference to the ego speed."""

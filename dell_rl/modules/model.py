@@ -95,7 +95,7 @@ class BaselineModel(TensorDictModuleBase):
         self.aux_heads = AuxiliaryHeads(cfg, self.spec)
         self.scene_decoder = SceneDecoder(cfg)
         self.waypoint_head = WaypointHead(cfg.dim, cfg.waypoint_modes)
-        self.speed_head = SpeedHead(cfg.dim, relative=cfg.speed_head == "relative")
+        self.speed_head = SpeedHead(cfg.dim, relative=cfg.speed_head == "relative", hold=cfg.speed_hold)
         #: compute the auxiliary heads (turn off for driving: the plan does not need them)
         self.compute_aux = True
         self.out_keys = self._out_keys()

@@ -206,3 +206,23 @@ def test_planner_without_anchor_attention_scores_each_anchor_on_its_own():
     assert not torch.allclose(a, b)
     model = DeLLModel(CFG.replace(planner_anchor_attention=False))
     assert all(layer.self_attn is None for layer in model.trajectory_decoder.layers)
+
+
+def test_speed_hold_stands_on_a_split_decision_and_needs_relative_bins():
+    from dell_rl.modules import ModelConfig
+    from dell_rl.modules.heads import HOLD_BELOW_MS, SpeedHead
+
+    bins = torch.as_tensor(keys.SPEED_CHANGE_BINS)
+    logits = torch.full((3, len(bins)), -1e9)
+    stay, up = int((bins == 0.0).nonzero()), int((bins == 1.0).nonzero())
+    logits[:, stay], logits[:, up] = torch.tensor(0.6).log(), torch.tensor(0.4).log()
+    logits[2, stay], logits[2, up] = torch.tensor(0.4).log(), torch.tensor(0.6).log()  # sure enough to go
+    ego = torch.tensor([0.0, HOLD_BELOW_MS + 0.5, 0.0])
+    plain, held = SpeedHead(8, relative=True), SpeedHead(8, relative=True, hold=True)
+    torch.testing.assert_close(plain.decode(logits, ego), ego + torch.tensor([0.4, 0.4, 0.6]))
+    # standing and split 60/40: stand; rolling above the hold speed, or 60 % go: the average
+    torch.testing.assert_close(held.decode(logits, ego), torch.tensor([0.0, ego[1] + 0.4, 0.6]))
+    with pytest.raises(ValueError, match="speed_hold needs model.speed_head: relative"):
+        ModelConfig(speed_hold=True)
+    with pytest.raises(ValueError, match="relative bins"):
+        SpeedHead(8, hold=True)
