@@ -31,6 +31,8 @@ import pickle
 import queue
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 
 import torch
@@ -295,20 +297,34 @@ def _evaluate_in_workers(policy, env_config, make_env, envs, workers, jobs, done
     results = ctx.Queue()
     indexed = [(*job, i) for i, job in enumerate(jobs)]
     shares = [indexed[w::workers] for w in range(workers)]
-    with _single_threaded_children():
-        pool = ctx.Pool(workers, initializer=_init_worker, initargs=(payload, results))
+    # an executor, not a Pool: a worker that dies (killed, out of memory, a script without the
+    # ``if __name__ == "__main__":`` guard re-running itself in the spawned child) breaks the
+    # executor and raises here; a Pool respawned it and the evaluation waited forever
+    with _single_threaded_children():  # spawn happens at submit: inside, so the children see it
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(payload, results))
+        futures = [pool.submit(_run_jobs, share) for share in shares]
     with pool:
-        finished = pool.map_async(_run_jobs, shares, chunksize=1)
         received = 0
         while received < len(jobs):
             try:
                 i, record = results.get(timeout=0.2)
             except queue.Empty:
-                if finished.ready():
-                    finished.get()  # re-raises a worker's error
+                if all(f.done() for f in futures) or any(f.done() and f.exception() for f in futures):
+                    try:
+                        for f in futures:
+                            if f.done():
+                                f.result()  # re-raises a worker's error
+                    except BrokenProcessPool as err:
+                        raise RuntimeError(
+                            "an evaluation worker process died (killed, out of memory, or a script "
+                            "that starts the evaluation without an `if __name__ == \"__main__\":` "
+                            "guard, which spawned workers re-run); run with workers=1 to see the "
+                            "error in this process"
+                        ) from err
                     if results.empty():
                         raise RuntimeError("an evaluation worker ended without sending all its routes") from None
                 continue
             done(i, record)
             received += 1
-        finished.get()
+        for f in futures:
+            f.result()

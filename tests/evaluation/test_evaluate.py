@@ -111,3 +111,10 @@ def test_expert_plan_drives_a_real_env():
     result = evaluate(ExpertPlanPolicy(), ["Merge"], 1, seed=0, workers=1, progress=False)
     (r,) = result.records
     assert r.steps > 0 and r.route_completion > 0.0
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang():
+    from tiny_env import make_dying_env
+
+    with pytest.raises(RuntimeError, match="evaluation worker process died.*workers=1"):
+        evaluate("expert", ["Merge"], 2, seed=0, workers=2, progress=False, make_env=make_dying_env)

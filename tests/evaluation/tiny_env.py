@@ -47,3 +47,10 @@ class TinyEnv(gym.Env):
 def make_tiny_env(ability, env_config=None):
     """An env factory for ``evaluate(make_env=...)``."""
     return TinyEnv()
+
+
+def make_dying_env(ability, env_config=None):
+    """An env factory whose worker process dies on the spot (as a killed or OOM worker does)."""
+    import os
+
+    os._exit(3)
