@@ -569,7 +569,8 @@ def _benchmark_command(p: argparse.ArgumentParser) -> Runner:
 
     def run(args: argparse.Namespace) -> int:
         from dell_rl.study.benchmark import run_benchmark
-        from dell_rl.study.report import comparison_notes, comparison_table, load_results
+        from dell_rl.study.report import comparison_notes, comparison_table
+        from dell_rl.study.results import load_results
 
         cfg = _study_config(args)
         out = args.out or Path("runs") / f"benchmark-{cfg.name}"
@@ -666,11 +667,10 @@ def _report_command(p: argparse.ArgumentParser) -> Runner:
         from dell_rl.study.report import (
             comparison_notes,
             comparison_table,
-            find_runs,
-            load_results,
             machine_description,
             write_report,
         )
+        from dell_rl.study.results import find_runs, load_results
 
         dirs = []
         for r in args.runs:

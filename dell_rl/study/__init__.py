@@ -6,6 +6,8 @@
 * :func:`run_benchmark` — strategies × seeds, resumable, one report (``dell benchmark``);
 * :func:`write_report` — ``report.md`` and plots from run directories (``dell report``);
   :func:`comparison_table` and :func:`comparison_notes` — the terminal's table and the notes under it;
+* :func:`load_results` / :func:`find_runs` — a run directory's ``results.json``, and every one
+  below a folder (:mod:`dell_rl.study.results`, with the schema);
 * :class:`StudyConfig` / :func:`load_config` — the typed study config (``configs/<name>.yaml``).
 """
 
@@ -15,11 +17,10 @@ from dell_rl.study.protocol import RESULTS_FILE, open_tasks, recorded_run, run_l
 from dell_rl.study.report import (
     comparison_notes,
     comparison_table,
-    find_runs,
-    load_results,
     machine_description,
     write_report,
 )
+from dell_rl.study.results import find_runs, load_results
 from dell_rl.study.statistics import format_mean_ci, mean_ci
 
 __all__ = [

@@ -13,7 +13,7 @@
 
 Run directory (``RUN_DIR``)::
 
-    results.json              the run's results (schema in the README and dell_rl.study.report)
+    results.json              the run's results (schema in the README and dell_rl.study.results)
     report.md, plots/         the run's own report: tables, SR heatmap, per-stage curves and,
                               for DeLL, K_f / K_t, the t-SNE of the FKS samples, the anchors
     checkpoint.pt             the latest checkpoint (resume with resume=True / --resume)
@@ -51,8 +51,8 @@ from dell_rl.lifelong import Strategy, lifelong_metrics, make_strategy, summary
 from dell_rl.modules import BaselineModel, DeLLModel, make_model
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.probes import PlanProbes
-from dell_rl.study.report import RESULTS_FILE as REPORT_RESULTS_FILE
 from dell_rl.study.report import machine_description, write_report
+from dell_rl.study.results import RESULTS_FILE
 from dell_rl.trainers import (
     CHECKPOINT_FILE,
     CheckpointError,
@@ -69,7 +69,6 @@ __all__ = ["REPORT_FILE", "RESULTS_FILE", "model_for", "open_tasks", "recorded_r
 
 logger = logging.getLogger(__name__)
 
-RESULTS_FILE = REPORT_RESULTS_FILE
 #: the run's own report (its plots go to plots/ beside it)
 REPORT_FILE = "report.md"
 

@@ -7,7 +7,7 @@ from kill_helpers import dell, dell_killed, strip_timings
 
 from dell_rl.cli import main
 from dell_rl.study.benchmark import run_benchmark, run_dirs
-from dell_rl.study.report import find_runs, load_results
+from dell_rl.study.results import find_runs, load_results
 
 _TIMES = ("Time", "Train time (s)")
 
