@@ -16,9 +16,10 @@ Example:
     >>> from tensordict import TensorDict
     >>> from tensordict.nn import TensorDictModule
     >>> from dell_rl.collectors.dagger import BetaMixture, ConstantAction
+    >>> from dell_rl.data.keys import EGO_FEATURES
     >>> learner = TensorDictModule(ConstantAction([0.5, 0.0]), in_keys=[("obs", "ego")], out_keys=["action"])
     >>> mix = BetaMixture(learner, beta=0.0)
-    >>> td = TensorDict({("obs", "ego"): torch.zeros(24), ("expert", "action"): torch.tensor([-2.0, 0.1]),
+    >>> td = TensorDict({("obs", "ego"): torch.zeros(len(EGO_FEATURES)), ("expert", "action"): torch.tensor([-2.0, 0.1]),
     ...                  "episode": torch.tensor(0), "step": torch.tensor(3)}, [])
     >>> out = mix(td)
     >>> out["action"].tolist(), int(out["source"])

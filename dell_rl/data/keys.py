@@ -363,12 +363,12 @@ def check_frames(name: str, values: np.ndarray) -> None:
             adds where it came from.
 
     Example:
-        >>> check_frames("obs/ego", np.zeros((2, 24)))
+        >>> check_frames("obs/ego", np.zeros((2, len(EGO_FEATURES))))
         >>> check_frames("obs/ego", np.array([["a"] * 12]))
         Traceback (most recent call last):
         ...
         ValueError: obs/ego holds <U1 values; it must be numeric (stored as float32)
-        >>> check_frames("obs/ego", np.array([[0.0] * 24, [np.nan] * 24]))
+        >>> check_frames("obs/ego", np.array([[0.0] * len(EGO_FEATURES), [np.nan] * len(EGO_FEATURES)]))
         Traceback (most recent call last):
         ...
         ValueError: obs/ego holds NaN or inf (first at step 1); every float of a frame must be finite

@@ -27,11 +27,12 @@ into a task storage, identical in keys, shapes, dtypes and values.
 Example:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
+    >>> from dell_rl.data.keys import EGO_FEATURES
     >>> from dell_rl.data.storage import TaskStorage
     >>> from dell_rl.data.mcap_io import export_mcap, import_mcap
     >>> tmp = tempfile.mkdtemp()
     >>> st = TaskStorage.create(tmp + "/Merge", "Merge", capacity=10)
-    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, 24)}, "expert": {"waypoints": torch.rand(4, 10, 2)},
+    >>> st.append(TensorDict({"obs": {"ego": torch.rand(4, len(EGO_FEATURES))}, "expert": {"waypoints": torch.rand(4, 10, 2)},
     ...                       "episode": torch.full((4,), 3), "step": torch.arange(4)}, [4]), episodes=[(3, 99, 4)])
     >>> files = export_mcap(tmp + "/Merge", tmp + "/mcap")
     >>> back = import_mcap(tmp + "/mcap", tmp + "/again/Merge")

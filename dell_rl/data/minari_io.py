@@ -67,6 +67,7 @@ Reading and writing need ``h5py`` only; ``pip install 'dell-rl[minari]'`` also i
 
 Example (an episode of ``T = 3`` steps, written with h5py the way Minari does):
     >>> import tempfile, h5py, numpy as np
+    >>> from dell_rl.data.keys import EGO_FEATURES
     >>> from dell_rl.data.minari_io import export_minari, import_minari
     >>> root = tempfile.mkdtemp()
     >>> T = 3
@@ -74,7 +75,7 @@ Example (an episode of ``T = 3`` steps, written with h5py the way Minari does):
     ...     ep = f.create_group("episode_0")
     ...     ep["observations/bev"] = np.zeros((T + 1, 7, 16, 16), np.float32)
     ...     ep["observations/objects"] = np.zeros((T + 1, 4, 10), np.float32)
-    ...     ep["observations/ego"] = np.zeros((T + 1, 24), np.float32)
+    ...     ep["observations/ego"] = np.zeros((T + 1, len(EGO_FEATURES)), np.float32)
     ...     ep["actions"] = np.zeros((T, 2), np.float32)
     ...     ep["rewards"] = np.ones(T)
     ...     ep["terminations"] = np.array([False, False, True])

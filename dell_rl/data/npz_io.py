@@ -20,11 +20,12 @@ must be the same in every file. ``task``, ``episode`` (file order), ``step`` and
 
 Example:
     >>> import tempfile, numpy as np
+    >>> from dell_rl.data.keys import EGO_FEATURES
     >>> from dell_rl.data.npz_io import import_npz
     >>> d = tempfile.mkdtemp()
     >>> T = 5
     >>> np.savez(d + "/ep0.npz", **{"obs/bev": np.zeros((T, 7, 64, 64), np.float32),
-    ...     "obs/objects": np.zeros((T, 16, 10), np.float32), "obs/ego": np.zeros((T, 24), np.float32),
+    ...     "obs/objects": np.zeros((T, 16, 10), np.float32), "obs/ego": np.zeros((T, len(EGO_FEATURES)), np.float32),
     ...     "expert/waypoints": np.zeros((T, 10, 2), np.float32),
     ...     "expert/target_speed": np.full(T, 7.5, np.float32)})
     >>> st = import_npz(d, d + "/storage/Merge", "Merge")

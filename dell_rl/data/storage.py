@@ -25,10 +25,11 @@ committed rows of float columns are finite, and that the episode ids in the rows
 Example:
     >>> import tempfile, torch
     >>> from tensordict import TensorDict
+    >>> from dell_rl.data.keys import EGO_FEATURES
     >>> from dell_rl.data.storage import TaskStorage
     >>> root = tempfile.mkdtemp() + "/Merge"
     >>> st = TaskStorage.create(root, "Merge", capacity=100)
-    >>> ep = TensorDict({"obs": {"ego": torch.zeros(5, 24)}, "episode": torch.full((5,), 7),
+    >>> ep = TensorDict({"obs": {"ego": torch.zeros(5, len(EGO_FEATURES))}, "episode": torch.full((5,), 7),
     ...                  "step": torch.arange(5)}, [5])
     >>> st.append(ep, episodes=[(7, 123, 5)])
     >>> st = TaskStorage.open(root)

@@ -33,7 +33,7 @@ Example:
     >>> s.before_task(ctx)
     >>> batch = TensorDict({keys.OBS_BEV: torch.rand(2, 7, 64, 64),
     ...                     keys.OBS_OBJECTS: torch.zeros(2, 16, 10),
-    ...                     keys.OBS_EGO: torch.zeros(2, 24)}, [2])
+    ...                     keys.OBS_EGO: torch.zeros(2, len(keys.EGO_FEATURES))}, [2])
     >>> s.penalty(ctx, batch, None)["loss_lwf"].item() < 1e-5  # student == teacher
     True
 """

@@ -33,7 +33,7 @@ Example:
     >>> model.trajectory_space.set_anchors(torch.randn(5, 10, 2))
     >>> td = TensorDict({keys.OBS_BEV: torch.rand(3, 7, 64, 64),
     ...                  keys.OBS_OBJECTS: torch.zeros(3, 16, 10),
-    ...                  keys.OBS_EGO: torch.zeros(3, 24)}, batch_size=[3])
+    ...                  keys.OBS_EGO: torch.zeros(3, len(keys.EGO_FEATURES))}, batch_size=[3])
     >>> out = model(td)
     >>> out[keys.MODEL_WAYPOINTS].shape, out[keys.MODEL_ANCHOR_LOGITS].shape
     (torch.Size([3, 10, 2]), torch.Size([3, 32]))

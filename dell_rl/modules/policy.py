@@ -14,7 +14,7 @@ Example:
     >>> from dell_rl.modules import BaselineModel, DrivingPolicy, ModelConfig
     >>> policy = DrivingPolicy(BaselineModel(ModelConfig.from_size("tiny")))
     >>> td = TensorDict({keys.OBS_BEV: torch.rand(7, 64, 64), keys.OBS_OBJECTS: torch.zeros(16, 10),
-    ...                  keys.OBS_EGO: torch.zeros(24)}, batch_size=[])
+    ...                  keys.OBS_EGO: torch.zeros(len(keys.EGO_FEATURES))}, batch_size=[])
     >>> out = policy(td)
     >>> out[keys.ACTION].shape, out[keys.MODEL_WAYPOINTS].shape
     (torch.Size([2]), torch.Size([10, 2]))

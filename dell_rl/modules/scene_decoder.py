@@ -15,9 +15,10 @@ masked).
 
 Example:
     >>> import torch
+    >>> from dell_rl.data.keys import EGO_FEATURES
     >>> from dell_rl.modules import ModelConfig, SceneDecoder
     >>> cfg = ModelConfig.from_size("tiny")
-    >>> SceneDecoder(cfg)(torch.rand(2, 32, 8, 8), torch.zeros(2, 24)).shape
+    >>> SceneDecoder(cfg)(torch.rand(2, 32, 8, 8), torch.zeros(2, len(EGO_FEATURES))).shape
     torch.Size([2, 11, 32])
 """
 

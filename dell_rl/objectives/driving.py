@@ -271,7 +271,7 @@ class BaselineLoss(_DrivingLoss):
         >>> b = 2
         >>> data = TensorDict({
         ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
-        ...     keys.OBS_EGO: torch.zeros(b, 24), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
+        ...     keys.OBS_EGO: torch.zeros(b, len(keys.EGO_FEATURES)), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
         ...     keys.EXPERT_TARGET_SPEED: torch.full((b,), 7.5),
         ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
         ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),
@@ -307,7 +307,7 @@ class DeLLLoss(_DrivingLoss):
         >>> b = 2
         >>> data = TensorDict({
         ...     keys.OBS_BEV: torch.rand(b, 7, 64, 64), keys.OBS_OBJECTS: torch.zeros(b, 16, 10),
-        ...     keys.OBS_EGO: torch.zeros(b, 24), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
+        ...     keys.OBS_EGO: torch.zeros(b, len(keys.EGO_FEATURES)), keys.EXPERT_WAYPOINTS: torch.zeros(b, 10, 2),
         ...     keys.EXPERT_TARGET_SPEED: torch.full((b, 1), 7.5),
         ...     keys.AUX_BEV_SEMANTIC: torch.zeros(b, 32, 32, dtype=torch.long),
         ...     keys.AUX_BOXES: torch.zeros(b, 16, 7),

@@ -422,8 +422,8 @@ class PrefetchedBatches:
         >>> from tensordict import TensorDict
         >>> data = TensorDict({"x": torch.arange(10), "y": torch.zeros(10)}, [10])
         >>> batches = PrefetchedBatches(data, [torch.tensor([3, 1]), torch.tensor([0])], ["x"])
-        >>> [b["x"].tolist() for b in batches], list(b.keys())
-        ([[3, 1], [0]], ['x'])
+        >>> [(b["x"].tolist(), list(b.keys())) for b in batches]
+        [([3, 1], ['x']), ([0], ['x'])]
     """
 
     def __init__(self, data, indices: list[torch.Tensor], keys: list, depth: int = 2) -> None:

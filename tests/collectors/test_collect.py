@@ -1,7 +1,5 @@
 """Collection: the TorchRL env factory, collect_task into task storages, resume, a killed run."""
 
-import doctest
-import importlib
 import json
 import pickle
 import signal
@@ -200,10 +198,3 @@ class TestCli:
 
         a = build_parser().parse_args(["collect", "--all", "--scale", "0.1", "--out", "d"])
         assert a.all and a.scale == 0.1 and a.workers == 1 and not a.resume
-
-
-@pytest.mark.parametrize("name", ["dell_rl.collectors.env_factory", "dell_rl.collectors.collect",
-                                  "dell_rl.data.storage"])
-def test_doctests(name):
-    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
-    assert result.failed == 0

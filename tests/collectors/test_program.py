@@ -1,6 +1,5 @@
 """The one override syntax (``--set KEY=VALUE``) of the collectors/ programs and ``dell``."""
 
-import doctest
 import subprocess
 import sys
 from pathlib import Path
@@ -8,9 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dell_rl.collectors import program
 from dell_rl.collectors.program import program_config
-from dell_rl.data import overrides
 from dell_rl.data.overrides import apply_overrides
 from dell_rl.study.config import StudyConfig
 
@@ -74,9 +71,3 @@ def test_the_programs_refuse_a_bad_override_before_any_work(name, tmp_path):
                           text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 2, done.stderr[-2000:]
     assert "--set 'nope=1': write KEY=VALUE" in done.stderr
-
-
-@pytest.mark.parametrize("module", [overrides, program])
-def test_doctests(module):
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted and not result.failed

@@ -1,7 +1,6 @@
 """Task storage ⇄ MCAP: exact round trip on a real collected storage, the Foxglove channels decoded
 with the official protobuf decoder (mcap-protobuf-support) and checked against the storage, errors."""
 
-import doctest
 import io
 import json
 import math
@@ -15,7 +14,7 @@ from storage_frames import assert_identical
 from tensordict import TensorDict
 
 from dell_rl.collectors import collect_task
-from dell_rl.data import keys, mcap_io
+from dell_rl.data import keys
 from dell_rl.data.mcap_io import FRAME_TOPIC, export_mcap, import_mcap
 from dell_rl.data.storage import StorageError, TaskStorage
 
@@ -141,8 +140,3 @@ class TestErrors:
     def test_bad_per(self, storage, tmp_path):
         with pytest.raises(ValueError, match="per must be"):
             export_mcap(storage.root, tmp_path, per="frame")
-
-
-def test_doctests():
-    result = doctest.testmod(mcap_io, optionflags=doctest.ELLIPSIS)
-    assert result.attempted and not result.failed

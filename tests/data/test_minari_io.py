@@ -1,6 +1,5 @@
 """Task storage ⇄ Minari layout: exact round trip, hand-written Minari files, key_map, errors, CLI."""
 
-import doctest
 import json
 import sys
 import warnings
@@ -537,8 +536,3 @@ class TestCli:
         assert main(["data", "export-minari", str(tmp_path / "none"), str(tmp_path / "m")]) == 2
         assert "no task storage" in capsys.readouterr().err
         assert not (tmp_path / "a").exists() or leftovers(tmp_path / "a") == []
-
-
-def test_doctests():
-    result = doctest.testmod(minari_io, optionflags=doctest.ELLIPSIS)
-    assert result.attempted and not result.failed

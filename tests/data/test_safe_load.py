@@ -1,6 +1,5 @@
 """Opening a file runs no code: torch.save files, NPZ episodes, MCAP frames, task storages."""
 
-import doctest
 import json
 import pickle
 import shutil
@@ -13,7 +12,7 @@ from crafted_files import WritesAFile, npz_bytes
 from storage_frames import contract_storage
 from tensordict import NonTensorData, TensorDict
 
-from dell_rl.data import atomic, keys, mcap_io, npz_io, safe_load, sections
+from dell_rl.data import mcap_io
 from dell_rl.data.mcap_io import export_mcap, import_mcap
 from dell_rl.data.npz_io import export_npz, import_npz
 from dell_rl.data.safe_load import UnreadableFileError, UnsafeFileError, check_plain, load_tensors
@@ -89,9 +88,3 @@ def test_npz_export_import_still_round_trips(tmp_path):
     export_npz(st.root, tmp_path / "npz")
     back = import_npz(tmp_path / "npz", tmp_path / "st" / "Merge", "Merge")
     assert torch.equal(back[:]["obs", "ego"], st[:]["obs", "ego"])
-
-
-@pytest.mark.parametrize("module", [safe_load, npz_io, mcap_io, atomic, keys, sections])
-def test_doctests(module):
-    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
-    assert result.attempted and not result.failed

@@ -1,6 +1,5 @@
 """The lifelong metrics (paper §4.1) on hand-computed matrices and on the paper's Table 1 rows."""
 
-import doctest
 import json
 import math
 
@@ -34,10 +33,6 @@ def task_ordered(rows):
     """Table 1 rows with their columns reordered to the task order (so the diagonal = just learned)."""
     idx = [TABLE_COLUMNS.index(a) for a in TASK_ORDER]
     return [[row[k] for k in idx] for row in rows]
-
-
-def test_doctests():
-    assert doctest.testmod(metrics_module, optionflags=doctest.ELLIPSIS).failed == 0
 
 
 def test_two_by_two_by_hand():

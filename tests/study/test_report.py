@@ -1,6 +1,5 @@
 """The study report: loading runs, Student-t intervals, tables and plots from hand-made runs."""
 
-import doctest
 import json
 import math
 import re
@@ -8,8 +7,6 @@ import re
 import numpy as np
 import pytest
 
-import dell_rl.study.report as report_module
-import dell_rl.study.statistics as statistics_module
 from dell_rl.lifelong.metrics import lifelong_metrics, summary
 from dell_rl.study import comparison_table, find_runs, load_results, mean_ci, write_report
 from dell_rl.study.report import comparison_notes
@@ -79,11 +76,6 @@ def study(tmp_path):
     write_run(tmp_path, "joint-s0", fake_results("joint", 0, 10.0, joint=True))
     write_run(tmp_path, "dell-no-etd-s0", fake_results("dell-no-etd", 0, 1.0, ks=True))
     return tmp_path
-
-
-@pytest.mark.parametrize("module", [report_module, statistics_module])
-def test_doctests(module):
-    assert doctest.testmod(module, optionflags=doctest.ELLIPSIS).failed == 0
 
 
 def test_mean_ci_known_values():

@@ -1,7 +1,6 @@
 """Checkpoints: read without running code, older ones refused with the way on, a full disk keeps
 the previous one."""
 
-import doctest
 import pickle
 import random
 import subprocess
@@ -14,7 +13,6 @@ from crafted_files import WritesAFile
 
 from dell_rl.cli import main
 from dell_rl.study.run_policy import load_run
-from dell_rl.trainers import checkpoint
 from dell_rl.trainers.checkpoint import (
     CHECKPOINT_FILE,
     CheckpointError,
@@ -115,8 +113,3 @@ def test_a_full_disk_while_saving_keeps_the_previous_checkpoint(tmp_path):
            "unchanged: free disk space" in out.stdout
     assert "step 1" in out.stdout
     assert sorted(p.name for p in tmp_path.iterdir()) == [CHECKPOINT_FILE]  # no temporary file left
-
-
-def test_doctests():
-    result = doctest.testmod(checkpoint, optionflags=doctest.ELLIPSIS)
-    assert result.attempted and not result.failed
