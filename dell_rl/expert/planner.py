@@ -54,6 +54,15 @@ from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
 
 ARC = WAYPOINT_SPACING * np.arange(1, NUM_WAYPOINTS + 1)
 
+# A pass via the oncoming lane (ExpertPlanner._pass_fits):
+#: braking (m/s²) with which the ego could still drop back behind the vehicle it is passing
+PASS_ABORT_DECEL = 5.0
+#: m/s the ego passes faster than the vehicle it passes, at least
+PASS_SPEED_MARGIN = 5.0
+#: m left between the ego and an oncoming vehicle / a standing obstacle when the pass ends
+ONCOMING_CLEARANCE = 5.0
+STANDING_CLEARANCE = 10.0
+
 
 @dataclass
 class ExpertPlan:
@@ -481,9 +490,9 @@ class ExpertPlanner:
         if leader is None:
             return True
         gap, v_slow, k = leader
-        if started and gap < max(0.0, v - v_slow) ** 2 / (2.0 * 5.0) + 3.0:
+        if started and gap < max(0.0, v - v_slow) ** 2 / (2.0 * PASS_ABORT_DECEL) + 3.0:
             return True  # too close to fall back behind it any more: committed, complete the pass
-        v_pass = max(self._desired_speed(world), v_slow + 5.0)
+        v_pass = max(self._desired_speed(world), v_slow + PASS_SPEED_MARGIN)
         rel_needed = gap + world.agents[k].LENGTH + own.ego_length + 12.0  # get fully past, with room to return
         t, travelled, rel, vel = 0.0, 0.0, 0.0, v
         while rel < rel_needed and t < 30.0:
@@ -491,17 +500,19 @@ class ExpertPlanner:
             travelled += vel * 0.1
             rel += (vel - v_slow) * 0.1
             t += 0.1
-        # oncoming agents: moving against the ego's direction in the oncoming lane, ahead of it
-        on = (np.abs(opposing.lat) < LANE_CAPTURE) & (opposing.s > opposing.s_ego - 5.0) & (opposing.along < 0.5)
+        # oncoming agents: moving against the ego's direction in the oncoming lane, ahead of it or
+        # not yet past it
+        on = ((np.abs(opposing.lat) < LANE_CAPTURE) & (opposing.s > opposing.s_ego - opposing.contact_distance())
+              & (opposing.along < 0.5))
         static = on & (np.abs(opposing.along) < 0.5)
         for j in np.nonzero(on)[0]:
             dist = opposing.s[j] - opposing.s_ego - opposing.contact_distance()[j]
             if static[j]:
-                if dist < travelled + 10.0:
+                if dist < travelled + STANDING_CLEARANCE:
                     return False
                 continue
             closing = -opposing.along[j]
-            if dist - closing * (t + self.pass_margin) < travelled + 5.0:
+            if dist - closing * (t + self.pass_margin) < travelled + ONCOMING_CLEARANCE:
                 return False
         return True
 
