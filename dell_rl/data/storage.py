@@ -514,6 +514,13 @@ def _refuse_constant(name: str):
     raise ValueError(f"it holds {name}, which is not a number")
 
 
+def _interrupted_record_write(path: Path) -> bool:
+    """``path`` is the temporary file of an :func:`~dell_rl.data.atomic.atomic_write` of one of
+    the storage's JSON records (``.meta.json.<random>.tmp``) that a kill cut short."""
+    return path.is_file() and path.suffix == ".tmp" and any(
+        path.name.startswith(f".{name}.") for name in ("meta.json", Path(_TORCHRL_META).name))
+
+
 def _check_files(sdir: Path, meta: dict) -> None:
     """Only memmap files and records below ``sdir`` (nothing that loading would unpickle);
     every memmap file of ``meta["keys"]`` exists with the size its shape needs and holds finite
@@ -521,6 +528,8 @@ def _check_files(sdir: Path, meta: dict) -> None:
     if not (sdir / "meta.json").is_file():
         raise StorageError(f"{sdir / 'meta.json'} is missing; the storage is corrupted: collect the task again")
     for path in sorted(sdir.rglob("*")):
+        if _interrupted_record_write(path):
+            continue  # a SIGKILL during atomic_write leaves it; nothing ever reads it
         if path.is_file() and path.suffix != ".memmap" and path.name != "meta.json" and path != sdir / _TORCHRL_META:
             raise StorageError(
                 f"{path} is not part of a dell-rl task storage (it holds only .memmap files and "

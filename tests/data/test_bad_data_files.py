@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from storage_frames import contract_storage
 
-from dell_rl.data import mcap_io
+from dell_rl.data import keys, mcap_io
 from dell_rl.data.mcap_io import export_mcap, import_mcap
 from dell_rl.data.minari_io import MAIN_FILE, export_minari, import_minari
 from dell_rl.data.npz_io import import_npz
@@ -53,13 +53,13 @@ def _bad_memmap(root, fault):
     record = root / STORAGE_DIR / "obs" / "meta.json"
     if fault in ("truncated", "empty"):
         _cut(ego, fault)
-        return ego, r"is truncated \(\d+ of 1440 bytes\)"
+        return ego, rf"is truncated \(\d+ of {15 * len(keys.EGO_FEATURES) * 4} bytes\)"
     if fault in ("wrong dtype", "wrong shape"):  # the file's own record disagrees with meta.json
         spec = json.loads(record.read_text())["ego"]
         spec.update(dtype="torch.float16") if fault == "wrong dtype" else spec.update(shape=[15, 6])
         _edit_json(record, ego=spec)
         return root / STORAGE_DIR, r"disagree with .*meta\.json \(obs/ego: stored .*listed"
-    data = np.memmap(ego, dtype=np.float32, mode="r+", shape=(15, 24))
+    data = np.memmap(ego, dtype=np.float32, mode="r+", shape=(15, len(keys.EGO_FEATURES)))
     data[7, 3] = np.inf
     data.flush()
     return ego, r"holds NaN or inf values \(first at row 7\)"

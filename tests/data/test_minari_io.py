@@ -19,6 +19,7 @@ from dell_rl.data.minari_io import MAIN_FILE, METADATA_FILE, export_minari, impo
 from dell_rl.data.npz_io import import_npz
 from dell_rl.data.storage import StorageError, TaskStorage
 
+E = len(keys.EGO_FEATURES)
 SMALL = {"observation": {"bev_size": 16, "max_objects": 4}}
 
 
@@ -52,7 +53,7 @@ def write_episode(f, i, t=4, seed=None, names=None, infos_len=None, skip=(), **o
     arrays = {
         "observations/bev": (np.arange(t + 1)[:, None, None, None] / 10 + np.zeros((7, 8, 8))).astype(np.float32),
         "observations/objects": np.arange((t + 1) * 4 * 10, dtype=np.float64).reshape(t + 1, 4, 10) + base,
-        "observations/ego": np.arange((t + 1) * 24, dtype=np.float32).reshape(t + 1, 24) + base,
+        "observations/ego": np.arange((t + 1) * E, dtype=np.float32).reshape(t + 1, E) + base,
         "actions": np.arange(t * 2, dtype=np.float32).reshape(t, 2),
         "rewards": np.linspace(0, 1, t),
         "terminations": np.arange(t) == t - 1,
@@ -113,7 +114,7 @@ class TestRoundTrip:
                 assert (g.attrs["id"], g.attrs["total_steps"], g.attrs["seed"]) == (i, t, storage.meta["seeds"][i])
                 assert (g["infos/episode"][:] == episode).all() and g["infos/episode"].shape == (t + 1,)
                 assert g["observations/bev"].shape == (t + 1, 7, 16, 16)
-                assert g["observations/ego"].shape == (t + 1, 24)
+                assert g["observations/ego"].shape == (t + 1, E)
                 np.testing.assert_array_equal(g["observations/ego"][:t], frames["obs", "ego"][start:end].numpy())
                 assert g["actions"].shape == (t, 2) and g["rewards"].shape == (t,)
                 assert g["terminations"].dtype == bool and g["truncations"].shape == (t,)
@@ -137,7 +138,7 @@ class TestRoundTrip:
         t = 5
         np.savez(tmp_path / "ep.npz", **{"obs/bev": np.random.rand(t, 7, 8, 8).astype(np.float32),
                                           "obs/objects": np.zeros((t, 4, 10), np.float32),
-                                          "obs/ego": np.zeros((t, 24), np.float32),
+                                          "obs/ego": np.zeros((t, E), np.float32),
                                           "expert/waypoints": np.zeros((t, 10, 2), np.float32),
                                           "expert/target_speed": np.arange(t, dtype=np.float32)})
         st = import_npz(tmp_path, tmp_path / "npz" / "GiveWay", "GiveWay")
@@ -190,7 +191,7 @@ class TestMinariPackage:
         ds = minari.load_dataset("dell-merge-v0")
         assert (ds.id, ds.total_episodes, ds.total_steps) == ("dell-merge-v0", 2, len(storage))
         assert ds.observation_space == spaces.Dict({
-            "bev": spaces.Box(0, 255, (7, 16, 16), np.uint8), "ego": spaces.Box(-np.inf, np.inf, (24,), np.float32),
+            "bev": spaces.Box(0, 255, (7, 16, 16), np.uint8), "ego": spaces.Box(-np.inf, np.inf, (E,), np.float32),
             "objects": spaces.Box(-np.inf, np.inf, (4, 10), np.float32)})
         assert ds.action_space == spaces.Box(np.array([-8.0, -0.7], np.float32), np.array([4.0, 0.7], np.float32))
         frames = storage[:]
@@ -416,7 +417,7 @@ class TestErrors:
         ("rewards", 5, r"'rewards' \(next/reward\) has 5 entries, expected 4 \(one per step\):"),
     ])
     def test_length_mismatch(self, tmp_path, path, length, match):
-        shape = {"infos/expert/waypoints": (10, 2), "observations/ego": (24,), "rewards": ()}[path]
+        shape = {"infos/expert/waypoints": (10, 2), "observations/ego": (E,), "rewards": ()}[path]
         ds = minari_dataset(tmp_path, episodes=((0, 4, None),), **{path: np.zeros((length, *shape), np.float32)})
         self.import_fails(ds, tmp_path, match)
 
@@ -428,7 +429,7 @@ class TestErrors:
 
     def test_contract_shape(self, tmp_path):
         ds = minari_dataset(tmp_path, **{"observations/ego": np.zeros((5, 8), np.float32)}, episodes=((0, 4, None),))
-        self.import_fails(ds, tmp_path, r"'observations/ego': obs/ego has per-frame shape \[8\], the contract needs \[24\]")
+        self.import_fails(ds, tmp_path, r"'observations/ego': obs/ego has per-frame shape \[8\], the contract needs \[" + str(E) + r"\]")
 
     def test_class_index_target_speed_of_contract_v2(self, tmp_path):
         ds = minari_dataset(tmp_path, **{"infos/expert/target_speed": np.full(5, 3, np.int64)}, episodes=((0, 4, None),))

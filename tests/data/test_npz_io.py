@@ -33,7 +33,7 @@ def test_round_trip_keeps_contract_keys(storage, tmp_path):
 
 def _episode(path, t=4, **override):
     arrays = {"obs/bev": np.zeros((t, 7, 8, 8), np.float32), "obs/objects": np.zeros((t, 4, 10), np.float32),
-              "obs/ego": np.zeros((t, 24), np.float32), "expert/waypoints": np.zeros((t, 10, 2), np.float32),
+              "obs/ego": np.zeros((t, len(keys.EGO_FEATURES)), np.float32), "expert/waypoints": np.zeros((t, 10, 2), np.float32),
               "expert/target_speed": np.zeros(t, np.float32)}
     arrays.update(override)
     arrays = {k: v for k, v in arrays.items() if v is not None}
@@ -72,7 +72,7 @@ class TestBadInput:
             import_npz(tmp_path, tmp_path / "st" / "Merge", "Merge")
 
     def test_lengths_and_shapes_must_agree(self, tmp_path):
-        _episode(tmp_path / "a.npz", **{"obs/ego": np.zeros((3, 24), np.float32)})
+        _episode(tmp_path / "a.npz", **{"obs/ego": np.zeros((3, len(keys.EGO_FEATURES)), np.float32)})
         with pytest.raises(StorageError, match="first .time. dimension"):
             import_npz(tmp_path, tmp_path / "st" / "Merge", "Merge")
         (tmp_path / "a.npz").unlink()

@@ -12,7 +12,7 @@ from crafted_files import WritesAFile, npz_bytes
 from storage_frames import contract_storage
 from tensordict import NonTensorData, TensorDict
 
-from dell_rl.data import mcap_io
+from dell_rl.data import keys, mcap_io
 from dell_rl.data.mcap_io import export_mcap, import_mcap
 from dell_rl.data.npz_io import export_npz, import_npz
 from dell_rl.data.safe_load import UnreadableFileError, UnsafeFileError, check_plain, load_tensors
@@ -52,7 +52,7 @@ def test_check_plain_keeps_module_state_dicts():
 
 def test_an_npz_episode_with_pickled_arrays_is_refused(tmp_path):
     (tmp_path / "in").mkdir()
-    (tmp_path / "in" / "ep0.npz").write_bytes(npz_bytes(tmp_path / "pwned", **{"obs/ego": np.zeros((3, 24))}))
+    (tmp_path / "in" / "ep0.npz").write_bytes(npz_bytes(tmp_path / "pwned", **{"obs/ego": np.zeros((3, len(keys.EGO_FEATURES)))}))
     with pytest.raises(StorageError, match=r"ep0\.npz holds pickled \(object\) arrays; reading them could run code"):
         import_npz(tmp_path / "in", tmp_path / "st" / "Merge", "Merge")
     assert not (tmp_path / "pwned").exists() and not (tmp_path / "st").exists()
@@ -81,6 +81,19 @@ def test_a_storage_with_a_pickled_field_is_refused(tmp_path):
     with pytest.raises(StorageError, match=r"note/other\.pickle is not part of a dell-rl task storage.*run code"):
         TaskStorage.open(root)
     assert not marker.exists()
+
+
+def test_a_record_write_cut_short_by_a_kill_is_ignored_and_anything_else_refused(tmp_path):
+    """atomic_write's temporary of meta.json / storage_metadata.json survives a SIGKILL; it is
+    never read, so the storage still opens (a resume after the kill); another stray file is not."""
+    root = tmp_path / "Merge"
+    contract_storage(root, ids_lengths=((0, 3),))
+    (root / STORAGE_DIR / ".storage_metadata.json.k1ll3d.tmp").write_text("{")
+    (root / STORAGE_DIR / "obs" / ".meta.json.k1ll3d.tmp").write_text("")
+    assert len(TaskStorage.open(root)) == 3
+    (root / STORAGE_DIR / "obs" / "meta.json.tmp").write_text("")
+    with pytest.raises(StorageError, match=r"obs/meta\.json\.tmp is not part of a dell-rl task storage"):
+        TaskStorage.open(root)
 
 
 def test_npz_export_import_still_round_trips(tmp_path):

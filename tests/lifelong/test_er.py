@@ -121,7 +121,7 @@ def test_missing_source_after_resume_is_explained():
 
 def test_task_storage_sources_reopen_from_the_state(tmp_path):
     n = 12
-    frames = TensorDict({"obs": {"ego": torch.rand(n, 24)}, keys.TASK: torch.zeros(n, dtype=torch.long),
+    frames = TensorDict({"obs": {"ego": torch.rand(n, len(keys.EGO_FEATURES))}, keys.TASK: torch.zeros(n, dtype=torch.long),
                          keys.EPISODE: torch.zeros(n, dtype=torch.long)}, [n])
     st = TaskStorage.create(tmp_path / "EmgBrake", "EmgBrake", capacity=n)
     st.append(frames, [(0, 100, n)])
@@ -131,7 +131,7 @@ def test_task_storage_sources_reopen_from_the_state(tmp_path):
     er.after_task(ctx)
     resumed = make_strategy("er", {"memory_frames": 6})
     resumed.load_state_dict(_save_load(er.state_dict()))
-    cur = TensorDict({"obs": {"ego": torch.rand(4, 24)}, keys.TASK: torch.ones(4, dtype=torch.long),
+    cur = TensorDict({"obs": {"ego": torch.rand(4, len(keys.EGO_FEATURES))}, keys.TASK: torch.ones(4, dtype=torch.long),
                       keys.EPISODE: torch.zeros(4, dtype=torch.long)}, [4])
     out = resumed.process_batch(context(1, FrameSource(cur), None, None), cur, 0)
     assert out.shape == (8,) and (out[keys.TASK][4:] == 0).all()
