@@ -50,8 +50,9 @@ train:
   # braking frames x5 in the speed cross-entropy (TSign run seeds 1-3, eval seed 1, 50 routes:
   # 98 / 86 / 96 % with it, 98 / 64 / 88 % without)
   brake_weight: 4.0
-  # start frames (standing ego, label moves it off) x5 too: measured in README
-  start_weight: 4.0
+  # start frames (standing ego, label moves it off) not weighted: with 4, Merge seed 1 fell from
+  # 78 to 56 % and GiveWay from 42 to 36 % (README, "Contract v6"); Overtake's rows ran with 4
+  start_weight: 0.0
   threads: 2
   log_every: 50
   refit:
