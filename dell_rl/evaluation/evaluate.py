@@ -309,20 +309,19 @@ def _evaluate_in_workers(policy, env_config, make_env, envs, workers, jobs, done
             try:
                 i, record = results.get(timeout=0.2)
             except queue.Empty:
-                if all(f.done() for f in futures) or any(f.done() and f.exception() for f in futures):
-                    try:
-                        for f in futures:
-                            if f.done():
-                                f.result()  # re-raises a worker's error
-                    except BrokenProcessPool as err:
-                        raise RuntimeError(
-                            "an evaluation worker process died (killed, out of memory, or a script "
-                            "that starts the evaluation without an `if __name__ == \"__main__\":` "
-                            "guard, which spawned workers re-run); run with workers=1 to see the "
-                            "error in this process"
-                        ) from err
-                    if results.empty():
-                        raise RuntimeError("an evaluation worker ended without sending all its routes") from None
+                ended = [f for f in futures if f.done()]
+                try:
+                    for f in ended:
+                        f.result()  # re-raises a worker's error
+                except BrokenProcessPool as err:
+                    raise RuntimeError(
+                        "an evaluation worker process died (killed, out of memory, or a script "
+                        "that starts the evaluation without an `if __name__ == \"__main__\":` "
+                        "guard, which spawned workers re-run); run with workers=1 to see the "
+                        "error in this process"
+                    ) from err
+                if len(ended) == len(futures) and results.empty():
+                    raise RuntimeError("an evaluation worker ended without sending all its routes") from None
                 continue
             done(i, record)
             received += 1
