@@ -16,6 +16,8 @@ model:
   speed_head: relative
   # three paths on fixed lane anchors (stay / left / right) and a score each (MultiPath)
   waypoint_modes: 3
+  # ... that follow the route's centreline (obs/ego, contract 7), offsets read out from them
+  route_frame: true
   # near-range stop-line / leader distances and the decelerations that stop there, into the ego
   # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with)
   ego_kinematics: true

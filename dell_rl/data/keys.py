@@ -29,8 +29,9 @@ import numpy as np
 #: perceived within object_range; 4: the waypoints spaced along the path (WAYPOINT_SPACING);
 #: 5: obs/ego holds the gaps and speeds of the leader and follower in the ego's and the
 #: neighbouring lanes (NEIGHBOUR_FEATURES); 6: obs/ego holds the distance to the next give-way
-#: line and the arrival time of the first priority vehicle at its conflicts (YIELD_FEATURES)
-CONTRACT_VERSION = 6
+#: line and the arrival time of the first priority vehicle at its conflicts (YIELD_FEATURES);
+#: 7: obs/ego holds the ego route's centreline ahead (ROUTE_FEATURES)
+CONTRACT_VERSION = 7
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -141,6 +142,15 @@ OBJECT_FEATURES: tuple[str, ...] = (
 #: feature order of ``aux/boxes`` rows, ego frame
 BOX_FEATURES: tuple[str, ...] = ("x", "y", "length", "width", "yaw", "speed", "static")
 
+# --- expert plan -----------------------------------------------------------------------------
+NUM_WAYPOINTS = 10
+#: metres of arc length between consecutive waypoints along the planned path (20 m ahead).
+#: Since contract v4 the waypoints are the *path* (TransFuser++'s path checkpoints) and the
+#: target speed alone says how fast to drive it: points spaced in time collapse onto the ego at
+#: a standstill and leave a learner no direction to start off in, nor a steady one while it
+#: creeps.
+WAYPOINT_SPACING = 2.0
+
 # --- ego features ----------------------------------------------------------------------------
 #: feature order of ``obs/ego``
 EGO_FEATURES: tuple[str, ...] = (
@@ -177,6 +187,9 @@ EGO_FEATURES: tuple[str, ...] = (
     "right_lead_speed",
     "right_rear_gap",
     "right_rear_speed",
+    # contract 7: the route's centreline at ROUTE_ARCS m of arc ahead of the ego's projection
+    # onto it (route_x_0, route_y_0: that projection), ego frame, m
+    *(f"route_{axis}_{arc:g}" for arc in (WAYPOINT_SPACING * np.arange(NUM_WAYPOINTS + 1)) for axis in "xy"),
 )
 #: the entries of ``obs/ego`` for give-way junctions (contract 6): ``must_yield`` alone told a
 #: learner neither how far the line is nor whether anyone comes, and a traced GiveWay route
@@ -188,16 +201,15 @@ YIELD_ETA_CLIP = 10.0
 #: hinges on the gap behind in the target lane, which the distance-sorted object list holds
 #: only implicitly (an MLP on it predicted the expert's lane change of a blocked ego with AUC
 #: 0.56; boosted trees on these gaps with 0.94)
-NEIGHBOUR_FEATURES: tuple[str, ...] = EGO_FEATURES[EGO_FEATURES.index("lead_gap"):]
-
-# --- expert plan -----------------------------------------------------------------------------
-NUM_WAYPOINTS = 10
-#: metres of arc length between consecutive waypoints along the planned path (20 m ahead).
-#: Since contract v4 the waypoints are the *path* (TransFuser++'s path checkpoints) and the
-#: target speed alone says how fast to drive it: points spaced in time collapse onto the ego at
-#: a standstill and leave a learner no direction to start off in, nor a steady one while it
-#: creeps.
-WAYPOINT_SPACING = 2.0
+NEIGHBOUR_FEATURES: tuple[str, ...] = EGO_FEATURES[EGO_FEATURES.index("lead_gap"):EGO_FEATURES.index("right_rear_speed") + 1]
+#: arc lengths (m) ahead of the ego's projection onto its route at which ``obs/ego`` gives the
+#: route's centreline (contract 7): 0 and the waypoints' arcs. The expert's path is its lane at
+#: the waypoints' arcs with the ego's lateral offset decaying; on a one-lane route that lane is
+#: the route, so a head that plans relative to it (``model.route_frame``) need only learn the
+#: offset, and a 90-degree turn at a junction is no longer a 15 m regression from straight ahead
+ROUTE_ARCS = WAYPOINT_SPACING * np.arange(NUM_WAYPOINTS + 1)
+#: the ``obs/ego`` entries of the route's centreline, ``x`` and ``y`` alternating by arc
+ROUTE_FEATURES: tuple[str, ...] = EGO_FEATURES[EGO_FEATURES.index("route_x_0"):]
 
 #: bins (m/s) of the speed head's logits. The label ``expert/target_speed`` is the expert's
 #: continuous target in m/s (since contract v3); a model predicts a distribution over these bins

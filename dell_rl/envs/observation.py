@@ -232,6 +232,8 @@ class ObservationBuilder:
         feats["must_yield"] = float(any(front < gw.s_line + 0.5 and gw.s_line - front < _CLIP for gw in world.give_ways))
         feats.update(self._yield(world, perceived, front))
         feats.update(self._by_lane(world, perceived))
+        centre = self.to_ego(world, route.position(world.route_s + keys.ROUTE_ARCS))
+        feats.update(zip(keys.ROUTE_FEATURES, centre.reshape(-1).tolist()))
         return np.array([feats[k] for k in keys.EGO_FEATURES], dtype=np.float32)
 
     @staticmethod

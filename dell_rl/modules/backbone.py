@@ -56,7 +56,8 @@ OBJECT_SCALES: dict[str, float] = {
 
 #: divisor of each ``obs/ego`` feature (:data:`keys.EGO_FEATURES` order): speeds by 30 m/s,
 #: target point by 50 m, distances (clipped to 100 m upstream) by 100 m, the gaps by lane by
-#: 50 m (a lane change is decided on gaps of 0-60 m), flags as they are
+#: 50 m (a lane change is decided on gaps of 0-60 m), the route's centreline by its 20 m reach,
+#: flags as they are
 EGO_SCALES: dict[str, float] = {
     "speed": 30.0,
     "target_x": 50.0,
@@ -79,6 +80,7 @@ EGO_SCALES: dict[str, float] = {
     **{f"{side}_{name}": scale for side in ("left", "right")
        for name, scale in (("lane", 1.0), ("lead_gap", 50.0), ("lead_speed", 30.0),
                            ("rear_gap", 50.0), ("rear_speed", 30.0))},
+    **dict.fromkeys(keys.ROUTE_FEATURES, float(keys.ROUTE_ARCS[-1])),
 }
 
 

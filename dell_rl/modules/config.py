@@ -79,6 +79,12 @@ class ModelConfig:
             the anchor nearest the expert gets the L1 and the cross-entropy, the best-scored
             path is executed, so a rare choice (leaving a blocked lane) is not averaged into
             staying.
+        route_frame: the waypoint head's anchors follow the route (``obs/ego``'s centreline,
+            :func:`~dell_rl.modules.heads.route_anchors`) instead of running straight ahead, and
+            its offsets are read out from them: the expert's path on a one-lane route is the
+            route with the ego's offset decaying, so the head learns only that offset and the
+            lane choice, not a junction's 15 m turn (GiveWay seed 1: 9 of 19 failed routes left
+            the road at the end of a left turn, the path 4 m short of the expert's).
         object_layers: self-attention layers of the object-set encoder.
         fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
         decoder_layers / decoder_heads: the 11-query transformer decoder.
@@ -127,6 +133,7 @@ class ModelConfig:
     ego_speed_input: bool = True
     ego_kinematics: bool = False
     waypoint_modes: int = 1
+    route_frame: bool = False
     object_layers: int = 1
     fusion_heads: int = 4
     decoder_layers: int = 3

@@ -35,7 +35,7 @@ from torch import nn
 from dell_rl.data import keys
 
 __all__ = ["ANCHOR_LENGTH_M", "HOLD_BELOW_MS", "MODE_SPACING_M", "WAYPOINT_SCALE_M", "SpeedHead", "WaypointHead", "expected_speed",
-           "lane_anchors", "select_path"]
+           "lane_anchors", "route_anchors", "route_points", "select_path"]
 
 #: waypoint outputs are ``WAYPOINT_SCALE_M ×`` the linear readout (order-one activations)
 WAYPOINT_SCALE_M = 10.0
@@ -54,10 +54,51 @@ def lane_anchors(modes: int) -> torch.Tensor:
         >>> lane_anchors(3)[:, -1].tolist()
         [[20.0, 0.0], [20.0, 3.8573...], [20.0, -3.8573...]]
     """
-    lanes = torch.tensor([(m + 1) // 2 * (1 if m % 2 else -1) for m in range(modes)], dtype=torch.float32)
     x = keys.WAYPOINT_SPACING * torch.arange(1, keys.NUM_WAYPOINTS + 1, dtype=torch.float32)
-    y = lanes[:, None] * MODE_SPACING_M * (1.0 - torch.exp(-x / ANCHOR_LENGTH_M))[None, :]
+    y = _lane_offsets(modes)[:, None] * (1.0 - torch.exp(-x / ANCHOR_LENGTH_M))[None, :]
     return torch.stack([x.expand(modes, -1), y], dim=-1)
+
+
+def _lane_offsets(modes: int) -> torch.Tensor:
+    return torch.tensor([(m + 1) // 2 * (1 if m % 2 else -1) for m in range(modes)], dtype=torch.float32) * MODE_SPACING_M
+
+
+def route_points(ego: torch.Tensor) -> torch.Tensor:
+    """The route's centreline ``[..., 11, 2]`` (ego frame, m) held in ``obs/ego [..., E]``
+    (:data:`~dell_rl.data.keys.ROUTE_FEATURES`, at :data:`~dell_rl.data.keys.ROUTE_ARCS`)."""
+    i = keys.EGO_FEATURES.index(keys.ROUTE_FEATURES[0])
+    return ego[..., i:i + len(keys.ROUTE_FEATURES)].reshape(*ego.shape[:-1], len(keys.ROUTE_ARCS), 2)
+
+
+def route_anchors(route: torch.Tensor, modes: int) -> torch.Tensor:
+    """Anchor paths ``[B, modes, 10, 2]`` that follow the route ``[B, 11, 2]`` (:func:`route_points`).
+
+    Each is the route at the waypoints' arcs, shifted along its left normal by a lateral offset
+    that starts at the ego's own offset from the route and decays over :data:`ANCHOR_LENGTH_M`
+    to 0, +1, -1, +2, ... lanes (:data:`MODE_SPACING_M`): the path the expert plans along a lane
+    beside the route (a Frenet path). On a straight route with the ego on it these are
+    :func:`lane_anchors`.
+
+    Example:
+        >>> straight = torch.stack([torch.arange(11.0) * 2.0, torch.zeros(11)], -1)[None]
+        >>> torch.allclose(route_anchors(straight, 3)[0], lane_anchors(3))
+        True
+        >>> left_of_route = straight - torch.tensor([0.0, 4.0])  # the ego 4 m left of its route
+        >>> route_anchors(left_of_route, 2)[0, 1, :, 1].abs().max() < 1e-5  # "one lane left": hold
+        tensor(True)
+    """
+    tangent = torch.empty_like(route)
+    tangent[:, 1:-1] = route[:, 2:] - route[:, :-2]
+    tangent[:, 0] = route[:, 1] - route[:, 0]
+    tangent[:, -1] = route[:, -1] - route[:, -2]
+    tangent = tangent / tangent.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    normal = torch.stack([-tangent[..., 1], tangent[..., 0]], dim=-1)  # left of the route
+    own = -(route[:, 0] * normal[:, 0]).sum(-1)  # the ego's signed offset from the route, [B]
+    arcs = torch.as_tensor(keys.ROUTE_ARCS[1:], dtype=route.dtype, device=route.device)
+    decay = torch.exp(-arcs / ANCHOR_LENGTH_M)  # [10]
+    lanes = _lane_offsets(modes).to(route.device, route.dtype)  # [M]
+    lateral = own[:, None, None] * decay + lanes[None, :, None] * (1.0 - decay)  # [B, M, 10]
+    return route[:, None, 1:] + lateral[..., None] * normal[:, None, 1:]
 
 
 class WaypointHead(nn.Module):
@@ -92,17 +133,23 @@ class WaypointHead(nn.Module):
             if self.modes > 1 else None
         )
 
-    def paths(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``(paths [B, modes, 10, 2], logits [B, modes])``; logits are None for one mode."""
+    def paths(self, tokens: torch.Tensor, anchors: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(paths [B, modes, 10, 2], logits [B, modes])``; logits are None for one mode.
+
+        ``anchors`` ``[B, modes, 10, 2]`` (:func:`route_anchors`) replace the fixed ones: the
+        offsets are then read out relative to the route (with one mode too).
+        """
         b, t, _ = tokens.shape
         out = self.mlp(tokens).reshape(b, t, self.modes, 2).transpose(1, 2) * WAYPOINT_SCALE_M
-        if self.modes > 1:
+        if anchors is not None:
+            out = out + anchors.to(out.dtype)
+        elif self.modes > 1:
             out = out + self.anchors.to(out.dtype)
         logits = self.score(tokens.mean(1)) if self.score is not None else None
         return out, logits
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        paths, logits = self.paths(tokens)
+    def forward(self, tokens: torch.Tensor, anchors: torch.Tensor | None = None) -> torch.Tensor:
+        paths, logits = self.paths(tokens, anchors)
         if logits is None:
             return paths[:, 0]
         return select_path(paths, logits)

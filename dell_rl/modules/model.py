@@ -58,7 +58,7 @@ from dell_rl.modules.aux_heads import AuxiliaryHeads
 from dell_rl.modules.backbone import PerceptionBackbone
 from dell_rl.modules.config import ModelConfig
 from dell_rl.modules.enhancement import FFEM, TFEM
-from dell_rl.modules.heads import SpeedHead, WaypointHead, select_path
+from dell_rl.modules.heads import SpeedHead, WaypointHead, route_anchors, route_points, select_path
 from dell_rl.modules.knowledge_space import FeatureKnowledgeSpace, TrajectoryKnowledgeSpace
 from dell_rl.modules.scene_decoder import SceneDecoder
 from dell_rl.modules.trajectory_decoder import EvolutionaryTrajectoryDecoder
@@ -107,18 +107,24 @@ class BaselineModel(TensorDictModuleBase):
         ]
         if self._plans_with_waypoint_head() and self.cfg.waypoint_modes > 1:
             out += [outputs.MODEL_WAYPOINT_MODES, outputs.MODEL_WAYPOINT_MODE_LOGITS]
+            if self.cfg.route_frame:
+                out.append(outputs.MODEL_WAYPOINT_ANCHORS)
         return out
 
     def _plans_with_waypoint_head(self) -> bool:
         return True
 
-    def _waypoints(self, tokens: torch.Tensor) -> dict:
-        """The waypoint head's writes for trajectory tokens ``[N, 10, D]``."""
-        paths, logits = self.waypoint_head.paths(tokens)
+    def _waypoints(self, tokens: torch.Tensor, ego: torch.Tensor) -> dict:
+        """The waypoint head's writes for trajectory tokens ``[N, 10, D]`` and ``obs/ego [N, E]``."""
+        anchors = route_anchors(route_points(ego), self.cfg.waypoint_modes) if self.cfg.route_frame else None
+        paths, logits = self.waypoint_head.paths(tokens, anchors)
         if logits is None:
             return {keys.MODEL_WAYPOINTS: paths[:, 0]}
-        return {keys.MODEL_WAYPOINTS: select_path(paths, logits),
-                outputs.MODEL_WAYPOINT_MODES: paths, outputs.MODEL_WAYPOINT_MODE_LOGITS: logits}
+        writes = {keys.MODEL_WAYPOINTS: select_path(paths, logits),
+                  outputs.MODEL_WAYPOINT_MODES: paths, outputs.MODEL_WAYPOINT_MODE_LOGITS: logits}
+        if anchors is not None:
+            writes[outputs.MODEL_WAYPOINT_ANCHORS] = anchors
+        return writes
 
     # --- parameter groups (the lifelong protocol freezes the backbone after task 1) ------------
     def backbone_modules(self) -> list[nn.Module]:
@@ -200,20 +206,21 @@ class BaselineModel(TensorDictModuleBase):
         writes[keys.MODEL_FUSED] = fused
         return lead, fused, writes
 
-    def plan(self, fused: torch.Tensor, ego_speed: torch.Tensor) -> dict:
-        """Plan from the fused tokens ``[N, 11, D]`` and ego speeds ``[N]``: waypoint head on
-        ``[:10]``, speed head on ``[10]``."""
+    def plan(self, fused: torch.Tensor, ego: torch.Tensor) -> dict:
+        """Plan from the fused tokens ``[N, 11, D]`` and ``obs/ego [N, E]`` (the speed head
+        decodes with the ego speed, a route-frame waypoint head reads the route): waypoint head
+        on ``[:10]``, speed head on ``[10]``."""
         logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
         return {
-            **self._waypoints(fused[:, : keys.NUM_WAYPOINTS]),
+            **self._waypoints(fused[:, : keys.NUM_WAYPOINTS], ego),
             keys.MODEL_TARGET_SPEED_LOGITS: logits,
-            outputs.MODEL_TARGET_SPEED: self.speed_head.decode(logits, ego_speed),
+            outputs.MODEL_TARGET_SPEED: self.speed_head.decode(logits, ego[:, _SPEED]),
         }
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         lead, fused, writes = self.perceive(tensordict)
-        speed = tensordict.get(keys.OBS_EGO)[..., _SPEED].reshape(-1)
-        writes.update(self.plan(fused, speed))
+        ego = tensordict.get(keys.OBS_EGO)
+        writes.update(self.plan(fused, ego.reshape(-1, ego.shape[-1])))
         for key, val in writes.items():
             tensordict.set(key, val.reshape(tuple(lead) + tuple(val.shape[1:])))
         return tensordict
@@ -285,7 +292,7 @@ class DeLLModel(BaselineModel):
             ]
         return out
 
-    def plan(self, fused: torch.Tensor, ego_speed: torch.Tensor) -> dict:
+    def plan(self, fused: torch.Tensor, ego: torch.Tensor) -> dict:
         writes = {}
         n = fused.shape[0]
         if self.ffem is not None:
@@ -301,9 +308,9 @@ class DeLLModel(BaselineModel):
             writes[outputs.MODEL_TFEM_ATTENTION] = attn
         logits = self.speed_head(fused[:, keys.NUM_WAYPOINTS])
         writes[keys.MODEL_TARGET_SPEED_LOGITS] = logits
-        writes[outputs.MODEL_TARGET_SPEED] = self.speed_head.decode(logits, ego_speed)
+        writes[outputs.MODEL_TARGET_SPEED] = self.speed_head.decode(logits, ego[:, _SPEED])
         if self.trajectory_decoder is None:
-            writes.update(self._waypoints(traj))
+            writes.update(self._waypoints(traj, ego))
             return writes
         dec = self.trajectory_decoder(traj, t_anchors, t_mask)
         writes[keys.MODEL_WAYPOINTS] = dec["waypoints"]

@@ -32,6 +32,7 @@ __all__ = [
     "MODEL_TFEM_ATTENTION",
     "MODEL_TFEM_GATE",
     "MODEL_TRAJECTORY_CANDIDATES",
+    "MODEL_WAYPOINT_ANCHORS",
     "MODEL_WAYPOINT_MODE_LOGITS",
     "MODEL_WAYPOINT_MODES",
 ]
@@ -72,3 +73,6 @@ MODEL_TARGET_SPEED = keys.MODEL_TARGET_SPEED
 MODEL_WAYPOINT_MODES = ("model", "waypoint_modes")
 #: float ``[M]``: their scores
 MODEL_WAYPOINT_MODE_LOGITS = ("model", "waypoint_mode_logits")
+#: float ``[M, 10, 2]``: the anchors those paths are offsets from, with ``model.route_frame``
+#: (:func:`~dell_rl.modules.heads.route_anchors`; fixed anchors are the head's buffer)
+MODEL_WAYPOINT_ANCHORS = ("model", "waypoint_anchors")

@@ -187,8 +187,9 @@ class _DrivingLoss(LossModule):
         paths = td.get(outputs.MODEL_WAYPOINT_MODES, None)
         if paths is None:
             return F.l1_loss(td.get(keys.MODEL_WAYPOINTS), target), {}
+        anchors = td.get(outputs.MODEL_WAYPOINT_ANCHORS, None)
         terms = multi_path_loss(paths, td.get(outputs.MODEL_WAYPOINT_MODE_LOGITS), target,
-                                self.model.waypoint_head.anchors)
+                                self.model.waypoint_head.anchors if anchors is None else anchors)
         return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
 
     @dispatch

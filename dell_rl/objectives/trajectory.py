@@ -115,7 +115,7 @@ def multi_path_loss(paths: torch.Tensor, logits: torch.Tensor, target: torch.Ten
         paths: ``[B, M, 10, 2]`` (``model/waypoint_modes``: anchors plus offsets).
         logits: ``[B, M]`` (``model/waypoint_mode_logits``).
         target: ``[B, 10, 2]`` expert waypoints.
-        anchors: ``[M, 10, 2]`` the head's anchors.
+        anchors: ``[M, 10, 2]`` the head's anchors, or ``[B, M, 10, 2]`` per frame (route frame).
 
     Example:
         >>> import torch
@@ -126,6 +126,9 @@ def multi_path_loss(paths: torch.Tensor, logits: torch.Tensor, target: torch.Ten
         (1.0, 0.6931)
     """
     target = target.to(paths.dtype)
-    assigned = (anchors.to(paths.dtype).unsqueeze(0) - target.unsqueeze(1)).abs().flatten(2).mean(-1).argmin(-1)
+    anchors = anchors.to(paths.dtype)
+    if anchors.dim() == 3:
+        anchors = anchors.unsqueeze(0)
+    assigned = (anchors - target.unsqueeze(1)).abs().flatten(2).mean(-1).argmin(-1)
     chosen = paths[torch.arange(paths.shape[0], device=paths.device), assigned]
     return {"best": (chosen - target).abs().mean(), "select": F.cross_entropy(logits, assigned)}

@@ -298,3 +298,25 @@ class TestTrafficByLane:
                 assert ego[EGO["lead_gap"]] == pytest.approx(gap, abs=0.3) and ego[EGO["lead_speed"]] == 0.0
             return
         pytest.fail("no blocked EmgBrake route in seeds 0-19")
+
+
+@pytest.mark.parametrize("seed", [0, 2])  # a roundabout, a right turn at a crossroads
+def test_route_features_are_the_route_and_the_path_the_expert_follows_on_it(seed):
+    """``obs/ego``'s ROUTE_FEATURES (contract 7): the route's centreline at ROUTE_ARCS from the
+    ego's projection, in the ego frame; through a GiveWay junction the expert's waypoints lie
+    on the route-frame "stay" anchor (the route with the ego's small offset decaying)."""
+    import torch
+
+    from dell_rl.modules.heads import route_anchors, route_points
+
+    worst = 0.0
+    for obs, env in frames("GiveWay", seed, 400):
+        world = env.world
+        ego = obs[keys.OBS_EGO]
+        route = route_points(torch.as_tensor(ego))
+        expected = env.obs_builder.to_ego(world, world.route.position(world.route_s + keys.ROUTE_ARCS))
+        np.testing.assert_allclose(route.numpy(), expected, atol=1e-3)
+        assert np.allclose(np.diff(route.numpy(), axis=0).__pow__(2).sum(-1) ** 0.5, keys.WAYPOINT_SPACING, atol=0.3)
+        stay = route_anchors(route[None], 1)[0, 0].numpy()
+        worst = max(worst, float(np.abs(stay - obs[keys.EXPERT_WAYPOINTS]).max()))
+    assert worst < 0.3
