@@ -77,6 +77,14 @@ _IN_KEYS = [keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO]
 _SPEED = keys.EGO_FEATURES.index("speed")
 
 
+def route_frame_base(ego: torch.Tensor) -> torch.Tensor:
+    """The path ``[N, 10, 2]`` that route-frame trajectory anchors are relative to: the route
+    with the ego's offset from it decaying (the one-mode :func:`route_anchors`), of ``obs/ego [N, E]``.
+    With ``model.route_frame`` DeLL's trajectory knowledge space clusters the expert's waypoints
+    minus this path, and its decoder adds it back to every candidate."""
+    return route_anchors(route_points(ego), 1)[:, 0]
+
+
 class BaselineModel(TensorDictModuleBase):
     """TF++-style model: backbone, 11-query decoder, waypoint and speed heads, aux heads.
 
@@ -313,6 +321,10 @@ class DeLLModel(BaselineModel):
             writes.update(self._waypoints(traj, ego))
             return writes
         dec = self.trajectory_decoder(traj, t_anchors, t_mask)
+        if self.cfg.route_frame:  # the anchors are paths relative to the route: add it back
+            base = route_frame_base(ego)
+            dec["waypoints"] = dec["waypoints"] + base
+            dec["candidates"] = dec["candidates"] + base.reshape(n, 1, -1)
         writes[keys.MODEL_WAYPOINTS] = dec["waypoints"]
         writes[keys.MODEL_ANCHOR_LOGITS] = dec["logits"]
         writes[keys.MODEL_ANCHOR_OFFSETS] = dec["offsets"]

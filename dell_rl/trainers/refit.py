@@ -37,6 +37,7 @@ import torch
 
 from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel
+from dell_rl.modules.model import route_frame_base
 
 __all__ = ["KnowledgeSpaceRefit", "fused_features", "refit_feature_space", "refit_trajectory_space",
            "read_key", "sample_rows"]
@@ -71,9 +72,12 @@ def fused_features(model: BaselineModel, data, rows: torch.Tensor, batch_size: i
 
 def refit_trajectory_space(model: DeLLModel, data, generator: torch.Generator,
                            max_points: int = 4000, n_laps: int | None = None) -> int:
-    """Refit the TKS on expert waypoints of ``data``; returns the number of anchors."""
+    """Refit the TKS on expert waypoints of ``data`` (with ``model.route_frame``: relative to
+    the route, :func:`~dell_rl.modules.model.route_frame_base`); returns the number of anchors."""
     rows = sample_rows(len(data), max_points, generator)
     waypoints = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
+    if model.cfg.route_frame:
+        waypoints = waypoints - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
     device = model.trajectory_space.means.device
     return model.trajectory_space.refit(waypoints.to(device), n_laps=n_laps)
 

@@ -319,3 +319,33 @@ def test_multi_path_head_executes_its_best_scored_path(arch):
     assert outputs.MODEL_WAYPOINT_MODES not in evo.out_keys and evo.waypoint_head is None
     with pytest.raises(ValueError, match="waypoint_modes"):
         TINY.replace(waypoint_modes=0)
+
+
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_route_frame_plans_relative_to_the_route(arch):
+    """``model.route_frame``: the baseline's multi-path head adds its offsets to anchors that
+    follow the route of each frame (written for the loss); DeLL's decoder adds the route path
+    to every candidate of its (route-relative) trajectory anchors."""
+    from dell_rl.modules.heads import route_anchors, route_points
+    from dell_rl.modules.model import route_frame_base
+
+    obs = random_obs(4)
+    ego = obs[keys.OBS_EGO]
+    model = make_model(TINY.replace(architecture=arch, waypoint_modes=3, route_frame=True)).eval()
+    plain = make_model(TINY.replace(architecture=arch, waypoint_modes=3)).eval()
+    plain.load_state_dict(model.state_dict())
+    if arch == "dell":
+        for m in (model, plain):
+            m.trajectory_space.set_anchors(torch.randn(5, 10, 2, generator=torch.Generator().manual_seed(1)))
+    with torch.no_grad():
+        out, ref = model(obs.clone()), plain(obs.clone())
+    if arch == "baseline":
+        anchors = route_anchors(route_points(ego), 3)
+        torch.testing.assert_close(out[outputs.MODEL_WAYPOINT_ANCHORS], anchors)
+        offsets = out[outputs.MODEL_WAYPOINT_MODES] - anchors
+        torch.testing.assert_close(offsets, ref[outputs.MODEL_WAYPOINT_MODES] - plain.waypoint_head.anchors)
+    else:
+        base = route_frame_base(ego)
+        torch.testing.assert_close(out[outputs.MODEL_TRAJECTORY_CANDIDATES] - base.reshape(4, 1, 20),
+                                   ref[outputs.MODEL_TRAJECTORY_CANDIDATES])
+        torch.testing.assert_close(out[keys.MODEL_WAYPOINTS] - base, ref[keys.MODEL_WAYPOINTS])

@@ -156,6 +156,24 @@ def test_multi_path_loss_trains_the_path_of_the_nearest_anchor_and_scores_it():
     assert logits.grad[0, 0] < 0 < logits.grad[0, 1] and logits.grad[1, 2] < 0 < logits.grad[1, 0]
 
 
+def test_multi_path_loss_assigns_each_frame_by_its_own_route_frame_anchors():
+    """Per-frame anchors ``[B, M, 10, 2]`` (``model.route_frame``): a frame turning left along
+    its route is "stay" for its own anchors, though its path lies nearest the fixed "left" one."""
+    from dell_rl.modules.heads import route_anchors
+    from dell_rl.objectives import multi_path_loss
+
+    arcs = torch.as_tensor(keys.ROUTE_ARCS, dtype=torch.float32)
+    heading = arcs / 15.0  # a left turn of radius 15 m
+    step = torch.stack([torch.cos(heading), torch.sin(heading)], -1) * keys.WAYPOINT_SPACING
+    turn = torch.cat([torch.zeros(1, 2), step[:-1].cumsum(0)])
+    anchors = route_anchors(turn[None], 3)
+    target = anchors[:, 0].clone()
+    logits = torch.zeros(1, 3, requires_grad=True)
+    terms = multi_path_loss(anchors.clone(), logits, target, anchors)
+    terms["select"].backward()
+    assert float(terms["best"]) == 0.0 and logits.grad[0, 0] < 0
+
+
 def test_a_rare_lane_change_survives_in_a_multi_path_head_and_not_in_one_path():
     """The same input labelled "stay" on 70 % of frames and "change lane" (3.5 m left) on 30 %:
     one L1-regressed path sits at the median (stays), a multi-path head keeps both plans and
