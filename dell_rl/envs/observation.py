@@ -233,7 +233,7 @@ class ObservationBuilder:
         feats.update(self._yield(world, perceived, front))
         feats.update(self._by_lane(world, perceived))
         centre = self.to_ego(world, route.position(world.route_s + keys.ROUTE_ARCS))
-        feats.update(zip(keys.ROUTE_FEATURES, centre.reshape(-1).tolist()))
+        feats.update(zip(keys.ROUTE_FEATURES, centre.reshape(-1).tolist(), strict=True))
         return np.array([feats[k] for k in keys.EGO_FEATURES], dtype=np.float32)
 
     @staticmethod
