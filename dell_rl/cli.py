@@ -75,11 +75,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv
     _log_to_stderr()
-    from dell_rl.data.atomic import DiskFullError
+    from dell_rl.data.atomic import DirectoryBusyError, DiskFullError
 
     try:
         return int(args.run(args) or 0)
-    except (_CommandError, ValueError, DiskFullError) as err:
+    except (_CommandError, ValueError, DiskFullError, DirectoryBusyError) as err:
         print(f"dell {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -21,11 +21,18 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["DiskFullError", "atomic_write", "non_finite", "write_json_atomic"]
+try:
+    import fcntl
+except ImportError:  # not POSIX: directory_lock does not lock
+    fcntl = None
+
+__all__ = ["DirectoryBusyError", "DiskFullError", "atomic_write", "directory_lock", "non_finite",
+           "write_json_atomic"]
 
 _NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 
@@ -87,3 +94,47 @@ def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
         raise ValueError(f"refusing to write a non-finite number (at {bad}) to JSON file {path}")
     text = json.dumps(obj, indent=indent, allow_nan=False) + "\n"
     atomic_write(path, lambda f: f.write(text.encode()))
+
+
+class DirectoryBusyError(RuntimeError):
+    """Another process holds the :func:`directory_lock` of a directory."""
+
+
+@contextmanager
+def directory_lock(path: str | os.PathLike) -> Iterator[Path]:
+    """Hold an exclusive lock on the output directory ``path`` while the block runs.
+
+    The lock is ``flock`` on ``.<name>.lock`` beside the directory (so that clearing the
+    directory cannot drop it); the operating system releases it when the process ends, however
+    it ends, so a killed run leaves no stale lock. A second process asking for it raises
+    :class:`DirectoryBusyError` at once: two runs sharing one ``--out`` would clear and overwrite
+    each other's files. Without ``fcntl`` (not POSIX) nothing is locked.
+
+    Example:
+        >>> import tempfile
+        >>> out = Path(tempfile.mkdtemp()) / "run"
+        >>> with directory_lock(out):
+        ...     try:
+        ...         with directory_lock(out):
+        ...             pass
+        ...     except DirectoryBusyError as err:
+        ...         print("busy")
+        busy
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield path
+        return
+    fd = os.open(path.parent / f".{path.name}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DirectoryBusyError(
+                f"another process is writing {path}; wait for it to finish or choose another "
+                "output directory (--out)"
+            ) from None
+        yield path
+    finally:
+        os.close(fd)

@@ -42,7 +42,7 @@ import torch
 
 from dell_rl.collectors.env_factory import config_hash
 from dell_rl.data import keys
-from dell_rl.data.atomic import atomic_write, write_json_atomic
+from dell_rl.data.atomic import atomic_write, directory_lock, write_json_atomic
 from dell_rl.data.provenance import versions
 from dell_rl.data.storage import StorageError, TaskStorage
 from dell_rl.data.stream import ConcatFrames
@@ -383,9 +383,16 @@ def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out
         StorageError: a missing or mismatched task storage (the message says how to collect it).
         CheckpointError: ``resume`` without a usable checkpoint, a checkpoint of another config,
             or an existing run directory without ``resume``.
+        DirectoryBusyError: another process is writing ``out_dir``.
     """
     cfg = config if isinstance(config, StudyConfig) else load_config(config)
     out = Path(out_dir)
+    with directory_lock(out):
+        return _run_lifelong_locked(cfg, strategy, seed, out, resume, progress, report)
+
+
+def _run_lifelong_locked(cfg: StudyConfig, strategy: str, seed: int, out: Path, resume: bool,
+                         progress: bool, report: bool) -> dict:
     done = out / RESULTS_FILE
     ckpt = out / CHECKPOINT_FILE
     if not resume and (done.exists() or ckpt.exists()):

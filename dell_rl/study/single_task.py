@@ -34,7 +34,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from dell_rl.data.atomic import write_json_atomic
+from dell_rl.data.atomic import directory_lock, write_json_atomic
 from dell_rl.data.provenance import versions
 from dell_rl.evaluation import evaluate
 from dell_rl.lifelong import make_strategy, parse_strategies
@@ -111,6 +111,10 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
         routes: evaluation routes (default ``eval.routes_per_ability``).
         extra: entries added to the row before it is written.
         progress: progress bars.
+
+    Raises:
+        DirectoryBusyError: another process is writing ``out_dir`` (two runs sharing one
+            directory would clear and overwrite each other's files).
     """
     cfg = config if isinstance(config, StudyConfig) else load_config(config)
     dagger = cfg.dagger.enabled if dagger is None else bool(dagger)
@@ -118,6 +122,12 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
     if ability not in cfg.abilities:
         raise ValueError(f"{ability!r} is not an ability of the config ({', '.join(cfg.abilities)})")
     out = Path(out_dir)
+    with directory_lock(out):
+        return _run_locked(cfg, strategy, ability, int(seed), out, data, dagger, routes, extra, progress)
+
+
+def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: Path, data, dagger: bool,
+                routes: int | None, extra: Mapping[str, Any] | None, progress: bool) -> dict[str, Any]:
     done = out / RESULTS_FILE
     if done.exists():
         row = json.loads(done.read_text())

@@ -61,6 +61,21 @@ def test_a_directory_that_is_not_a_run_is_refused_not_cleared(tiny_config, tmp_p
     assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
+def test_a_run_directory_another_run_is_writing_is_refused_not_cleared(tiny_config, tmp_path, capsys):
+    """Two ``dell task`` runs with one ``--out``: the second would clear the first's directory
+    as an interrupted run and overwrite its checkpoint and results; it is refused instead."""
+    from dell_rl.data.atomic import directory_lock
+
+    out = tmp_path / "run"
+    (out / "logs").mkdir(parents=True)
+    (out / "logs" / "metrics.csv").write_text("step,loss\n")
+    with directory_lock(out):  # the first run, still going
+        assert main(["task", "--config", str(tiny_config), "--ability", "Merge", "--out", str(out),
+                     "--no-progress"]) == 2
+    assert "another process is writing" in capsys.readouterr().err
+    assert (out / "logs" / "metrics.csv").read_text() == "step,loss\n"
+
+
 def test_task_table_lists_every_run_under_a_directory(tmp_path):
     from dell_rl.study.single_task import task_table
 
