@@ -41,7 +41,7 @@ data:
     observation:
       semantic_stride: 4
 
-# train: plan losses only (aux_coef 0), braking frames weighted, 10 epochs with DAgger rounds after 2, 4, 6, 8
+# train: plan losses only (aux_coef 0), 10 epochs with DAgger rounds after 2, 4, 6, 8
 train:
   batch_size: 64
   epochs_aux: 0
@@ -49,9 +49,9 @@ train:
   lr: 1.0e-3
   lr_min: 1.0e-5
   aux_coef: 0.0
-  # braking frames x5 in the speed cross-entropy (TSign run seeds 1-3, eval seed 1, 50 routes:
-  # 98 / 86 / 96 % with it, 98 / 64 / 88 % without)
-  brake_weight: 4.0
+  # braking frames not weighted since contract v7 (route frame): GiveWay seed 1 78 % without,
+  # 64 % with x5; TSign seed 2 86 % without, as with it on v5 (where without gave 64)
+  brake_weight: 0.0
   # start frames (standing ego, label moves it off) not weighted: with 4, Merge seed 1 fell from
   # 78 to 56 % and GiveWay from 42 to 36 % (README, "Contract v6"); Overtake's rows ran with 4
   start_weight: 0.0
