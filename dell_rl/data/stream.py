@@ -7,6 +7,10 @@ A dataset directory holds one task storage per ability (``<dir>/<ability>/``, se
 split into ``num_buffer_sampled`` equal chunks, each chunk drawn from one task picked with
 probabilities ``p`` (default: proportional to the tasks' frames).
 
+Any frame source (``len`` + ``[index_tensor]``: a task storage, :class:`ConcatFrames`,
+:class:`FramePrefix`, a TensorDict) reads as a torchrl storage through :class:`FrameStorage`;
+:func:`frames_buffer` puts a replay buffer on it, which is how the trainer draws its epochs.
+
 Example:
     >>> from dell_rl.data.stream import TaskStream
     >>> stream = TaskStream("data/default")  # doctest: +SKIP
@@ -26,12 +30,17 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
+from torchrl.data import (
+    ReplayBufferEnsemble,
+    SamplerWithoutReplacement,
+    Storage,
+    TensorDictReplayBuffer,
+)
 
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
 
-__all__ = ["ConcatFrames", "FramePrefix", "TaskStream"]
+__all__ = ["ConcatFrames", "FramePrefix", "FrameStorage", "TaskStream", "frames_buffer"]
 
 
 class TaskStream:
@@ -164,3 +173,77 @@ class FramePrefix:
         if index.numel() and (index.min() < 0 or index.max() >= self.frames):
             raise IndexError(f"index out of range for {self.frames} frames")
         return self.source[index]
+
+
+class FrameStorage(Storage):
+    """A frame source (``len`` + ``[index_tensor]``) as a read-only torchrl ``Storage``.
+
+    ``get(index)`` is ``source[index]``, ``len`` is ``len(source)``: the frames stay where they
+    are (a task storage's memmap files, the sources of a :class:`ConcatFrames`), so one replay
+    buffer reads a task, a DAgger aggregate or the joint union alike, and only the committed
+    rows of a task storage (its ``meta.json`` frames) are ever sampled. Writing raises.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> st = FrameStorage(TensorDict({"x": torch.arange(5)}, [5]))
+        >>> len(st), st.get(torch.tensor([4, 1]))["x"].tolist()
+        (5, [4, 1])
+    """
+
+    def __init__(self, source) -> None:
+        super().__init__(max_size=len(source))
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def get(self, index) -> TensorDictBase:
+        return self.source[index]
+
+    def set(self, cursor, data, *, set_cursor: bool = True):
+        raise RuntimeError("FrameStorage is read-only: write frames to their task storage")
+
+    def contains(self, item) -> bool:
+        return 0 <= int(item) < len(self)
+
+    def state_dict(self) -> dict:
+        return {}  # nothing of its own: the frames belong to the source
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        pass
+
+    def _empty(self) -> None:
+        raise RuntimeError("FrameStorage is read-only: it cannot be emptied")
+
+
+def frames_buffer(source, batch_size: int, *, generator: torch.Generator | None = None,
+                  prefetch: int | None = None, sampler=None) -> TensorDictReplayBuffer:
+    """A ``TensorDictReplayBuffer`` over the frame source ``source`` (:class:`FrameStorage`).
+
+    The default sampler is ``SamplerWithoutReplacement(drop_last=False)``: successive samples
+    walk one permutation of the frames, drawn with ``torch.randperm(len(source),
+    generator=generator)``, so a buffer built with a seeded generator gives the same batches
+    every run. ``prefetch`` batches are gathered ahead on a worker thread (torchrl's
+    ``prefetch``); with one worker they come out in the sampler's order.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> data = TensorDict({"x": torch.arange(5)}, [5])
+        >>> rb = frames_buffer(data, 2, generator=torch.Generator().manual_seed(0))
+        >>> [rb.sample()["x"].tolist() for _ in range(3)]
+        [[4, 0], [1, 3], [2]]
+        >>> torch.randperm(5, generator=torch.Generator().manual_seed(0)).tolist()
+        [4, 0, 1, 3, 2]
+    """
+    return TensorDictReplayBuffer(
+        storage=FrameStorage(source), batch_size=batch_size, generator=generator, prefetch=prefetch,
+        sampler=SamplerWithoutReplacement(drop_last=False) if sampler is None else sampler,
+        collate_fn=_as_sampled,
+    )
+
+
+def _as_sampled(batch: TensorDictBase) -> TensorDictBase:
+    """The collate function of a :class:`FrameStorage` buffer: ``get`` returns the batch whole."""
+    return batch

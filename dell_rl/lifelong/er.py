@@ -6,6 +6,15 @@ random priority when its task ends and the memory keeps the highest priorities, 
 same distribution as the classic reservoir algorithm). It is filled in :meth:`after_task`, so
 task ``t`` replays the frames of tasks ``0..t-1``.
 
+Keeping the highest priorities is what torchrl's ``TensorDictMaxValueWriter`` (``rank_key`` the
+priority) keeps in a buffer of ``memory_frames`` slots (a test checks the two hold the same
+frames), but the memory does not use it: its ``extend`` walks the offered frames one by one in
+Python (about 19 s for a 20 K-frame task on a 2-core CPU, against a millisecond for one
+``torch.topk`` over the old and new priorities), its ``state_dict`` raises
+``NotImplementedError`` (its heap goes to disk through ``dumps`` only, not into a checkpoint
+payload), and the slots it fills depend on the order frames were offered, where the replay
+draws below need the memory in one fixed order (highest priority first).
+
 Replay: each batch of ``B`` current frames gets ``B_mem = round(B · f / (1 − f))`` memory
 frames concatenated to it (``f = replay_fraction``), so memory frames are a fraction ``f`` of
 the combined batch (``f = 0.5``: as many memory frames as current ones, Avalanche's

@@ -7,7 +7,7 @@ One task, top to bottom (:meth:`LifelongTrainer.train_task`)::
         freeze / unfreeze the backbone; new AdamW + cosine schedule lr → lr_min (optimizer reset)
         strategy.before_stage; refit.before_stage (FKS on the current fused features)
         for epoch:
-            for batch in a seeded permutation of the task's frames:
+            for batch in a replay buffer over the task's frames (a seeded permutation):
                 batch = strategy.process_batch(batch)
                 losses = loss(batch) + strategy.penalty(batch)
                 backward; strategy.after_backward; clip; step
@@ -24,10 +24,24 @@ The loop keeps torchrl's pieces: the :class:`~torchrl.objectives.LossModule` los
 loggers (``CSVLogger`` by default, ``TensorboardLogger``), and hook points named after
 torchrl's (``before_stage`` ≈ ``pre_epoch``, ``after_epoch`` ≈ ``post_epoch``).
 
-Determinism: the batch order of epoch ``e`` of stage ``s`` of task ``i`` is a permutation drawn
-from a generator seeded by ``(seed, i, s, e)``; strategies draw from ``ctx.generator``; the torch
-RNG state is checkpointed. A run killed anywhere resumes from its last epoch checkpoint and
-ends with the same weights as an uninterrupted one (same machine, same thread count).
+Batches: each epoch samples a torchrl ``TensorDictReplayBuffer`` over the task's frames
+(:class:`ReplayBatches`: :func:`~dell_rl.data.stream.frames_buffer`, a
+``SamplerWithoutReplacement``, one batch prefetched on a worker thread while the step runs).
+One buffer per epoch reads whatever ``ctx.data`` is then: a task storage, a DAgger aggregate
+(:class:`~dell_rl.data.stream.ConcatFrames`), or, for joint training, the union of every task.
+Joint training walks that union as one permutation rather than a ``ReplayBufferEnsemble``
+(:meth:`~dell_rl.data.stream.TaskStream.mixture`): an ensemble draws each batch as fixed chunks
+of tasks picked at random, so an epoch would neither see every frame once nor mix tasks by
+chance as the union does; experience replay adds its memory frames in ``process_batch``.
+
+Determinism: the batch order of epoch ``e`` of stage ``s`` of task ``i`` is the permutation the
+epoch's sampler draws from a generator seeded by ``(seed, i, s, e)`` (the buffer's
+``generator``: ``torch.randperm`` on it, the same batches as slicing that permutation by
+hand, :class:`IndexBatches`); strategies draw from ``ctx.generator``; the torch RNG state is
+checkpointed. Checkpoints fall between epochs, where a sampler's whole state is that seed, so
+they hold no sampler state: a resumed epoch builds its buffer from the seed again. A run killed
+anywhere resumes from its last epoch checkpoint and ends with the same weights as an
+uninterrupted one (same machine, same thread count).
 
 Tasks 2..N: the backbone (perception, aux heads, scene decoder) is frozen, in eval mode, and
 the auxiliary losses are skipped (with the heads that compute them frozen they have no
@@ -47,6 +61,7 @@ import torch
 from tqdm.auto import tqdm
 
 from dell_rl.data import keys
+from dell_rl.data.stream import frames_buffer
 from dell_rl.lifelong.strategy import Stage, Strategy, TaskContext
 from dell_rl.modules import BaselineModel, DeLLModel
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
@@ -54,8 +69,8 @@ from dell_rl.trainers.config import TrainConfig
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 from dell_rl.trainers.refit import KnowledgeSpaceRefit
 
-__all__ = ["CosineSchedule", "LifelongTrainer", "PrefetchedBatches", "make_loss", "protocol_stages",
-           "resolve_device"]
+__all__ = ["CosineSchedule", "IndexBatches", "LifelongTrainer", "ReplayBatches", "make_loss",
+           "protocol_stages", "resolve_device"]
 
 logger = logging.getLogger(__name__)
 
@@ -131,12 +146,16 @@ class LifelongTrainer:
         dagger: DAgger rounds to run during the main stage of every task
             (:mod:`dell_rl.trainers.dagger`), or None.
         progress: show a tqdm bar (loss, samples/s).
+        batches: the batch source of an epoch, called as ``batches(data, batch_size, generator,
+            keys)``: :class:`ReplayBatches` (torchrl replay buffers), or :class:`IndexBatches`,
+            the index path it replaced (the same batches; ``benchmarks/batches.py`` times both).
     """
 
     def __init__(self, model: BaselineModel, strategy: Strategy, cfg: TrainConfig, *, seed: int = 0,
                  log_dir: str | Path | None = None,
                  save_checkpoint: Callable[[dict[str, Any]], None] | None = None,
-                 dagger: DaggerRounds | None = None, progress: bool = True) -> None:
+                 dagger: DaggerRounds | None = None, progress: bool = True,
+                 batches: Callable[..., Any] | None = None) -> None:
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         self.model = model.to(self.device)
@@ -155,6 +174,7 @@ class LifelongTrainer:
         if dagger is not None and strategy.joint:
             raise ValueError("dagger applies to lifelong strategies; joint trains on fixed data")
         self.progress = progress
+        self.batches = ReplayBatches if batches is None else batches
         self.logger = _make_logger(cfg.logger, log_dir)
         self.global_step = 0
         strategy.setup(self.model)
@@ -288,17 +308,15 @@ class LifelongTrainer:
     # --- one epoch -----------------------------------------------------------------------------
     def _epoch(self, ctx: TaskContext, stage: Stage, s_idx: int, epoch: int, opt, sched,
                step0: int) -> dict:
-        n, bs = len(ctx.data), self.cfg.batch_size
-        perm = torch.randperm(n, generator=ctx.generator(s_idx, epoch))
-        n_batches = _num_batches(n, bs)
         wanted = list(dict.fromkeys([*self.loss.in_keys, keys.TASK]))
+        batches = self.batches(ctx.data, self.cfg.batch_size, ctx.generator(s_idx, epoch), wanted)
+        n_batches = len(batches)
         params = [p for g in opt.param_groups for p in g["params"]]
         frames = steps = 0
         sums: dict[str, float] = {}
         t0 = time.perf_counter()
         bar = tqdm(total=n_batches, desc=f"{ctx.ability} {stage.name} {epoch + 1}/{stage.epochs}",
                    unit="batch", disable=not self.progress, dynamic_ncols=True, leave=False)
-        batches = PrefetchedBatches(ctx.data, [perm[b * bs:(b + 1) * bs] for b in range(n_batches)], wanted)
         try:
             for b, batch in enumerate(batches):
                 batch = batch.to(self.device)
@@ -409,28 +427,73 @@ class CosineSchedule:
         return self.lr
 
 
-class PrefetchedBatches:
-    """The batches of an epoch, each gathered on a worker thread while the previous one trains.
+class ReplayBatches:
+    """The batches of one epoch, sampled from a torchrl replay buffer over ``data``.
 
-    ``data[index]`` on a memmap storage (or in memory) copies rows key by key; the copies
-    release the GIL, so a thread overlaps them with the model step. Only the ``keys`` the loss
-    needs are kept. Batches come out in order, so an epoch is the same with or without the
-    thread.
+    A :func:`~dell_rl.data.stream.frames_buffer` (``SamplerWithoutReplacement``, the sampler's
+    permutation drawn from ``generator``) sampled :func:`_num_batches` times: full batches of
+    ``batch_size``, then the rest unless it is a single frame (batch norm needs two). torchrl's
+    ``prefetch`` gathers the next batch on a worker thread while the current one trains (the
+    memmap copies release the GIL); one worker, so batches come out in the sampler's order.
+    Only the ``keys`` the loss needs are kept (the buffer's ``index`` entry is dropped).
+
+    The buffer lives for one epoch: a new epoch (or a resumed one) reads ``data`` as it is then
+    and seeds its sampler afresh, so no sampler state needs to outlive the epoch.
 
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> data = TensorDict({"x": torch.arange(10), "y": torch.zeros(10)}, [10])
-        >>> batches = PrefetchedBatches(data, [torch.tensor([3, 1]), torch.tensor([0])], ["x"])
-        >>> [(b["x"].tolist(), list(b.keys())) for b in batches]
-        [([3, 1], ['x']), ([0], ['x'])]
+        >>> data = TensorDict({"x": torch.arange(5), "y": torch.zeros(5)}, [5])
+        >>> batches = ReplayBatches(data, 2, torch.Generator().manual_seed(0), ["x"])
+        >>> len(batches), [(b["x"].tolist(), list(b.keys())) for b in batches]  # frame 2 alone: dropped
+        (2, [([4, 0], ['x']), ([1, 3], ['x'])])
+        >>> batches.close()
     """
 
-    def __init__(self, data, indices: list[torch.Tensor], keys: list, depth: int = 2) -> None:
+    def __init__(self, data, batch_size: int, generator: torch.Generator, keys: list, prefetch: int = 1) -> None:
+        self.n_batches, self.keys = _num_batches(len(data), batch_size), list(keys)
+        self.buffer = frames_buffer(data, batch_size, generator=generator, prefetch=prefetch)
+
+    def __len__(self) -> int:
+        return self.n_batches
+
+    def __iter__(self):
+        for _ in range(self.n_batches):
+            yield self.buffer.sample().select(*self.keys, strict=False)
+
+    def close(self) -> None:
+        self.buffer.shutdown()
+
+
+class IndexBatches:
+    """The batches of one epoch as :class:`ReplayBatches` draws them, by hand: the permutation
+    ``torch.randperm(len(data), generator=generator)`` cut into batches, each gathered with
+    ``data[index]`` on a worker thread, ``depth`` batches ahead.
+
+    The index path the trainer used before its replay buffers, kept as their reference: it
+    gives the same batches in the same order (a test pins it) and ``benchmarks/batches.py``
+    times the two in one run.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> data = TensorDict({"x": torch.arange(5), "y": torch.zeros(5)}, [5])
+        >>> batches = IndexBatches(data, 2, torch.Generator().manual_seed(0), ["x"])
+        >>> len(batches), [(b["x"].tolist(), list(b.keys())) for b in batches]  # frame 2 alone: dropped
+        (2, [([4, 0], ['x']), ([1, 3], ['x'])])
+        >>> batches.close()
+    """
+
+    def __init__(self, data, batch_size: int, generator: torch.Generator, keys: list, depth: int = 2) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
-        self.data, self.indices, self.keys, self.depth = data, list(indices), list(keys), int(depth)
+        perm = torch.randperm(len(data), generator=generator)
+        self.indices = [perm[b * batch_size:(b + 1) * batch_size] for b in range(_num_batches(len(data), batch_size))]
+        self.data, self.keys, self.depth = data, list(keys), int(depth)
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dell-batches")
+
+    def __len__(self) -> int:
+        return len(self.indices)
 
     def _gather(self, index: torch.Tensor):
         return self.data[index].select(*self.keys, strict=False)

@@ -137,3 +137,22 @@ def test_task_storage_sources_reopen_from_the_state(tmp_path):
     assert out.shape == (8,) and (out[keys.TASK][4:] == 0).all()
     rows = resumed.memory[:, 1]
     assert all(any(torch.equal(r, f) for f in frames["obs", "ego"][rows]) for r in out["obs", "ego"][4:])
+
+
+def test_reservoir_keeps_what_torchrls_max_value_writer_keeps():
+    """The memory holds the frames a TensorDictMaxValueWriter ranking by priority would keep."""
+    from torchrl.data import LazyTensorStorage, TensorDictMaxValueWriter, TensorDictReplayBuffer
+
+    from dell_rl.lifelong.er import _SALT
+
+    datas = [light(40, t) for t in range(3)]
+    er = make_strategy("er", {"memory_frames": 15})
+    offer(er, datas, seed=4)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(15), writer=TensorDictMaxValueWriter(rank_key="p"))
+    for i, d in enumerate(datas):
+        ctx = TaskContext(i, keys.ABILITIES[i], d, None, None, 4)
+        p = torch.rand(len(d), generator=ctx.generator(_SALT))  # the strategy's priorities
+        rb.extend(TensorDict({"p": p, "ref": torch.stack([torch.full((len(d),), i), torch.arange(len(d))], 1)},
+                             [len(d)]))
+    kept = rb.storage[: len(rb)]["ref"]
+    assert sorted(map(tuple, kept.tolist())) == sorted(map(tuple, er.memory.tolist()))
