@@ -3,13 +3,17 @@
 A dataset directory holds one task storage per ability (``<dir>/<ability>/``, see
 :mod:`dell_rl.data.storage`). :class:`TaskStream` opens those present in the lifelong order of
 :data:`~dell_rl.data.keys.ABILITIES`, gives a replay buffer over one task, and a
-``ReplayBufferEnsemble`` over several (experience replay, joint training): each sampled batch is
-split into ``num_buffer_sampled`` equal chunks, each chunk drawn from one task picked with
-probabilities ``p`` (default: proportional to the tasks' frames).
+``ReplayBufferEnsemble`` over several: each sampled batch is split into ``num_buffer_sampled``
+equal chunks, each chunk drawn from one task picked with probabilities ``p`` (default:
+proportional to the tasks' frames), for sampling a stream by hand.
 
 Any frame source (``len`` + ``[index_tensor]``: a task storage, :class:`ConcatFrames`,
 :class:`FramePrefix`, a TensorDict) reads as a torchrl storage through :class:`FrameStorage`;
-:func:`frames_buffer` puts a replay buffer on it, which is how the trainer draws its epochs.
+:func:`frames_buffer` puts a replay buffer on it, which is how the trainer draws its epochs:
+one permutation of a task, of a DAgger aggregate or, for joint training, of the union of the
+tasks (a :class:`ConcatFrames`). The trainer does not sample a mixture: an epoch is every frame
+once, which the ensemble's fixed per-task chunks do not give, and experience replay puts a fixed
+number of memory frames into every batch (:mod:`dell_rl.lifelong.er`).
 
 Example:
     >>> from dell_rl.data.stream import TaskStream

@@ -18,7 +18,9 @@ draws below need the memory in one fixed order (highest priority first).
 Replay: each batch of ``B`` current frames gets ``B_mem = round(B · f / (1 − f))`` memory
 frames concatenated to it (``f = replay_fraction``), so memory frames are a fraction ``f`` of
 the combined batch (``f = 0.5``: as many memory frames as current ones, Avalanche's
-``ReplayPlugin`` default). Memory frames carry their stored expert labels like any frame.
+``ReplayPlugin`` default). Memory frames carry their stored expert labels like any frame. (A
+``ReplayBufferEnsemble`` of the task and the memory would not give this batch: it fills each
+batch with equal chunks of buffers it picks at random, so the memory's share would vary.)
 
 The memory holds references ``(task index, row)`` into the earlier tasks' frame sources, not
 frames (a frame is ~120 KB); the state (checkpoints) holds the references, the abilities of the
