@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import platform
 import shutil
 import statistics
@@ -47,6 +45,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
+from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.storage import TaskStorage
 from dell_rl.data.stream import FramePrefix
 from dell_rl.lifelong import Stage, Strategy
@@ -202,11 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                             "config": args.config, "data": None if args.data is None else str(args.data),
                             "epochs": args.epochs, "rounds": args.rounds, "torch": torch.__version__,
                             "platform": platform.platform()}}
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_json = tempfile.mkstemp(dir=args.json.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(tmp_json, args.json)
+        write_json_atomic(args.json, result)
         print(f"wrote {args.json}")
     return 0
 

@@ -26,13 +26,10 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 import resource
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -40,6 +37,7 @@ import torch
 from tensordict import TensorDict
 
 from dell_rl.data import keys
+from dell_rl.data.atomic import write_json_atomic
 from dell_rl.modules import DeLLModel, ModelConfig, make_model
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
 from dell_rl.trainers import TrainConfig, make_optimizer
@@ -207,11 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         },
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.json.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(result, f, indent=2)
-    os.replace(tmp, args.json)
+    write_json_atomic(args.json, result)
     print(f"wrote {args.json}")
     return 0
 
