@@ -84,7 +84,10 @@ class ModelConfig:
             its offsets are read out from them: the expert's path on a one-lane route is the
             route with the ego's offset decaying, so the head learns only that offset and the
             lane choice, not a junction's 15 m turn (GiveWay seed 1: 9 of 19 failed routes left
-            the road at the end of a left turn, the path 4 m short of the expert's).
+            the road at the end of a left turn, the path 4 m short of the expert's). DeLL's
+            trajectory knowledge space then clusters the expert's paths minus the route path
+            (:func:`~dell_rl.modules.model.route_frame_base`) and its decoder adds it back: its
+            anchors, as probes and plots show them, are offsets from the route.
         object_layers: self-attention layers of the object-set encoder.
         fusion_heads: heads of the BEV ↔ object cross-attention (applied at 16×16 and 8×8).
         decoder_layers / decoder_heads: the 11-query transformer decoder.
