@@ -316,7 +316,7 @@ def test_route_features_are_the_route_and_the_path_the_expert_follows_on_it(seed
         route = route_points(torch.as_tensor(ego))
         expected = env.obs_builder.to_ego(world, world.route.position(world.route_s + keys.ROUTE_ARCS))
         np.testing.assert_allclose(route.numpy(), expected, atol=1e-3)
-        assert np.allclose(np.diff(route.numpy(), axis=0).__pow__(2).sum(-1) ** 0.5, keys.WAYPOINT_SPACING, atol=0.3)
+        assert np.allclose(np.linalg.norm(np.diff(route.numpy(), axis=0), axis=-1), keys.WAYPOINT_SPACING, atol=0.3)
         stay = route_anchors(route[None], 1)[0, 0].numpy()
         worst = max(worst, float(np.abs(stay - obs[keys.EXPERT_WAYPOINTS]).max()))
     assert worst < 0.3
