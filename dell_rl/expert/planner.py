@@ -47,8 +47,8 @@ from typing import NamedTuple
 import numpy as np
 
 from dell_rl.control import ACCELERATION_RANGE, WaypointController
-from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING
-from dell_rl.world.agents import IDM, idm_acceleration
+from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING, YIELD_GO_SPEED
+from dell_rl.world.agents import IDM, idm_acceleration, idm_travel_times
 from dell_rl.world.regulations import STOP_SIGN, YELLOW
 from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
 
@@ -161,7 +161,7 @@ class ExpertPlanner:
     cross_margin: float = 1.0
     merge_decel: float = 1.5  # the most a priority vehicle may have to brake behind a joining ego
     occupancy_slack: float = 0.5  # s added to the ego's predicted time to clear a conflict
-    junction_speed: float = 8.0
+    junction_speed: float = YIELD_GO_SPEED
     stop_margin: float = 1.0
     overlap: float = 2.3  # m of lateral offset below which the ego still blocks a lane
     obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it
@@ -529,7 +529,7 @@ class ExpertPlanner:
         v_go = min(self.junction_speed, self._desired_speed(world) + 1e-3)
         s_front = world.route_s + ego.LENGTH / 2.0
         for c in gw.conflicts if conflicts is None else conflicts:
-            t_in, t_out = self._travel_times(ego.speed, v_go, (c.s_in - s_front, c.s_out + ego.LENGTH - s_front))
+            t_in, t_out = idm_travel_times(self.idm, ego.speed, v_go, (c.s_in - s_front, c.s_out + ego.LENGTH - s_front))
             t_out += self.occupancy_slack
             for agent, seen in zip(world.agents, self._seen(world), strict=True):
                 if not seen or agent.path is not c.path or agent.static:
@@ -554,18 +554,6 @@ class ExpertPlanner:
                 if a_f < -self.merge_decel:
                     return False
         return True
-
-    def _travel_times(self, v0: float, desired: float, distances) -> list[float]:
-        """Times for the ego's free-road IDM, from speed ``v0``, to cover each distance."""
-        out, t, s, v, dt = [], 0.0, 0.0, v0, 0.1
-        for d in sorted(range(len(distances)), key=lambda i: distances[i]):
-            while s < distances[d] and t < 30.0:
-                acc = idm_acceleration(self.idm, v, desired)
-                v_new = max(0.0, v + acc * dt)
-                s += (v + v_new) / 2.0 * dt
-                v, t = v_new, t + dt
-            out.append((d, t))
-        return [t for _, t in sorted(out)]
 
     # --- waypoints ---------------------------------------------------------------------------
     def _waypoints(self, world: World, target: _Lane) -> np.ndarray:

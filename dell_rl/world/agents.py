@@ -55,6 +55,25 @@ def idm_acceleration(
     return float(min(max(acc, -p.b_max), p.a_max))
 
 
+def idm_travel_times(p: IDM, speed: float, desired: float, distances, dt: float = 0.1, horizon: float = 30.0) -> list[float]:
+    """Seconds a free-road IDM driver, from ``speed`` towards ``desired``, takes to cover each
+    of ``distances`` (m; at most ``horizon`` s). The expert times its passage through a
+    give-way conflict with it, and ``obs/ego`` gives the learner the same times.
+
+    Example:
+        >>> [round(t, 1) for t in idm_travel_times(DEFAULT_IDM, 8.0, 8.0, [8.0, 0.0, 16.0])]
+        [1.0, 0.0, 2.0]
+    """
+    out, t, s, v = {}, 0.0, 0.0, speed
+    for i in sorted(range(len(distances)), key=lambda k: distances[k]):
+        while s < distances[i] and t < horizon:
+            v_new = max(0.0, v + idm_acceleration(p, v, desired) * dt)
+            s += (v + v_new) / 2.0 * dt
+            v, t = v_new, t + dt
+        out[i] = t
+    return [out[i] for i in range(len(distances))]
+
+
 class Agent(Vehicle):
     """A vehicle (or a static obstacle) moving along ``path`` at arc length ``s``.
 
