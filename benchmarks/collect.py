@@ -62,9 +62,9 @@ def raw_loop(ability: str, frames: int, env_config: dict, envs: int = 1) -> floa
 def collector_only(ability: str, frames: int, envs: int, env_config: dict) -> float:
     """The TorchRL ``Collector`` of a 1-worker collection, its batches dropped: steady steps/s."""
     from dell_rl.collectors import EnvFactory, expert_policy
-    from dell_rl.collectors.collect import _make_collector
+    from dell_rl.collectors.collect import _make_collector, _shutdown_collector
 
-    collector = _make_collector([EnvFactory(ability, env_config, envs=envs)], expert_policy(), 200, seed=0)
+    collector, schemes = _make_collector([EnvFactory(ability, env_config, envs=envs)], expert_policy(), 200, seed=0)
     it = iter(collector)
     next(it)  # startup
     n, t0 = 0, time.perf_counter()
@@ -73,7 +73,7 @@ def collector_only(ability: str, frames: int, envs: int, env_config: dict) -> fl
         if n >= frames:
             break
     rate = n / (time.perf_counter() - t0)
-    collector.shutdown()
+    _shutdown_collector(collector, schemes)
     return rate
 
 

@@ -135,6 +135,9 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
     sub-envs on 2 cores, Merge, 12000 frames, in a one-off comparison script).
     The single-process collector returns its own buffer (``return_same_td``): the caller copies
     what it keeps before asking for the next batch.
+
+    Returns ``(collector, schemes)``: the weight-sync schemes handed to a multi-process
+    collector (none for one worker). Stop both with :func:`_shutdown_collector`.
     """
     from torchrl.collectors import Collector, MultiAsyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
@@ -142,17 +145,37 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
     envs = factories[0].envs
     frames = -(-steps_per_worker // envs) * envs  # whole lockstep steps of every sub-env
     common = dict(total_frames=-1, auto_register_policy_transforms=False)
+    schemes = []
     if len(factories) == 1:
         collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
+        schemes.append(SharedMemWeightSyncScheme(atomic=True))
         with _single_threaded_children():
             collector = MultiAsyncCollector(
                 list(factories), policy, frames_per_batch=frames, num_sub_threads=1,
-                weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **common,
+                weight_sync_schemes={"policy": schemes[0]}, **common,
             )
     # no collector.set_seed: the route schedule of each env fixes every reset seed
     torch.manual_seed(seed)
-    return collector
+    return collector, schemes
+
+
+def _shutdown_collector(collector, schemes) -> None:
+    """Stop the collector's workers, then its weight-sync schemes.
+
+    ``MultiAsyncCollector.shutdown`` (torchrl 0.15) joins the workers and closes its own pipes
+    and queue but leaves the schemes running: a ``SharedMemWeightSyncScheme`` keeps an
+    ``mp.Queue`` of instructions per worker and only stops in ``shutdown``, which its
+    ``__del__`` calls. Left to ``__del__`` at interpreter exit, its ``queue.put("stop")``
+    starts the queue's feeder thread during finalisation, a thread that never runs, and
+    ``Thread.start`` waits for it forever: the process never exits. Stopped here, the put,
+    the feeder thread and the queues' close happen while the interpreter is alive.
+    """
+    try:
+        collector.shutdown()
+    finally:
+        for scheme in schemes:
+            scheme.shutdown()
 
 
 class _EpisodeAssembler:
@@ -364,7 +387,7 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     committed, capacity = len(st), st.meta["capacity"]  # frames handed to the committer
     episodes, successes, learner_frames = 0, 0, 0
     first_batch = None  # (time, env steps) when the first batch arrived: the end of the startup
-    collector = _make_collector(factories, policy, steps_per_batch, seed)
+    collector, schemes = _make_collector(factories, policy, steps_per_batch, seed)
     committer = _Committer(st, bar)
     failed = True
     try:
@@ -401,7 +424,7 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                 break
         failed = False
     finally:
-        collector.shutdown()
+        _shutdown_collector(collector, schemes)
         committer.close(raise_error=not failed)
         bar.close()
     t_end = time.perf_counter()

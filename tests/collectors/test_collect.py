@@ -3,11 +3,12 @@
 import json
 import pickle
 import signal
+import subprocess
 
 import pytest
 import torch
 from collect_helpers import SMALL, SMALL_JSON
-from kill_helpers import dell, dell_popen, kill_when
+from kill_helpers import DELL, dell, dell_popen, kill_when
 from torchrl.envs.utils import check_env_specs
 
 from dell_rl.cli import main
@@ -165,6 +166,27 @@ def test_kill_then_resume(tmp_path):
     st = _assert_consistent(tmp_path / "Merge")
     assert len(st) >= target and st.meta["complete"]
     assert st.meta["episode_ids"][: len(killed)] == killed
+
+
+def test_two_worker_collection_exits(tmp_path):
+    """A 2-worker `dell collect` exits by itself once its storage is written.
+
+    The MultiAsyncCollector's SharedMemWeightSyncScheme outlived collector.shutdown(); its
+    __del__ at interpreter exit put "stop" on an mp.Queue, whose feeder thread cannot start
+    during finalisation, and the process hung there forever (`make demo`'s `dell collect`).
+    """
+    args = ["collect", "--ability", "Merge", "--frames", "300", "--workers", "2",
+            "--out", str(tmp_path), "--env-config", SMALL_JSON, "--steps-per-batch", "64",
+            "--no-progress"]
+    try:
+        out = subprocess.run([*DELL, *args], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        meta = tmp_path / "Merge" / META_FILE
+        written = meta.exists() and read_meta(tmp_path / "Merge")["complete"]
+        pytest.fail(f"dell collect --workers 2 did not exit within 60 s (storage complete: {written})")
+    assert out.returncode == 0, out.stderr[-3000:]
+    st = _assert_consistent(tmp_path / "Merge")
+    assert len(st) >= 300 and st.meta["complete"] and st.meta["rounds"][0]["workers"] == 2
 
 
 class TestCli:
