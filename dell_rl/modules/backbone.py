@@ -27,6 +27,7 @@ from torch import nn
 
 from dell_rl.data import keys
 from dell_rl.modules.config import ModelConfig
+from dell_rl.world.agents import DEFAULT_IDM
 
 __all__ = [
     "EGO_SCALES",
@@ -121,8 +122,8 @@ EGO_KINEMATIC_FEATURES: tuple[str, ...] = (
     "lead_decel",  # closing speed² / (2 · lead_gap): the deceleration that matches the leader
     "yield_near",  # exp(-yield_dist / NEAR_RANGE_M)
     "yield_decel",  # speed² / (2 · yield_dist): the deceleration that stops at the give-way line
-    "left_rear_decel",  # closing² / (2 · gap) of the follower in that lane: how hard it would
-    "right_rear_decel",  # brake if the ego changed in front of it now (0: no lane, nobody)
+    "left_rear_brake",  # the IDM braking of the follower in that lane were the ego its leader
+    "right_rear_brake",  # now, a_max · (s* / gap)², / max brake (0: no lane, nobody)
     # (contract 8) s between the ego's and the first priority vehicle's use of its conflict:
     # max(yield_eta - yield_out, yield_in - yield_clear) / YIELD_ETA_CLIP in [-1, 1], negative
     # when they overlap (the expert's crossing rule asks for more than its 1 s margin); 1: nobody
@@ -145,7 +146,8 @@ def ego_kinematics(ego: torch.Tensor) -> torch.Tensor:
     (the Merge rule: a highway vehicle made to brake harder than 3 m/s² was not yielded to),
     and at a give-way conflict the time between the ego's passage and the priority vehicle's.
     The decelerations are divided by the contract's strongest brake and clipped to ``[0, 2]``
-    (0 for a gap at the contract's 100 m clip, nobody there, or a side without a lane).
+    (0 for a gap at the contract's 100 m clip, nobody there, or a side without a lane); the
+    followers' braking is the NPCs' own IDM (:func:`follower_brake`).
 
     Example:
         >>> import torch
@@ -180,11 +182,37 @@ def ego_kinematics(ego: torch.Tensor) -> torch.Tensor:
     for side in ("left", "right"):
         rear = gap_of(f"{side}_rear_gap")
         there = (ego[..., _IDX[f"{side}_lane"]] > 0.5) & (rear < _NOBODY_M)
-        feats.append(decel(ego[..., _IDX[f"{side}_rear_speed"]] - speed, rear, there))
+        feats.append(follower_brake(ego[..., _IDX[f"{side}_rear_speed"]], speed, rear, there))
     eta, clear, ego_in, ego_out = (ego[..., _IDX[name]] for name in ("yield_eta", "yield_clear", "yield_in", "yield_out"))
     apart = (torch.maximum(eta - ego_out, ego_in - clear) / keys.YIELD_ETA_CLIP).clamp(-1.0, 1.0)
     feats.append(torch.where(eta < keys.YIELD_ETA_CLIP, apart, torch.ones_like(apart)))
     return torch.stack(feats, dim=-1)
+
+
+def follower_brake(follower_speed: torch.Tensor, leader_speed: torch.Tensor, gap: torch.Tensor,
+                   present: torch.Tensor) -> torch.Tensor:
+    """The interaction term of the NPCs' IDM (:data:`~dell_rl.world.agents.DEFAULT_IDM`),
+    ``a_max · (s* / gap)²`` with ``s* = s0 + max(0, v·T + v·Δv / 2√(ab))``: how hard a follower
+    brakes behind a leader ``gap`` m ahead, divided by the contract's strongest brake, in
+    ``[0, 2]`` (0 where ``present`` is false). The world flags ``fail_to_yield`` when a
+    priority vehicle brakes harder than 3 m/s² behind the ego, and at highway speeds it is the
+    headway ``v·T``, not the closing speed, that makes it brake: at 25 m/s, 20 m behind and no
+    closing speed, 5.4 m/s², where ``closing² / 2·gap`` says 0.
+
+    Example:
+        >>> import torch
+        >>> from dell_rl.modules.backbone import follower_brake
+        >>> yes = torch.tensor(True)
+        >>> round(float(follower_brake(torch.tensor(25.0), torch.tensor(25.0), torch.tensor(20.0), yes)) * 8, 1)
+        5.4
+        >>> float(follower_brake(torch.tensor(25.0), torch.tensor(25.0), torch.tensor(20.0), ~yes))
+        0.0
+    """
+    p = DEFAULT_IDM
+    v = follower_speed.clamp(min=0.0)  # an oncoming "follower" drives away
+    s_star = p.min_gap + (v * p.headway + v * (v - leader_speed) / (2.0 * (p.a_max * p.b_comf) ** 0.5)).clamp(min=0.0)
+    need = (p.a_max * (s_star / gap.clamp(min=0.1)).square()).clamp(max=p.b_max) / -keys.ACCELERATION_RANGE[0]
+    return torch.where(present, need, torch.zeros_like(need)).clamp(max=2.0)
 
 
 class _ResBlock(nn.Module):

@@ -61,7 +61,7 @@ def idm_travel_times(p: IDM, speed: float, desired: float, distances, dt: float 
     give-way conflict with it, and ``obs/ego`` gives the learner the same times.
 
     Example:
-        >>> [round(t, 1) for t in idm_travel_times(DEFAULT_IDM, 8.0, 8.0, [8.0, 0.0, 16.0])]
+        >>> [round(t, 1) for t in idm_travel_times(DEFAULT_IDM, 8.0, 8.0, [7.9, 0.0, 15.9])]  # at 8 m/s
         [1.0, 0.0, 2.0]
     """
     out, t, s, v = {}, 0.0, 0.0, speed

@@ -165,13 +165,16 @@ def test_ego_kinematics_give_the_deceleration_a_stop_needs():
     k = _kinematics(_ego(speed=12.0, yield_dist=18.0))
     assert k["yield_decel"] == pytest.approx(4.0 / brake) and k["yield_near"] > 0.1
     assert _kinematics(_ego(speed=12.0, yield_dist=100.0))["yield_decel"] == 0.0
-    # a follower 10 m behind in the left lane, 8 m/s faster: it would brake 64 / 20 m/s²;
-    # the same numbers with no lane there (the contract writes gap 0) mean nothing
-    k = _kinematics(_ego(speed=10.0, left_lane=1.0, left_rear_gap=10.0, left_rear_speed=18.0))
-    assert k["left_rear_decel"] == pytest.approx(3.2 / brake) and k["right_rear_decel"] == 0.0
-    assert _kinematics(_ego(speed=10.0, left_rear_gap=10.0, left_rear_speed=18.0))["left_rear_decel"] == 0.0
-    # a slower follower closes on nobody
-    assert _kinematics(_ego(speed=10.0, right_lane=1.0, right_rear_gap=5.0, right_rear_speed=8.0))["right_rear_decel"] == 0.0
+    # a follower 40 m behind in the left lane at the ego's 25 m/s: its IDM brakes
+    # 2 · (33 / 40)² m/s² behind the ego; the same numbers with no lane there (the contract
+    # writes gap 0) mean nothing; nobody on the right
+    k = _kinematics(_ego(speed=25.0, left_lane=1.0, left_rear_gap=40.0, left_rear_speed=25.0))
+    assert k["left_rear_brake"] == pytest.approx(2.0 * (33.0 / 40.0) ** 2 / brake) and k["right_rear_brake"] == 0.0
+    assert _kinematics(_ego(speed=25.0, left_rear_gap=40.0, left_rear_speed=25.0))["left_rear_brake"] == 0.0
+    # a faster follower brakes harder, a slower one and an oncoming one less
+    faster, slower, oncoming = (_kinematics(_ego(speed=20.0, right_lane=1.0, right_rear_gap=30.0, right_rear_speed=v))["right_rear_brake"]
+                                for v in (28.0, 18.0, -20.0))
+    assert faster > slower > oncoming > 0.0
     # a priority car in the conflict from 3 s to 4.5 s: an ego through it by 2 s is 1 s apart,
     # one that only reaches it at 5 s 0.5 s apart, one there from 2.5 s to 4 s overlaps; nobody: 1
     times = dict(yield_eta=3.0, yield_clear=4.5)
