@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -36,26 +36,22 @@ from torch import Tensor
 from dell_rl.data.atomic import atomic_write
 from dell_rl.data.safe_load import UnreadableFileError, UnsafeFileError, check_plain, load_tensors
 from dell_rl.dpmm.kmeans import kmeans_pp, sq_distances
-from dell_rl.dpmm.moves import Move, merge_pair_gains, restricted_split
+from dell_rl.dpmm.moves import Batch, FitState, Move, MoveRules, births, deletes, merges
 from dell_rl.dpmm.posterior import (
     Posterior,
-    alloc_elbo,
     elbo,
-    expected_log_pi,
+    expected_pi,
     global_step,
     local_logits,
     local_terms,
 )
 from dell_rl.dpmm.prior import NormalGammaPrior, estimate_within_variance
 from dell_rl.dpmm.standardize import FeatureMap
-from dell_rl.dpmm.stats import Stats
-from dell_rl.dpmm.valley import child_groups
+from dell_rl.dpmm.stats import Stats, summed
 
 __all__ = ["DPMM", "Components"]
 
 _STATE_VERSION = 1
-#: frames' worth of a finished task's mass that makes a component "frozen" for ``merge_frozen``
-_FROZEN_MASS = 0.5
 
 
 class Components(NamedTuple):
@@ -70,51 +66,6 @@ class Components(NamedTuple):
     means: Tensor
     variances: Tensor
     counts: Tensor
-
-
-@dataclass
-class _Batch:
-    z: Tensor
-    z2: Tensor
-    r: Tensor
-    stats: Stats
-
-
-def _sum(memos: list[Stats]) -> Stats:
-    out = Stats(memos[0].N.clone(), memos[0].Sx.clone(), memos[0].Sxx.clone(), memos[0].H.clone())
-    for m in memos[1:]:
-        out.N += m.N
-        out.Sx += m.Sx
-        out.Sxx += m.Sxx
-        out.H += m.H
-    return out
-
-
-def _raises(new: float, cur: float) -> bool:
-    """A move is accepted only when it raises the ELBO by more than float64 rounding.
-
-    The ELBO is a sum of terms up to ~1e9 while rounding is ~1e-16 of it per term: without the
-    margin a proposal that changes nothing (an empty child) could pass with a gain of 0.
-    """
-    return new > cur + 1e-10 * abs(cur) + 1e-9
-
-
-def _row_update(b: _Batch, rows: Tensor, r_rows: Tensor, n_new: int) -> Stats:
-    """Batch statistics after replacing the responsibilities of ``rows`` by ``r_rows``.
-
-    ``r_rows`` may have ``n_new`` extra columns at the end. Only the changed rows are touched.
-    """
-    old = b.r[rows]
-    if n_new:
-        old = torch.cat([old, old.new_zeros(old.shape[0], n_new)], 1)
-    zr, z2r = b.z[rows], b.z2[rows]
-    st = b.stats.append(n_new) if n_new else b.stats.clone()
-    add, sub = Stats.from_resp(zr, z2r, r_rows), Stats.from_resp(zr, z2r, old)
-    st.N += add.N - sub.N
-    st.Sx += add.Sx - sub.Sx
-    st.Sxx += add.Sxx - sub.Sxx
-    st.H += add.H - sub.H
-    return st
 
 
 class DPMM:
@@ -259,27 +210,21 @@ class DPMM:
         self._gen = torch.Generator().manual_seed(self.seed)
         self._fmap: FeatureMap | None = None
         self._prior: NormalGammaPrior | None = None
-        self._ids: list[int] = []
-        self._next_id = 0
-        self._frozen: Stats | None = None
-        self._task: Stats | None = None
+        self._fit = FitState()
         self._history: list[Move] = []
         self._trace: list[tuple[int, float]] = []
         self._lap = 0
         self._task_index = 0
         self._map_task = 0  # the task whose first fit last (re)fitted the feature map
-        # transient, only during a fit
-        self._fixed_names: list[str] = []
-        self._batches: list[_Batch] = []
 
     # ------------------------------------------------------------------ public properties
     @property
     def n_components(self) -> int:
-        return len(self._ids)
+        return self._fit.K
 
     @property
     def ids(self) -> Tensor:
-        return torch.tensor(self._ids, dtype=torch.int64)
+        return torch.tensor(self._fit.ids, dtype=torch.int64)
 
     @property
     def history(self) -> list[Move]:
@@ -362,8 +307,8 @@ class DPMM:
 
     def _maybe_refit_features(self, x: Tensor) -> None:
         """At a new task's first fit: refit the feature map on all data seen (see ``__init__``)."""
-        fr = self._frozen
-        if (not self.refit_features or fr is None or fr.F is None or self._task is not None
+        fr = self._fit.frozen
+        if (not self.refit_features or fr is None or fr.F is None or self._fit.task is not None
                 or self._task_index <= self._map_task or not self.is_fitted):
             return
         self._map_task = self._task_index
@@ -376,118 +321,80 @@ class DPMM:
         new = fr.affine(a, b)
         if new.has_nan() or not bool(torch.isfinite(a).all() & torch.isfinite(b).all()):
             return
-        self._fmap, self._frozen = fmap, new
+        self._fmap, self._fit.frozen = fmap, new
         self._prior = self._prior.affine(a, b)
 
     def _require_fitted(self) -> None:
         if not self.is_fitted:
             raise RuntimeError("this DPMM has no components yet: call fit() or partial_fit() first")
 
-    # ------------------------------------------------------------------ memo bookkeeping
-    def _fixed(self) -> list[Stats]:
-        return [getattr(self, n) for n in self._fixed_names if getattr(self, n) is not None]
-
-    def _set_fixed(self, fn) -> None:
-        for n in self._fixed_names:
-            m = getattr(self, n)
-            if m is not None:
-                setattr(self, n, fn(m))
-
-    def _stored(self) -> list[Stats]:
-        return [m for m in (self._frozen, self._task) if m is not None]
-
-    def _total(self) -> Stats:
-        memos = self._fixed() + [b.stats for b in self._batches]
-        return _sum(memos)
-
-    def _state_total(self) -> Stats:
-        return _sum(self._stored())
-
-    def _elbo_of(self, total: Stats) -> float:
-        return float(elbo(total, self._prior, self.gamma0))
-
-    def _best_order(self, n: Tensor) -> tuple[Tensor | None, float]:
-        """Permutation (or None for identity) maximising the stick term, and that term."""
-        base = float(alloc_elbo(n, self.gamma0))
-        perm = torch.sort(n, descending=True, stable=True).indices
-        if bool((perm == torch.arange(n.shape[0], device=n.device)).all()):
-            return None, base
-        val = float(alloc_elbo(n[perm], self.gamma0))
-        return (perm, val) if val > base else (None, base)
-
-    def _elbo_best_order(self, total: Stats) -> tuple[float, Tensor | None]:
-        perm, alloc = self._best_order(total.N)
-        return self._elbo_of(total) - float(alloc_elbo(total.N, self.gamma0)) + alloc, perm
-
-    def _permute(self, perm: Tensor) -> None:
-        self._set_fixed(lambda m: m.select(perm))
-        for b in self._batches:
-            b.r = b.r[:, perm]
-            b.stats = b.stats.select(perm)
-        self._ids = [self._ids[i] for i in perm.tolist()]
-
-    def _new_ids(self, n: int) -> list[int]:
-        out = list(range(self._next_id, self._next_id + n))
-        self._next_id += n
-        return out
-
     # ------------------------------------------------------------------ the fitting engine
-    def _local(self, b: _Batch, post: Posterior) -> None:
-        logits = local_logits(b.z, b.z2, local_terms(post))
-        b.r = torch.softmax(logits, 1)
-        b.stats = Stats.from_resp(b.z, b.z2, b.r)
+    def _rules(self) -> MoveRules:
+        return MoveRules(self._prior, self.gamma0, self._gen, self.max_components,
+                         self.birth_children, self.births_per_lap, self.min_birth_size,
+                         self.split_valley, self.merge_frozen)
 
     def _pass(self) -> None:
-        for b in self._batches:
-            self._local(b, global_step(self._total(), self._prior, self.gamma0))
+        """One local step over the batches, each after a global step on the current total."""
+        st = self._fit
+        for b in st.batches:
+            post = global_step(st.total(), self._prior, self.gamma0)
+            b.r = torch.softmax(local_logits(b.z, b.z2, local_terms(post)), 1)
+            b.stats = Stats.from_resp(b.z, b.z2, b.r)
 
     def _init_batches(self, z: Tensor, z2: Tensor, warm: list[Stats], fresh: bool = False,
                       ) -> None:
+        """Split the rows into memo batches with first responsibilities.
+
+        From scratch: ``init_components`` k-means++ components; ``fresh``: one new component
+        takes every row; else the posterior of the ``warm`` memos assigns them.
+        """
+        st = self._fit
         n = z.shape[0]
         nb = max(1, math.ceil(n / self.batch_size))
         perm = torch.randperm(n, generator=self._gen).to(self.device)
+        r_all = terms = None
         if self.n_components == 0:
-            k0 = min(self.init_components, self.max_components, n)
-            if k0 > 1:
-                sub = perm[: min(n, 20000)]
-                centers = kmeans_pp(z[sub], k0, self._gen)
-                lab = sq_distances(z, centers).argmin(1)
-                k0 = centers.shape[0]
-            else:
-                lab = torch.zeros(n, dtype=torch.int64, device=self.device)
-            r_all = torch.zeros(n, k0, dtype=torch.float64, device=self.device)
-            r_all.scatter_(1, lab[:, None], 1.0)
-            self._ids = self._new_ids(k0)
-            d = self._fmap.out_dim
-            self._frozen = Stats.zeros(k0, d, self.device, with_c=True, with_f=self.refit_features)
-            self._task = None
-            rs = None
+            r_all = self._seed_components(z, perm)
         elif fresh and self.n_components < self.max_components:
             # a new task starts in one new component of its own: births carve its families
             # out of it (judged by their valleys, not spread over the old components that
             # happen to be nearest), and the next local step hands old families back
-            self._ids = self._ids + self._new_ids(1)
-            self._set_fixed(lambda m: m.append(1))
-            k = self.n_components
-            r_all = torch.zeros(n, k, dtype=torch.float64, device=self.device)
+            st.ids += st.new_ids(1)
+            st.map_memos(partial(Stats.append, n=1))
+            r_all = torch.zeros(n, self.n_components, dtype=torch.float64, device=self.device)
             r_all[:, -1] = 1.0
-            rs = None
         else:
-            post = global_step(_sum(warm), self._prior, self.gamma0)
-            terms = local_terms(post)
-            rs = terms
-        self._batches = []
+            terms = local_terms(global_step(summed(warm), self._prior, self.gamma0))
+        st.batches = []
         for idx in torch.tensor_split(perm, nb):
             zb, z2b = z[idx], z2[idx]
-            if rs is None:
-                r = r_all[idx]
-            else:
-                r = torch.softmax(local_logits(zb, z2b, rs), 1)
-            self._batches.append(_Batch(zb, z2b, r, Stats.from_resp(zb, z2b, r)))
+            r = r_all[idx] if terms is None else torch.softmax(local_logits(zb, z2b, terms), 1)
+            st.batches.append(Batch.of(zb, z2b, r))
+
+    def _seed_components(self, z: Tensor, perm: Tensor) -> Tensor:
+        """The first components (an empty frozen memo for them), one-hot responsibilities."""
+        n = z.shape[0]
+        k0 = min(self.init_components, self.max_components, n)
+        if k0 > 1:
+            centers = kmeans_pp(z[perm[: min(n, 20000)]], k0, self._gen)
+            lab = sq_distances(z, centers).argmin(1)
+            k0 = centers.shape[0]
+        else:
+            lab = torch.zeros(n, dtype=torch.int64, device=self.device)
+        r_all = torch.zeros(n, k0, dtype=torch.float64, device=self.device)
+        r_all.scatter_(1, lab[:, None], 1.0)
+        st = self._fit
+        st.ids = st.new_ids(k0)
+        st.frozen = Stats.zeros(k0, self._fmap.out_dim, self.device, with_c=True,
+                                with_f=self.refit_features)
+        st.task = None
+        return r_all
 
     def _run(self, z: Tensor, z2: Tensor, n_laps: int, warm: list[Stats], fresh: bool = False,
              ) -> Stats:
         """Laps of memoVB over ``z`` (the active memo) with moves; returns its statistics."""
+        st, rules = self._fit, self._rules()
         self._init_batches(z, z2, warm, fresh)
         fail: dict[int, float] = {}
         last = None
@@ -496,18 +403,9 @@ class DPMM:
                 if lap > 0:
                     self._pass()
                 self._lap += 1
-                accepted = 0
-                pending = False
-                if lap < n_laps - 2:
-                    if self.births:
-                        acc, pending = self._do_births(fail)
-                        accepted += acc
-                    if self.merges:
-                        accepted += self._do_merges()
-                    if self.deletes:
-                        accepted += self._do_deletes()
-                self._sort()
-                cur = self._elbo_of(self._total())
+                accepted, pending = self._moves(rules, fail) if lap < n_laps - 2 else (0, False)
+                st.sort(self.gamma0)
+                cur = rules.elbo(st.total())
                 self._trace.append((self._lap, cur))
                 if (
                     last is not None and accepted == 0 and not pending
@@ -518,238 +416,23 @@ class DPMM:
             full = self.refit_features
             out = Stats.zeros(self.n_components, self._fmap.out_dim, self.device, with_c=True,
                               with_f=full)
-            for b in self._batches:
+            for b in st.batches:
                 out = out + Stats.from_resp(b.z, b.z2, b.r, with_c=True, with_f=full)
             return out
         finally:
-            self._batches = []
+            st.batches = []
 
-    def _sort(self) -> None:
-        perm, _ = self._best_order(self._total().N)
-        if perm is not None:
-            self._permute(perm)
-
-    def _record(self, kind: str, gain: float, new_elbo: float, ids: list[int]) -> None:
-        self._history.append(Move(kind, self._lap, self._task_index, gain, new_elbo, tuple(ids)))
-
-    # ------------------------------------------------------------------ births
-    def _do_births(self, fail: dict[int, float]) -> tuple[int, bool]:
-        act = _sum([b.stats for b in self._batches])
-        order = torch.argsort(act.N, descending=True).tolist()
-        cands = []
-        for k in order:
-            nk = float(act.N[k])
-            if nk < self.min_birth_size:
-                break
-            f = fail.get(self._ids[k])
-            if f is not None and 0.9 * f <= nk <= 1.1 * f:
-                continue
-            cands.append(self._ids[k])
-        if not cands:
-            return 0, False
-        tried = cands[: self.births_per_lap]
-        cur = self._elbo_of(self._total())
-        accepted = 0
-        for cid in tried:
-            room = self.max_components - self.n_components
-            if room < 1:
-                break
-            k = self._ids.index(cid)
-            res = self._propose_birth(k, min(self.birth_children, room + 1))
-            if res is not None:
-                res = self._judge_birth(res, cur)
-            if res is None and min(self.birth_children, room + 1) > 2:
-                res = self._propose_birth(k, 2)  # the many-children split lost: try two
-                if res is not None:
-                    res = self._judge_birth(res, cur)
-            if res is None:
-                fail[cid] = float(_sum([b.stats for b in self._batches]).N[k])
-                continue
-            new, perm, n_new = res
-            children = self._new_ids(n_new)
-            self._ids = self._ids + children
-            if perm is not None:
-                self._permute(perm)
-            new = self._elbo_of(self._total())
-            self._record("birth", new - cur, new, [cid] + children)
-            cur = new
-            accepted += 1
-        return accepted, len(cands) > len(tried)
-
-    def _judge_birth(self, res, cur: float):
-        """Install a birth proposal if it raises the ELBO; else restore and return None."""
-        new_r, new_stats, n_new = res
-        old = ([b.r for b in self._batches], [b.stats for b in self._batches],
-               [getattr(self, n) for n in self._fixed_names])
-        for b, r, s in zip(self._batches, new_r, new_stats, strict=True):
-            b.r, b.stats = r, s
-        self._set_fixed(lambda m: m.append(n_new))
-        new, perm = self._elbo_best_order(self._total())
-        if _raises(new, cur):
-            return new, perm, n_new
-        for b, r, s in zip(self._batches, old[0], old[1], strict=True):
-            b.r, b.stats = r, s
-        for name, m in zip(self._fixed_names, old[2], strict=True):
-            setattr(self, name, m)
-        return None
-
-    def _propose_birth(self, k: int, n_children: int):
-        rows, xs, x2s, ws = [], [], [], []
-        for b in self._batches:
-            idx = (b.r[:, k] > 1e-6).nonzero().squeeze(1)
-            rows.append(idx)
-            xs.append(b.z[idx])
-            x2s.append(b.z2[idx])
-            ws.append(b.r[idx, k])
-        x, x2, w = torch.cat(xs), torch.cat(x2s), torch.cat(ws)
-        if float(w.sum()) < self.min_birth_size:
-            return None
-        fixed = self._fixed()
-        fixed0 = None
-        first = None
-        if fixed:
-            fs = _sum(fixed)
-            if float(fs.N[k]) > 1e-8:
-                fixed0 = Stats(fs.N[k], fs.Sx[k], fs.Sxx[k], fs.H[k])
-                first = fs.Sx[k] / fs.N[k]
-        s = restricted_split(x, x2, w, self._prior, self.gamma0, n_children, self._gen,
-                             fixed0=fixed0, first=first)
-        j = s.shape[1]
-        if j >= 2 and self.split_valley is not None:
-            group = child_groups(x, w, s, self.split_valley, fixed0=fixed0, generator=self._gen)
-            j = int(group.max()) + 1
-            if j < s.shape[1]:
-                s = s @ torch.nn.functional.one_hot(group.to(s.device), j).to(s.dtype)
-        if j < 2:
-            return None
-        new_r, new_stats = [], []
-        off = 0
-        for b, idx in zip(self._batches, rows, strict=True):
-            m = idx.numel()
-            sb = s[off: off + m]
-            off += m
-            kb = b.r.shape[1]
-            r = torch.cat([b.r, torch.zeros(b.r.shape[0], j - 1, dtype=b.r.dtype,
-                                            device=b.r.device)], 1)
-            wk = b.r[idx, k][:, None]
-            r[idx, k] = (wk * sb[:, :1]).squeeze(1)
-            r[idx, kb:] = wk * sb[:, 1:]
-            new_r.append(r)
-            new_stats.append(_row_update(b, idx, r[idx], j - 1))
-        return new_r, new_stats, j - 1
-
-    # ------------------------------------------------------------------ merges
-    def _do_merges(self) -> int:
-        if self.n_components < 2:
-            return 0
-        fixed = self._fixed()
-        total = self._total()
-        k = total.K
-        c = torch.zeros(k, k, dtype=torch.float64, device=self.device)
-        for m in fixed:
-            if m.C is not None:
-                c += m.C
-        from dell_rl.dpmm.stats import entropy_correction
-
-        for b in self._batches:
-            c += entropy_correction(b.r)
-        g = merge_pair_gains(total, c, self._prior, self.gamma0)
-        flat = g.flatten()
-        ncand = min(flat.numel(), max(8, 3 * k))
-        vals, idx = flat.topk(ncand)
-        pairs = [(self._ids[i // k], self._ids[i % k]) for v, i in zip(vals.tolist(), idx.tolist(),
-                                                                     strict=True) if v > 0.0]
-        used: set[int] = set()
-        cur = self._elbo_of(total)
-        accepted = 0
-        for a_id, b_id in pairs:
-            if a_id in used or b_id in used:
-                continue
-            ja, jb = self._ids.index(a_id), self._ids.index(b_id)
-            if not self.merge_frozen and self._holds_frozen(ja, jb):
-                continue
-            tot = self._total()
-            keep, gone = (ja, jb) if float(tot.N[ja]) >= float(tot.N[jb]) else (jb, ja)
-            fixed_new = [m.merged(keep, gone) for m in self._fixed()]
-            batch_new = []
-            for b in self._batches:
-                r = b.r.clone()
-                r[:, keep] += r[:, gone]
-                r = torch.cat([r[:, :gone], r[:, gone + 1:]], 1)
-                kk = keep if keep < gone else keep - 1
-                st = b.stats.merged(keep, gone)
-                st.H[kk] = -torch.special.xlogy(r[:, kk], r[:, kk]).sum()
-                batch_new.append((r, st))
-            prop = _sum(fixed_new + [s for _, s in batch_new])
-            new, perm = self._elbo_best_order(prop)
-            if _raises(new, cur):
-                kept_id, gone_id = self._ids[keep], self._ids[gone]
-                new = self._adopt(fixed_new, batch_new, gone, perm)
-                self._record("merge", new - cur, new, [kept_id, gone_id])
-                cur = new
-                used.update((a_id, b_id))
-                accepted += 1
-        return accepted
-
-    def _holds_frozen(self, *rows: int) -> bool:
-        """Whether any of these components holds statistics of a finished task."""
-        fr = self._frozen
-        return fr is not None and any(float(fr.N[j]) > _FROZEN_MASS for j in rows)
-
-    def _adopt(self, fixed_new, batch_new, removed: int, perm) -> float:
-        """Take an accepted merge/delete proposal: new memos and batch assignments, component
-        ``removed`` gone, the best order applied; returns the new ELBO."""
-        names = [n for n in self._fixed_names if getattr(self, n) is not None]
-        for n, m in zip(names, fixed_new, strict=True):
-            setattr(self, n, m)
-        for b, (r, st) in zip(self._batches, batch_new, strict=True):
-            b.r, b.stats = r, st
-        del self._ids[removed]
-        if perm is not None:
-            self._permute(perm)
-        return self._elbo_of(self._total())
-
-    # ------------------------------------------------------------------ deletes
-    def _do_deletes(self) -> int:
-        if self.n_components < 2 or not self._batches:
-            return 0
-        act = _sum([b.stats for b in self._batches])
-        fixed = self._fixed()
-        fixed_n = _sum(fixed).N if fixed else torch.zeros_like(act.N)
-        limit = max(float(self.min_birth_size), 0.02 * float(act.N.sum()))
-        cand = [(float(act.N[i]), self._ids[i]) for i in range(act.K)
-                if float(fixed_n[i]) < 1e-8 and float(act.N[i]) < limit]
-        cand.sort()
-        cur = self._elbo_of(self._total())
-        accepted = 0
-        for _, cid in cand[:4]:
-            if self.n_components < 2:
-                break
-            k = self._ids.index(cid)
-            terms = local_terms(global_step(self._total(), self._prior, self.gamma0))
-            const = terms.const.clone()
-            const[k] = float("-inf")
-            terms = terms._replace(const=const)
-            keep = torch.tensor([i for i in range(self.n_components) if i != k], device=self.device)
-            batch_new = []
-            for b in self._batches:
-                r = b.r.clone()
-                rows = (r[:, k] > 0).nonzero().squeeze(1)
-                st = b.stats
-                if rows.numel():
-                    soft = torch.softmax(local_logits(b.z[rows], b.z2[rows], terms), 1)
-                    r[rows] += r[rows, k: k + 1] * soft
-                    r[rows, k] = 0.0
-                    st = _row_update(b, rows, r[rows], 0)
-                batch_new.append((r[:, keep], st.select(keep)))
-            fixed_new = [m.select(keep) for m in self._fixed()]
-            new, perm = self._elbo_best_order(_sum(fixed_new + [s for _, s in batch_new]))
-            if _raises(new, cur):
-                new = self._adopt(fixed_new, batch_new, k, perm)
-                self._record("delete", new - cur, new, [cid])
-                cur = new
-                accepted += 1
-        return accepted
+    def _moves(self, rules: MoveRules, fail: dict[int, float]) -> tuple[int, bool]:
+        """One lap's births, merges and deletes, recorded; returns how many were accepted and
+        whether birth candidates were left untried."""
+        done, pending = births(self._fit, rules, fail) if self.births else ([], False)
+        if self.merges:
+            done += merges(self._fit, rules)
+        if self.deletes:
+            done += deletes(self._fit, rules)
+        self._history += [Move(a.kind, self._lap, self._task_index, a.gain, a.elbo, tuple(a.ids))
+                          for a in done]
+        return len(done), pending
 
     # ------------------------------------------------------------------ public fitting API
     def fit(self, x, n_laps: int = 50) -> DPMM:
@@ -765,20 +448,17 @@ class DPMM:
         self._setup(x)
         self._maybe_refit_features(x)
         z, z2 = self._z(x)
-        warm = self._stored()
-        self._fixed_names = ["_frozen"]
-        task_before = self._task
+        st = self._fit
+        warm = st.memos()
+        task_before = st.task
         # the first fit of a task after end_task: the task starts in a component of its own
         fresh = self.fresh_task and task_before is None and self.is_fitted
-        self._task = None
+        st.task = None
         try:
-            self._task = self._run(z, z2, int(n_laps), warm, fresh)
+            st.task = self._run(z, z2, int(n_laps), warm, fresh)
         except BaseException:
-            if self._task is None:
-                self._task = task_before
+            st.task = task_before
             raise
-        finally:
-            self._fixed_names = []
         return self
 
     def partial_fit(self, batch, n_laps: int = 5) -> DPMM:
@@ -791,27 +471,24 @@ class DPMM:
             return self
         self._setup(x)
         z, z2 = self._z(x)
-        warm = self._stored()
-        self._fixed_names = ["_frozen", "_task"]
-        try:
-            stats = self._run(z, z2, max(1, int(n_laps)), warm)
-        finally:
-            self._fixed_names = []
-        self._frozen = self._frozen + stats
+        st = self._fit
+        stats = self._run(z, z2, max(1, int(n_laps)), st.memos())
+        st.frozen = st.frozen + stats
         return self
 
     def end_task(self) -> DPMM:
         """Fold the current task's memo into the frozen past memo (no data is kept)."""
-        if self._task is not None:
-            self._frozen = self._task if self._frozen is None else self._frozen + self._task
-            self._task = None
+        st = self._fit
+        if st.task is not None:
+            st.frozen = st.task if st.frozen is None else st.frozen + st.task
+            st.task = None
         self._task_index += 1
         return self
 
     # ------------------------------------------------------------------ inference
     def _posterior(self) -> Posterior:
         self._require_fitted()
-        return global_step(self._state_total(), self._prior, self.gamma0)
+        return global_step(self._fit.total(), self._prior, self.gamma0)
 
     def _logits(self, x) -> Tensor:
         self._require_fitted()
@@ -838,11 +515,9 @@ class DPMM:
         z, _ = self._z(x)
         post = self._posterior()
         k, d = post.mean.shape
-        logw = torch.log(post.a / (post.a + post.b))
-        logw = logw + torch.cumsum(torch.log(post.b / (post.a + post.b)), 0) - torch.log(
-            post.b / (post.a + post.b))
+        logw = torch.log(expected_pi(post.a, post.b))
         nu = post.nu[:, None]
-        s2 = post.beta * (post.kappa[:, None] + 1) / (post.kappa[:, None] * post.nu[:, None])
+        s2 = post.beta * (post.kappa[:, None] + 1) / (post.kappa[:, None] * nu)
         lg = torch.special.gammaln
         const = (lg(0.5 * (nu + 1)) - lg(0.5 * nu) - 0.5 * torch.log(nu * math.pi * s2)).sum(1)
         out = torch.empty(z.shape[0], dtype=torch.float64, device=self.device)
@@ -860,10 +535,7 @@ class DPMM:
         """Draw ``n`` points (input space) and the ids of the components that generated them."""
         self._require_fitted()
         post = self._posterior()
-        w = torch.exp(expected_log_pi(post.a, post.b))
-        w = (post.a / (post.a + post.b)) * torch.exp(
-            torch.cumsum(torch.log(post.b / (post.a + post.b)), 0)
-            - torch.log(post.b / (post.a + post.b)))
+        w = expected_pi(post.a, post.b)
         comp = torch.multinomial((w / w.sum()).cpu(), int(n), replacement=True, generator=self._gen)
         eps = torch.randn(int(n), post.mean.shape[1], generator=self._gen, dtype=torch.float64)
         comp, eps = comp.to(self.device), eps.to(self.device)
@@ -873,17 +545,15 @@ class DPMM:
     def components(self) -> Components:
         """Ids, weights ``E[pi]``, means and diagonal variances (input space), soft counts."""
         post = self._posterior()
-        frac = post.b / (post.a + post.b)
-        w = (post.a / (post.a + post.b)) * torch.exp(torch.cumsum(torch.log(frac), 0) - torch.log(frac))
         return Components(
-            self.ids.to(self.device), w, self._fmap.inverse_mean(post.mean),
-            self._fmap.inverse_variance(post.beta / post.nu[:, None]), self._state_total().N.clone(),
+            self.ids.to(self.device), expected_pi(post.a, post.b), self._fmap.inverse_mean(post.mean),
+            self._fmap.inverse_variance(post.beta / post.nu[:, None]), self._fit.total().N.clone(),
         )
 
     def elbo(self) -> float:
         """ELBO of the stored memos (frozen + current task)."""
         self._require_fitted()
-        return self._elbo_of(self._state_total())
+        return float(elbo(self._fit.total(), self._prior, self.gamma0))
 
     # ------------------------------------------------------------------ persistence
     def _config(self) -> dict:
@@ -912,10 +582,10 @@ class DPMM:
             "prior": None if self._prior is None else {
                 "mean": self._prior.mean.cpu().clone(), "beta": self._prior.beta.cpu().clone(),
                 "kappa": self._prior.kappa, "nu": self._prior.nu},
-            "ids": list(self._ids),
-            "next_id": self._next_id,
-            "frozen": None if self._frozen is None else self._frozen.state(),
-            "task": None if self._task is None else self._task.state(),
+            "ids": list(self._fit.ids),
+            "next_id": self._fit.next_id,
+            "frozen": None if self._fit.frozen is None else self._fit.frozen.state(),
+            "task": None if self._fit.task is None else self._fit.task.state(),
             "history": [m.as_dict() for m in self._history],
             "trace": [[float(a), float(b)] for a, b in self._trace],
             "lap": self._lap,
@@ -934,25 +604,30 @@ class DPMM:
         cfg.pop("device", None)
         if int(cfg["dim"]) != self.dim:
             raise ValueError(f"state has dim={cfg['dim']}, this model has dim={self.dim}")
-        self.__init__(**cfg, device=self.device)
+        loaded = DPMM(**cfg, device=self.device)  # the constructor checks the config
+        loaded._restore(state)
+        vars(self).update(vars(loaded))  # all or nothing: a bad state leaves this model as it was
+        return self
+
+    def _restore(self, state: dict) -> None:
+        """Every part of the fitted state from a :meth:`state_dict`, onto this model's device."""
         dev = self.device
-        if state["feature_map"] is not None:
-            self._fmap = FeatureMap.from_state(state["feature_map"], dev)
-        if state["prior"] is not None:
-            p = state["prior"]
-            self._prior = NormalGammaPrior(p["mean"].to(dev, torch.float64), float(p["kappa"]),
-                                           float(p["nu"]), p["beta"].to(dev, torch.float64))
-        self._ids = [int(i) for i in state["ids"]]
-        self._next_id = int(state["next_id"])
-        self._frozen = None if state["frozen"] is None else Stats.from_state(state["frozen"], dev)
-        self._task = None if state["task"] is None else Stats.from_state(state["task"], dev)
+        fm, p = state["feature_map"], state["prior"]
+        self._fmap = None if fm is None else FeatureMap.from_state(fm, dev)
+        self._prior = None if p is None else NormalGammaPrior(
+            p["mean"].to(dev, torch.float64), float(p["kappa"]), float(p["nu"]),
+            p["beta"].to(dev, torch.float64))
+        self._fit = FitState(
+            frozen=None if state["frozen"] is None else Stats.from_state(state["frozen"], dev),
+            task=None if state["task"] is None else Stats.from_state(state["task"], dev),
+            ids=[int(i) for i in state["ids"]], next_id=int(state["next_id"]))
         self._history = [Move.from_dict(m) for m in state["history"]]
         self._trace = [(int(a), float(b)) for a, b in state["trace"]]
         self._lap = int(state["lap"])
         self._task_index = int(state["task_index"])
         self._map_task = int(state.get("map_task", self._task_index))
+        self._gen = torch.Generator()
         self._gen.set_state(state["rng"])
-        return self
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the state to ``path`` atomically (temporary file in the same folder, rename)."""

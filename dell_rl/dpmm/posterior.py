@@ -21,6 +21,7 @@ __all__ = [
     "alloc_elbo",
     "elbo",
     "expected_log_pi",
+    "expected_pi",
     "global_step",
     "local_logits",
     "local_terms",
@@ -72,6 +73,18 @@ def expected_log_pi(a: Tensor, b: Tensor) -> Tensor:
     dab = torch.special.digamma(a + b)
     elog1mv = torch.special.digamma(b) - dab
     return torch.special.digamma(a) - dab + torch.cumsum(elog1mv, 0) - elog1mv
+
+
+def expected_pi(a: Tensor, b: Tensor) -> Tensor:
+    """``E[pi_k] = E[v_k] prod_{j<k} E[1 - v_j]``: the mean weights of the truncated sticks.
+
+    >>> import torch
+    >>> w = expected_pi(torch.tensor([1.0, 1.0]), torch.tensor([1.0, 1.0]))
+    >>> [round(v, 6) for v in w.tolist()]
+    [0.5, 0.25]
+    """
+    frac = b / (a + b)
+    return (a / (a + b)) * torch.exp(torch.cumsum(torch.log(frac), 0) - torch.log(frac))
 
 
 def local_terms(post: Posterior) -> LocalTerms:

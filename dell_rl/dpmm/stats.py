@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Stats", "entropy_correction", "full_moments"]
+__all__ = ["Stats", "entropy_correction", "full_moments", "summed"]
 
 LOG2 = math.log(2.0)
 
@@ -213,3 +213,22 @@ class Stats:
     def from_state(cls, d: dict[str, Tensor], device) -> Stats:
         g = {k: v.to(device=device, dtype=torch.float64) for k, v in d.items()}
         return cls(g["N"], g["Sx"], g["Sxx"], g["H"], g.get("C"), g.get("F"))
+
+
+def summed(memos: list[Stats]) -> Stats:
+    """``N``, ``Sx``, ``Sxx`` and ``H`` of ``memos`` added up, in their order (``C``, ``F`` left out).
+
+    >>> import torch
+    >>> s = Stats.zeros(2, 3, "cpu", with_c=True)
+    >>> s.N += 1.0
+    >>> t = summed([s, s])
+    >>> t.N.tolist(), t.C is None
+    ([2.0, 2.0], True)
+    """
+    out = Stats(memos[0].N.clone(), memos[0].Sx.clone(), memos[0].Sxx.clone(), memos[0].H.clone())
+    for m in memos[1:]:
+        out.N += m.N
+        out.Sx += m.Sx
+        out.Sxx += m.Sxx
+        out.H += m.H
+    return out
