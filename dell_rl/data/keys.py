@@ -30,9 +30,8 @@ import numpy as np
 #: 5: obs/ego holds the gaps and speeds of the leader and follower in the ego's and the
 #: neighbouring lanes (NEIGHBOUR_FEATURES); 6: obs/ego holds the distance to the next give-way
 #: line and the arrival time of the first priority vehicle at its conflicts (YIELD_FEATURES);
-#: 7: obs/ego holds the ego route's centreline ahead (ROUTE_FEATURES); 8: obs/ego holds the
-#: ego's own times to reach and clear the conflict of that priority vehicle (yield_in, yield_out)
-CONTRACT_VERSION = 8
+#: 7: obs/ego holds the ego route's centreline ahead (ROUTE_FEATURES)
+CONTRACT_VERSION = 7
 
 # --- abilities (tasks), in the lifelong order of the paper (§4.1) ----------------------------
 ABILITIES: tuple[str, ...] = ("EmgBrake", "TSign", "Merge", "Overtake", "GiveWay")
@@ -173,11 +172,6 @@ EGO_FEATURES: tuple[str, ...] = (
     # not yet cleared (0: one is in it), clipped to YIELD_ETA_CLIP (the clip: none coming)
     "yield_clear",  # s until that vehicle's rear leaves the conflict, clipped the same way
     "yield_next_eta",  # s until the second such vehicle arrives (the gap behind the first)
-    # contract 8: s the ego needs, free-road IDM towards YIELD_GO_SPEED, until its front reaches
-    # that conflict and until its rear leaves it (the nearest conflict not cleared while nobody
-    # comes; both at the clip where there is none), clipped the same way
-    "yield_in",
-    "yield_out",
     # the perceived agents by lane (NEIGHBOUR_FEATURES): gaps bumper to bumper in m along the
     # lane, clipped to 100 (100 and speed 0: nobody there); speeds in m/s along the lane
     # (negative: oncoming); a side with no drivable lane has lane 0 and every gap 0
@@ -200,16 +194,9 @@ EGO_FEATURES: tuple[str, ...] = (
 #: the entries of ``obs/ego`` for give-way junctions (contract 6): ``must_yield`` alone told a
 #: learner neither how far the line is nor whether anyone comes, and a traced GiveWay route
 #: reached the line at 4.5 m/s where the expert asked 0.5
-#: (contract 8) the ego's own passage times: whether the ego may go is whether its occupancy
-#: of the conflict ``[yield_in, yield_out]`` and the vehicle's ``[yield_eta, yield_clear]``
-#: are apart, and the conflict's distance past the line (which varies with the layout) was
-#: in no input; a traced learner kept rolling at 2.5 m/s where the expert's decision flipped
-YIELD_FEATURES: tuple[str, ...] = ("yield_dist", "yield_eta", "yield_clear", "yield_next_eta", "yield_in", "yield_out")
+YIELD_FEATURES: tuple[str, ...] = ("yield_dist", "yield_eta", "yield_clear", "yield_next_eta")
 #: seconds at which the times of :data:`YIELD_FEATURES` are clipped: nobody arriving sooner
 YIELD_ETA_CLIP = 10.0
-#: speed (m/s) towards which the ego's passage times (``yield_in``, ``yield_out``) are rolled
-#: out: the expert's junction speed (``ExpertPlanner.junction_speed``)
-YIELD_GO_SPEED = 8.0
 #: the entries of ``obs/ego`` that describe the traffic by lane (contract 5): a lane change
 #: hinges on the gap behind in the target lane, which the distance-sorted object list holds
 #: only implicitly (an MLP on it predicted the expert's lane change of a blocked ego with AUC

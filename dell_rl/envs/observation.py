@@ -22,7 +22,6 @@ from __future__ import annotations
 import numpy as np
 
 from dell_rl.data import keys
-from dell_rl.world.agents import DEFAULT_IDM, idm_travel_times
 from dell_rl.world.path import DASHED, NONE, Path
 from dell_rl.world.regulations import RED, STOP_SIGN, YELLOW
 from dell_rl.world.world import LANE_CAPTURE, World
@@ -243,36 +242,25 @@ class ObservationBuilder:
         among the perceived, moving priority vehicles not yet through a conflict (of any
         give-way line) that the ego has not driven through, the first to arrive there (when it
         arrives, when its rear leaves) and the second (when it arrives: the gap the ego may
-        take behind the first), at constant speed, at least 1 m/s, as the expert predicts them;
-        and the ego's own times to reach the first one's conflict and to leave it, rolled out as
-        the expert rolls out its passage (free-road IDM towards :data:`~dell_rl.data.keys.YIELD_GO_SPEED`)."""
-        clip = keys.YIELD_ETA_CLIP
+        take behind the first), at constant speed, at least 1 m/s, as the expert predicts them."""
         ahead = [gw.s_line - front for gw in world.give_ways if front < gw.s_line + 0.5]
-        times, open_conflicts = [], []
+        times = []
         rear_of_ego = front - world.ego.LENGTH
         for gw in world.give_ways:
             for c in gw.conflicts:
                 if rear_of_ego > c.s_out:
                     continue  # the whole ego is through this conflict
-                open_conflicts.append(c)
                 for i in perceived:
                     a = world.agents[i]
                     if a.path is not c.path or a.static or a.s - a.LENGTH / 2.0 > c.p_out:
                         continue
                     v = max(a.speed, 1.0)
-                    times.append((max(0.0, (c.p_in - a.s - a.LENGTH / 2.0) / v), (c.p_out - a.s + a.LENGTH / 2.0) / v, c))
-        times.sort(key=lambda row: row[:2])
-        first = times[0][2] if times else min(open_conflicts, key=lambda c: c.s_in, default=None)
-        times += [(clip, clip, None)] * 2
-        (eta, clear), (next_eta, _) = ((min(a, clip), min(b, clip)) for a, b, _ in times[:2])
-        ego_in = ego_out = clip
-        if first is not None:
-            go = min(keys.YIELD_GO_SPEED, float(world.route.speed_limit(front)))
-            ego_in, ego_out = (min(t, clip) for t in idm_travel_times(
-                DEFAULT_IDM, world.ego.speed, go, (first.s_in - front, first.s_out + world.ego.LENGTH - front), horizon=clip))
+                    times.append((max(0.0, (c.p_in - a.s - a.LENGTH / 2.0) / v), (c.p_out - a.s + a.LENGTH / 2.0) / v))
+        times.sort()
+        times += [(keys.YIELD_ETA_CLIP, keys.YIELD_ETA_CLIP)] * 2
+        (eta, clear), (next_eta, _) = ((min(a, keys.YIELD_ETA_CLIP), min(b, keys.YIELD_ETA_CLIP)) for a, b in times[:2])
         return {"yield_dist": float(np.clip(min(ahead, default=_CLIP), 0.0, _CLIP)),
-                "yield_eta": float(eta), "yield_clear": float(clear), "yield_next_eta": float(next_eta),
-                "yield_in": float(ego_in), "yield_out": float(ego_out)}
+                "yield_eta": float(eta), "yield_clear": float(clear), "yield_next_eta": float(next_eta)}
 
     def _by_lane(self, world: World, perceived: list[int]) -> dict[str, float]:
         """:data:`~dell_rl.data.keys.NEIGHBOUR_FEATURES`: leader and follower of the ego's lane

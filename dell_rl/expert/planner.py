@@ -47,7 +47,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dell_rl.control import ACCELERATION_RANGE, WaypointController
-from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING, YIELD_GO_SPEED
+from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING
 from dell_rl.world.agents import IDM, idm_acceleration, idm_travel_times
 from dell_rl.world.regulations import STOP_SIGN, YELLOW
 from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
@@ -161,7 +161,7 @@ class ExpertPlanner:
     cross_margin: float = 1.0
     merge_decel: float = 1.5  # the most a priority vehicle may have to brake behind a joining ego
     occupancy_slack: float = 0.5  # s added to the ego's predicted time to clear a conflict
-    junction_speed: float = YIELD_GO_SPEED
+    junction_speed: float = 8.0
     stop_margin: float = 1.0
     overlap: float = 2.3  # m of lateral offset below which the ego still blocks a lane
     obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it

@@ -76,8 +76,6 @@ EGO_SCALES: dict[str, float] = {
     "yield_eta": keys.YIELD_ETA_CLIP,
     "yield_clear": keys.YIELD_ETA_CLIP,
     "yield_next_eta": keys.YIELD_ETA_CLIP,
-    "yield_in": keys.YIELD_ETA_CLIP,
-    "yield_out": keys.YIELD_ETA_CLIP,
     "lead_gap": 50.0,
     "lead_speed": 30.0,
     **{f"{side}_{name}": scale for side in ("left", "right")
@@ -124,10 +122,6 @@ EGO_KINEMATIC_FEATURES: tuple[str, ...] = (
     "yield_decel",  # speed² / (2 · yield_dist): the deceleration that stops at the give-way line
     "left_rear_brake",  # the IDM braking of the follower in that lane were the ego its leader
     "right_rear_brake",  # now, a_max · (s* / gap)², / max brake (0: no lane, nobody)
-    # (contract 8) s between the ego's and the first priority vehicle's use of its conflict:
-    # max(yield_eta - yield_out, yield_in - yield_clear) / YIELD_ETA_CLIP in [-1, 1], negative
-    # when they overlap (the expert's crossing rule asks for more than its 1 s margin); 1: nobody
-    "yield_separation",
 )
 #: length scale (m) of the near-range encoding of a distance
 NEAR_RANGE_M = 10.0
@@ -136,15 +130,14 @@ _IDX = {name: i for i, name in enumerate(keys.EGO_FEATURES)}
 
 
 def ego_kinematics(ego: torch.Tensor) -> torch.Tensor:
-    """:data:`EGO_KINEMATIC_FEATURES` ``[..., 9]`` of ``obs/ego`` ``[..., E]`` (SI units in).
+    """:data:`EGO_KINEMATIC_FEATURES` ``[..., 8]`` of ``obs/ego`` ``[..., E]`` (SI units in).
 
     Divided by 100 m, the distances of ``obs/ego`` put the last 10 m before a stop line or a
     leader within 0.1 of each other, and the deceleration a stop needs, ``v² / 2d``, is a
     product and a quotient a small MLP approximates badly where it matters most (``d → 0``).
     These numbers give it directly: for the stop line, the give-way line and the leader, and
     for the follower in each neighbouring lane the braking a lane change would force on it
-    (the Merge rule: a highway vehicle made to brake harder than 3 m/s² was not yielded to),
-    and at a give-way conflict the time between the ego's passage and the priority vehicle's.
+    (the Merge rule: a highway vehicle made to brake harder than 3 m/s² was not yielded to).
     The decelerations are divided by the contract's strongest brake and clipped to ``[0, 2]``
     (0 for a gap at the contract's 100 m clip, nobody there, or a side without a lane); the
     followers' braking is the NPCs' own IDM (:func:`follower_brake`).
@@ -183,9 +176,6 @@ def ego_kinematics(ego: torch.Tensor) -> torch.Tensor:
         rear = gap_of(f"{side}_rear_gap")
         there = (ego[..., _IDX[f"{side}_lane"]] > 0.5) & (rear < _NOBODY_M)
         feats.append(follower_brake(ego[..., _IDX[f"{side}_rear_speed"]], speed, rear, there))
-    eta, clear, ego_in, ego_out = (ego[..., _IDX[name]] for name in ("yield_eta", "yield_clear", "yield_in", "yield_out"))
-    apart = (torch.maximum(eta - ego_out, ego_in - clear) / keys.YIELD_ETA_CLIP).clamp(-1.0, 1.0)
-    feats.append(torch.where(eta < keys.YIELD_ETA_CLIP, apart, torch.ones_like(apart)))
     return torch.stack(feats, dim=-1)
 
 

@@ -58,7 +58,7 @@ def idm_acceleration(
 def idm_travel_times(p: IDM, speed: float, desired: float, distances, dt: float = 0.1, horizon: float = 30.0) -> list[float]:
     """Seconds a free-road IDM driver, from ``speed`` towards ``desired``, takes to cover each
     of ``distances`` (m; at most ``horizon`` s). The expert times its passage through a
-    give-way conflict with it, and ``obs/ego`` gives the learner the same times.
+    give-way conflict with it.
 
     Example:
         >>> [round(t, 1) for t in idm_travel_times(DEFAULT_IDM, 8.0, 8.0, [7.9, 0.0, 15.9])]  # at 8 m/s

@@ -177,35 +177,12 @@ class TestEgoFeatures:
                 assert ego[EGO["yield_dist"]] == 100.0
             assert 0.0 <= ego[EGO["yield_eta"]] <= ego[EGO["yield_clear"]] <= keys.YIELD_ETA_CLIP
             assert ego[EGO["yield_eta"]] <= ego[EGO["yield_next_eta"]] <= keys.YIELD_ETA_CLIP
-            assert 0.0 <= ego[EGO["yield_in"]] <= ego[EGO["yield_out"]] <= keys.YIELD_ETA_CLIP
             seen_eta.append(float(ego[EGO["yield_eta"]]))
             perceived = world.nearest_agents(env.obs_builder.spec.object_range, env.obs_builder.spec.max_objects)
             on_conflict = [world.agents[i] for i in perceived for c in gw.conflicts if world.agents[i].path is c.path]
             if not on_conflict:
                 assert ego[EGO["yield_eta"]] == keys.YIELD_ETA_CLIP
         assert min(seen_eta) < keys.YIELD_ETA_CLIP  # priority traffic comes on this route
-
-    def test_the_ego_passage_times_are_the_experts(self):
-        """GiveWay, contract 8: ``yield_in`` / ``yield_out`` are the times the expert's own
-        rollout gives the ego to reach and leave the conflict of the first priority vehicle, and
-        they count down as the ego drives towards it."""
-        from dell_rl.expert import ExpertPlanner
-        from dell_rl.world import idm_travel_times
-
-        planner, seen = ExpertPlanner(), []
-        for obs, env in frames("GiveWay", seed=0, steps=60):
-            ego, world = obs[keys.OBS_EGO], env.world
-            if ego[EGO["yield_eta"]] >= keys.YIELD_ETA_CLIP:
-                continue
-            front = world.route_s + world.ego.LENGTH / 2.0
-            go = min(planner.junction_speed, float(world.route.speed_limit(front)))
-            rows = [idm_travel_times(planner.idm, world.ego.speed, go, (c.s_in - front, c.s_out + world.ego.LENGTH - front))
-                    for gw in world.give_ways for c in gw.conflicts if front - world.ego.LENGTH <= c.s_out]
-            pair = (float(ego[EGO["yield_in"]]), float(ego[EGO["yield_out"]]))
-            assert any(pair == pytest.approx((min(a, keys.YIELD_ETA_CLIP), min(b, keys.YIELD_ETA_CLIP)), abs=1e-4)
-                       for a, b in rows)
-            seen.append(pair)
-        assert len(seen) > 5 and seen[-1][0] < seen[0][0]
 
     def test_stop_sign(self):
         """TSign seed 0 has a stop sign: flagged until served, distance counts down to it,

@@ -175,14 +175,6 @@ def test_ego_kinematics_give_the_deceleration_a_stop_needs():
     faster, slower, oncoming = (_kinematics(_ego(speed=20.0, right_lane=1.0, right_rear_gap=30.0, right_rear_speed=v))["right_rear_brake"]
                                 for v in (28.0, 18.0, -20.0))
     assert faster > slower > oncoming > 0.0
-    # a priority car in the conflict from 3 s to 4.5 s: an ego through it by 2 s is 1 s apart,
-    # one that only reaches it at 5 s 0.5 s apart, one there from 2.5 s to 4 s overlaps; nobody: 1
-    times = dict(yield_eta=3.0, yield_clear=4.5)
-    assert _kinematics(_ego(**times, yield_in=1.0, yield_out=2.0))["yield_separation"] == pytest.approx(0.1)
-    assert _kinematics(_ego(**times, yield_in=5.0, yield_out=6.0))["yield_separation"] == pytest.approx(0.05)
-    assert _kinematics(_ego(**times, yield_in=2.5, yield_out=4.0))["yield_separation"] == pytest.approx(-0.1)
-    clip = keys.YIELD_ETA_CLIP
-    assert _kinematics(_ego(yield_eta=clip, yield_clear=clip, yield_in=1.0, yield_out=2.0))["yield_separation"] == 1.0
     # batched, and finite at speed 0 and distance 0
     batch = torch.stack([_ego(), _ego(stop_dist=0.0, lead_gap=0.0, yield_dist=0.0)])
     out = ego_kinematics(batch)

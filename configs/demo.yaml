@@ -1,0 +1,77 @@
+# demo: the cpu model on a laptop budget (make demo)
+# model: dell_rl.modules.ModelConfig — 0.3M parameters: patchify stem, one fusion scale
+model:
+  architecture: dell
+  dim: 64
+  bev_channels: [24, 32, 64]
+  bev_blocks: [1, 1, 1]
+  bev_stem_stride: 4
+  fusion_scales: 1
+  object_layers: 1
+  fusion_heads: 4
+  decoder_layers: 2
+  decoder_heads: 4
+  ffn_ratio: 2
+  aux_channels: 16
+  speed_head: relative
+  # three paths on fixed lane anchors (stay / left / right) and a score each (MultiPath)
+  waypoint_modes: 3
+  # ... that follow the route's centreline (obs/ego, contract 7), offsets read out from them
+  route_frame: true
+  # near-range stop-line / leader distances and the decelerations that stop there, into the ego
+  # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with)
+  ego_kinematics: true
+  ffem: true
+  tfem: true
+  evolutionary_decoder: true
+  feature_anchors_max: 64
+  trajectory_anchors_max: 64
+  enhancement_heads: 4
+  planner_layers: 2
+  planner_heads: 4
+  size: default
+
+# data: 11 % of the paper's frames (EmgBrake 20.2K ... GiveWay 6.6K); aux raster 16x16
+data:
+  scale: 0.02
+  min_frames: 2000
+  workers: 2
+  seed: 0
+  env:
+    observation:
+      semantic_stride: 4
+
+# train: plan losses only (aux_coef 0), 10 epochs with DAgger rounds after 2, 4, 6, 8
+train:
+  batch_size: 64
+  epochs_aux: 0
+  epochs: 6
+  lr: 1.0e-3
+  lr_min: 1.0e-5
+  aux_coef: 0.0
+  # braking frames not weighted since contract v7 (route frame): GiveWay seed 1 78 % without,
+  # 64 % with x5; TSign seed 2 86 % without, as with it on v5 (where without gave 64)
+  brake_weight: 0.0
+  # start frames (standing ego, label moves it off) not weighted: with 4, Merge seed 1 fell from
+  # 78 to 56 % and GiveWay from 42 to 36 % (README, "Contract v6"); Overtake's rows ran with 4
+  start_weight: 0.0
+  threads: 2
+  log_every: 50
+  refit:
+    max_points: 1500
+
+dagger:
+  enabled: true
+  rounds: 2
+  frames: 2000
+  beta: 0.0
+  workers: 2
+
+eval:
+  routes_per_ability: 10
+  seed: 0
+  workers: 2
+
+strategies:
+  er:
+    memory_frames: 2000
