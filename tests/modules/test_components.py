@@ -171,10 +171,11 @@ def test_ego_kinematics_give_the_deceleration_a_stop_needs():
     k = _kinematics(_ego(speed=25.0, left_lane=1.0, left_rear_gap=40.0, left_rear_speed=25.0))
     assert k["left_rear_brake"] == pytest.approx(2.0 * (33.0 / 40.0) ** 2 / brake) and k["right_rear_brake"] == 0.0
     assert _kinematics(_ego(speed=25.0, left_rear_gap=40.0, left_rear_speed=25.0))["left_rear_brake"] == 0.0
-    # a faster follower brakes harder, a slower one and an oncoming one less
-    faster, slower, oncoming = (_kinematics(_ego(speed=20.0, right_lane=1.0, right_rear_gap=30.0, right_rear_speed=v))["right_rear_brake"]
-                                for v in (28.0, 18.0, -20.0))
-    assert faster > slower > oncoming > 0.0
+    # a faster follower brakes harder than a slower one; a standing or an oncoming one never
+    faster, slower, standing, oncoming = (
+        _kinematics(_ego(speed=20.0, right_lane=1.0, right_rear_gap=30.0, right_rear_speed=v))["right_rear_brake"]
+        for v in (28.0, 18.0, 0.0, -20.0))
+    assert faster > slower > 0.0 and standing == oncoming == 0.0
     # batched, and finite at speed 0 and distance 0
     batch = torch.stack([_ego(), _ego(stop_dist=0.0, lead_gap=0.0, yield_dist=0.0)])
     out = ego_kinematics(batch)
