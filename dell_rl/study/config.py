@@ -66,6 +66,8 @@ class DataConfig:
         perturbation: steering bursts on the expert's executed action while collecting
             (:class:`~dell_rl.collectors.perturbation.Perturbation`): recovery examples for the
             learner; off by default.
+        sizes: frames of the named tasks, in place of ``max(min_frames, scale × paper size)``
+            (``{GiveWay: 20000}``: the paper's smallest task at the size of its largest).
     """
 
     dir: str | None = None
@@ -75,17 +77,32 @@ class DataConfig:
     seed: int = 0
     env: dict = field(default_factory=dict)
     perturbation: Perturbation = field(default_factory=Perturbation)
+    sizes: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.scale > 0 or self.min_frames < 2 or self.workers < 1:
             raise ValueError("data.scale must be > 0, data.min_frames >= 2, data.workers >= 1")
         if not 0 <= self.seed < 64:
             raise ValueError(f"data.seed must lie in [0, 64), got {self.seed}")
+        unknown = sorted(set(self.sizes) - set(ABILITIES))
+        if unknown:
+            raise ValueError(f"data.sizes names unknown abilities {unknown}; known: {', '.join(ABILITIES)}")
+        small = {a: n for a, n in self.sizes.items() if not isinstance(n, int) or isinstance(n, bool) or n < 2}
+        if small:
+            raise ValueError(f"data.sizes must map abilities to frame counts >= 2, got {small}")
         for ability in ABILITIES:  # reject env-config typos now, not at the first reset
             EnvConfig.from_dict(ability, dict(self.env))
 
     def frames(self, ability: str) -> int:
-        """Frames of ``ability``'s task: ``max(min_frames, scale × paper size)``."""
+        """Frames of ``ability``'s task: its entry in ``sizes``, else ``max(min_frames, scale × paper size)``.
+
+        Example:
+            >>> cfg = DataConfig(scale=0.11, min_frames=5000, sizes={"GiveWay": 20000})
+            >>> cfg.frames("EmgBrake"), cfg.frames("Overtake"), cfg.frames("GiveWay")
+            (20240, 8580, 20000)
+        """
+        if ability in self.sizes:
+            return int(self.sizes[ability])
         return max(self.min_frames, round(PAPER_FRAMES[ability] * self.scale))
 
     @property

@@ -114,3 +114,21 @@ def test_a_config_cannot_run_code(tmp_path):
     with pytest.raises(ValueError, match=rf"config file {path} is not valid YAML.*python/object/apply"):
         load_config(path)
     assert not (tmp_path / "pwned").exists()
+
+
+def test_data_sizes_set_a_tasks_frames_and_bad_ones_are_named(tmp_path):
+    """``data.sizes`` replaces one task's ``max(min_frames, scale × paper size)``; a typo in an
+    ability or a frame count that is no count is refused with the config file's name."""
+    values = yaml.safe_load(config_path("tiny").read_text())
+    values["data"]["sizes"] = {"GiveWay": 321}
+    path = tmp_path / "study.yaml"
+    path.write_text(yaml.safe_dump(values))
+    cfg = load_config(path)
+    assert cfg.data.frames("GiveWay") == 321
+    assert cfg.data.frames("Merge") == max(cfg.data.min_frames, round(92_000 * cfg.data.scale))
+    assert load_config(cfg.to_dict()).data.sizes == {"GiveWay": 321}
+    for sizes, match in (({"Giveway": 321}, r"unknown abilities \['Giveway'\]"), ({"GiveWay": 1.5}, "frame counts >= 2")):
+        values["data"]["sizes"] = sizes
+        path.write_text(yaml.safe_dump(values))
+        with pytest.raises(ValueError, match=rf"{path}.*{match}"):
+            load_config(path)
