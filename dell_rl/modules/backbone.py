@@ -185,9 +185,10 @@ def follower_brake(follower_speed: torch.Tensor, leader_speed: torch.Tensor, gap
     ``a_max · (s* / gap)²`` with ``s* = s0 + max(0, v·T + v·Δv / 2√(ab))``: how hard a follower
     brakes behind a leader ``gap`` m ahead, divided by the contract's strongest brake, in
     ``[0, 2]`` (0 where ``present`` is false, or the follower stands or comes the other way).
-    The world flags ``fail_to_yield`` when a priority vehicle brakes harder than 3 m/s² behind the ego, and at highway speeds it is the
-    headway ``v·T``, not the closing speed, that makes it brake: at 25 m/s, 20 m behind and no
-    closing speed, 5.4 m/s², where ``closing² / 2·gap`` says 0.
+    The world flags ``fail_to_yield`` when a priority vehicle brakes harder than 3 m/s² behind
+    the ego, and at highway speeds it is the headway ``v·T``, not the closing speed, that makes
+    it brake: at 25 m/s, 20 m behind and no closing speed, 5.4 m/s², where
+    ``closing² / 2·gap`` says 0.
 
     Example:
         >>> import torch
@@ -202,7 +203,7 @@ def follower_brake(follower_speed: torch.Tensor, leader_speed: torch.Tensor, gap
     v = follower_speed.clamp(min=0.0)
     s_star = p.min_gap + (v * p.headway + v * (v - leader_speed) / (2.0 * (p.a_max * p.b_comf) ** 0.5)).clamp(min=0.0)
     need = (p.a_max * (s_star / gap.clamp(min=0.1)).square()).clamp(max=p.b_max) / -keys.ACCELERATION_RANGE[0]
-    drives = present & (follower_speed > 0.0)  # one that stands or comes the other way never brakes behind the ego
+    drives = present & (follower_speed > 0.0)
     return torch.where(drives, need, torch.zeros_like(need)).clamp(max=2.0)
 
 
