@@ -158,12 +158,7 @@ def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: P
     return row
 
 
-def task_table(root: str | Path) -> str:
-    """Markdown table of every single-task run under ``root`` (each ``results.json`` that
-    ``dell task`` wrote): ability, strategy, seed, evaluation seed and routes, SR, DS,
-    infractions, expert and DAgger frames, epochs, training and evaluation wall time; sorted by
-    ability, strategy and seed. Raises ValueError when ``root`` holds none.
-    """
+def _task_rows(root: str | Path) -> list[dict]:
     rows = []
     for path in sorted(Path(root).rglob(RESULTS_FILE)):
         row = json.loads(path.read_text())
@@ -172,7 +167,43 @@ def task_table(root: str | Path) -> str:
         rows.append(row)
     if not rows:
         raise ValueError(f"no dell task results.json under {root}; run `dell task --out {root}/...` first")
-    rows.sort(key=lambda r: (r["ability"], r["strategy"], r["seed"]))
+    return sorted(rows, key=lambda r: (r["ability"], r["strategy"], r["seed"]))
+
+
+def task_summary(root: str | Path) -> str:
+    """Markdown table of the single-task runs under ``root`` by ability and strategy: the run
+    seeds, their SRs, the mean SR and the total of routes behind it, so that a row says at a
+    glance whether it stands on the three seeds × 50 routes a finding needs.
+
+    Example:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> for seed, sr in ((1, 90.0), (2, 80.0)):
+        ...     run = root / f"seed_{seed}"; run.mkdir()
+        ...     _ = (run / "results.json").write_text(json.dumps({"ability": "Merge", "strategy": "finetune",
+        ...         "seed": seed, "success_rate": sr, "routes": 50}))
+        >>> print(task_summary(root).splitlines()[-1])
+        | Merge | finetune | 1, 2 | 90, 80 | 85.0 | 100 |
+    """
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in _task_rows(root):
+        groups.setdefault((r["ability"], r["strategy"]), []).append(r)
+    head = ["ability", "strategy", "run seeds", "SR % by seed", "mean SR %", "routes"]
+    cells = [[ability, strategy, ", ".join(str(r["seed"]) for r in rs),
+              ", ".join(f"{r['success_rate']:.0f}" for r in rs),
+              f"{sum(r['success_rate'] for r in rs) / len(rs):.1f}", sum(int(r["routes"]) for r in rs)]
+             for (ability, strategy), rs in groups.items()]
+    return md_table(head, cells)
+
+
+def task_table(root: str | Path) -> str:
+    """Markdown table of every single-task run under ``root`` (each ``results.json`` that
+    ``dell task`` wrote): ability, strategy, seed, evaluation seed and routes, SR, DS,
+    infractions, expert and DAgger frames, epochs, training and evaluation wall time; sorted by
+    ability, strategy and seed. Raises ValueError when ``root`` holds none.
+    """
+    rows = _task_rows(root)
     head = ["ability", "strategy", "seed", "eval seed", "routes", "SR %", "DS %", "infractions",
             "expert frames", "DAgger frames", "epochs", "train s", "eval s"]
     cells = []

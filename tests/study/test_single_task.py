@@ -77,7 +77,7 @@ def test_a_run_directory_another_run_is_writing_is_refused_not_cleared(tiny_conf
 
 
 def test_task_table_lists_every_run_under_a_directory(tmp_path):
-    from dell_rl.study.single_task import task_table
+    from dell_rl.study.single_task import task_summary, task_table
 
     with pytest.raises(ValueError, match="no dell task results.json"):
         task_table(tmp_path)
@@ -93,3 +93,5 @@ def test_task_table_lists_every_run_under_a_directory(tmp_path):
     assert len(lines) == 5 and lines[0].startswith("| ability | strategy | seed | eval seed")
     assert [line.split(" | ")[1:3] for line in lines[2:]] == [["dell", "0"], ["finetune", "0"], ["finetune", "1"]]
     assert "| 84.0 | 70.0 | timeout 2 | 100 | 40 | 10 | 12 | 3 |" in lines[2]
+    summary = task_summary(tmp_path).splitlines()
+    assert summary[2:] == ["| EmgBrake | dell | 0 | 84 | 84.0 | 50 |", "| EmgBrake | finetune | 0, 1 | 56, 50 | 53.0 | 100 |"]
