@@ -1,17 +1,23 @@
-"""The single-task tables of README: every ``dell task`` run under a directory, as markdown
-(with ``--summary``: the mean SR by ability and strategy over the run seeds)::
+"""The single-task tables of README: every ``dell task`` run under one or more directories, as
+markdown (with ``--summary``: the mean SR by ability and strategy over the run seeds; with
+``--ceiling FILE``, the per-ability SR of a ``dell eval --policy expert_plan --out FILE``
+beside it)::
 
     python tools/task_table.py docs/results/task-cpu
-    python tools/task_table.py --summary docs/results/task-cpu
+    python tools/task_table.py --summary --ceiling docs/results/expert-ceiling/expert_plan_50_seed1.json \\
+        docs/results/task-cpu docs/results/task-cpu-fb
 """
 
-import sys
+import argparse
 
 from dell_rl.study.single_task import task_summary, task_table
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    summary = args[:1] == ["--summary"]
-    if len(args) != 1 + summary:
-        sys.exit("usage: python tools/task_table.py [--summary] RUNS_DIR")
-    print((task_summary if summary else task_table)(args[-1]))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("roots", nargs="+", metavar="RUNS_DIR")
+    parser.add_argument("--summary", action="store_true", help="mean SR by ability and strategy")
+    parser.add_argument("--ceiling", metavar="EVAL_JSON", help="(--summary) the expert_plan eval beside each row")
+    args = parser.parse_args()
+    if args.ceiling and not args.summary:
+        parser.error("--ceiling goes with --summary")
+    print(task_summary(args.roots, args.ceiling) if args.summary else task_table(args.roots))

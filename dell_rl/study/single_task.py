@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -158,22 +158,39 @@ def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: P
     return row
 
 
-def _task_rows(root: str | Path) -> list[dict]:
+def _task_rows(roots: str | Path | Sequence[str | Path]) -> list[dict]:
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     rows = []
-    for path in sorted(Path(root).rglob(RESULTS_FILE)):
-        row = json.loads(path.read_text())
-        if not {"ability", "strategy", "success_rate", "routes"} <= set(row):
-            continue
-        rows.append(row)
+    for root in roots:
+        for path in sorted(Path(root).rglob(RESULTS_FILE)):
+            row = json.loads(path.read_text())
+            if not {"ability", "strategy", "success_rate", "routes"} <= set(row):
+                continue
+            rows.append(row)
     if not rows:
-        raise ValueError(f"no dell task results.json under {root}; run `dell task --out {root}/...` first")
+        where = ", ".join(str(r) for r in roots)
+        raise ValueError(f"no dell task results.json under {where}; run `dell task --out {roots[0]}/...` first")
     return sorted(rows, key=lambda r: (r["ability"], r["strategy"], r["seed"]))
 
 
-def task_summary(root: str | Path) -> str:
-    """Markdown table of the single-task runs under ``root`` by ability and strategy: the run
-    seeds, their SRs, the mean SR and the total of routes behind it, so that a row says at a
-    glance whether it stands on the three seeds × 50 routes a finding needs.
+def ceiling_by_ability(eval_json: str | Path) -> dict[str, float]:
+    """Per-ability SR of a ``dell eval`` summary (``--out FILE.json``), e.g. the ``expert_plan``
+    ceiling that every learned-policy table reports beside it. Raises ValueError naming the file
+    when it is not such a summary."""
+    try:
+        summary = json.loads(Path(eval_json).read_text())["summary"]
+        return {str(k): float(v) for k, v in summary["ability_success_rate"].items()}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{eval_json} is not a `dell eval --out` summary with per-ability SRs ({err}); "
+                         "write one with `dell eval --policy expert_plan --out FILE.json`") from err
+
+
+def task_summary(roots: str | Path | Sequence[str | Path], ceiling: str | Path | None = None) -> str:
+    """Markdown table of the single-task runs under ``roots`` (one directory or several) by
+    ability and strategy: the run seeds, their SRs, the mean SR and the total of routes behind
+    it, so that a row says at a glance whether it stands on the three seeds × 50 routes a
+    finding needs. ``ceiling``: a ``dell eval --policy expert_plan --out`` file whose
+    per-ability SR is put beside each row.
 
     Example:
         >>> import json, tempfile
@@ -187,23 +204,28 @@ def task_summary(root: str | Path) -> str:
         | Merge | finetune | 1, 2 | 90, 80 | 85.0 | 100 |
     """
     groups: dict[tuple[str, str], list[dict]] = {}
-    for r in _task_rows(root):
+    for r in _task_rows(roots):
         groups.setdefault((r["ability"], r["strategy"]), []).append(r)
+    ceilings = ceiling_by_ability(ceiling) if ceiling is not None else None
     head = ["ability", "strategy", "run seeds", "SR % by seed", "mean SR %", "routes"]
     cells = [[ability, strategy, ", ".join(str(r["seed"]) for r in rs),
               ", ".join(f"{r['success_rate']:.0f}" for r in rs),
               f"{sum(r['success_rate'] for r in rs) / len(rs):.1f}", sum(int(r["routes"]) for r in rs)]
              for (ability, strategy), rs in groups.items()]
+    if ceilings is not None:
+        head.append("ceiling SR %")
+        for row in cells:
+            row.append(f"{ceilings[row[0]]:.0f}" if row[0] in ceilings else "—")
     return md_table(head, cells)
 
 
-def task_table(root: str | Path) -> str:
-    """Markdown table of every single-task run under ``root`` (each ``results.json`` that
+def task_table(roots: str | Path | Sequence[str | Path]) -> str:
+    """Markdown table of every single-task run under ``roots`` (each ``results.json`` that
     ``dell task`` wrote): ability, strategy, seed, evaluation seed and routes, SR, DS,
     infractions, expert and DAgger frames, epochs, training and evaluation wall time; sorted by
-    ability, strategy and seed. Raises ValueError when ``root`` holds none.
+    ability, strategy and seed. Raises ValueError when ``roots`` hold none.
     """
-    rows = _task_rows(root)
+    rows = _task_rows(roots)
     head = ["ability", "strategy", "seed", "eval seed", "routes", "SR %", "DS %", "infractions",
             "expert frames", "DAgger frames", "epochs", "train s", "eval s"]
     cells = []

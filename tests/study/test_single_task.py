@@ -95,3 +95,21 @@ def test_task_table_lists_every_run_under_a_directory(tmp_path):
     assert "| 84.0 | 70.0 | timeout 2 | 100 | 40 | 10 | 12 | 3 |" in lines[2]
     summary = task_summary(tmp_path).splitlines()
     assert summary[2:] == ["| EmgBrake | dell | 0 | 84 | 84.0 | 50 |", "| EmgBrake | finetune | 0, 1 | 56, 50 | 53.0 | 100 |"]
+
+
+def test_task_summary_joins_directories_and_puts_the_ceiling_beside(tmp_path):
+    from dell_rl.study.single_task import task_summary
+
+    for root, seed, sr in (("a", 1, 90.0), ("b", 2, 80.0)):
+        run = tmp_path / root / "Merge" / f"seed_{seed}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps(
+            {"ability": "Merge", "strategy": "finetune", "seed": seed, "routes": 50, "success_rate": sr}))
+    ceiling = tmp_path / "expert_plan.json"
+    ceiling.write_text(json.dumps({"summary": {"ability_success_rate": {"Merge": 98.0}}}))
+    lines = task_summary([tmp_path / "a", tmp_path / "b"], ceiling).splitlines()
+    assert lines[0].endswith("| routes | ceiling SR % |")
+    assert lines[2] == "| Merge | finetune | 1, 2 | 90, 80 | 85.0 | 100 | 98 |"
+    ceiling.write_text("{}")
+    with pytest.raises(ValueError, match="expert_plan.json is not a `dell eval --out` summary"):
+        task_summary(tmp_path / "a", ceiling)
