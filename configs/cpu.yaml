@@ -19,7 +19,9 @@ model:
   # ... that follow the route's centreline (obs/ego, contract 7), offsets read out from them
   route_frame: true
   # near-range stop-line / leader distances and the decelerations that stop there, into the ego
-  # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with)
+  # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with); and how hard the
+  # side-lane followers' IDM would brake behind the ego (Merge seeds 1-3: 88 / 88 / 76 %, where
+  # closing² / 2·gap gave 76 on seed 1)
   ego_kinematics: true
   ffem: true
   tfem: true
