@@ -149,9 +149,17 @@ class BaselineModel(TensorDictModuleBase):
         return (p for p in self.parameters() if id(p) not in ids)
 
     def driving_copy(self) -> BaselineModel:
-        """A copy for driving on the CPU (evaluation, DAgger rollouts) in eval mode; this model
-        is left as it is."""
-        return copy.deepcopy(self, self._driving_memo()).cpu().eval()
+        """A copy for driving on the CPU (evaluation, DAgger rollouts) in eval mode, with no
+        parameter requiring gradients; this model is left as it is.
+
+        The flags matter even under ``no_grad``: with the backbone a later task froze
+        (``requires_grad`` off there, on elsewhere) the copy drove a route differently, in the
+        7th digit of its route completion, from a copy of the same weights loaded from the
+        checkpoint (all on), so a resumed run's evaluation differed from the uninterrupted
+        one's (``tests/study/test_protocol.py``, kill during the evaluation after task 2)."""
+        clone = copy.deepcopy(self, self._driving_memo()).cpu().eval()
+        clone.requires_grad_(False)
+        return clone
 
     @contextlib.contextmanager
     def planning(self) -> Iterator[BaselineModel]:

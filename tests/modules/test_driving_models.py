@@ -142,6 +142,24 @@ def test_planning_is_eval_without_aux_and_leaves_an_eval_model_untouched(monkeyp
     assert walks == [] and not model.training and model.compute_aux
 
 
+def test_driving_copy_drives_the_same_whatever_the_training_froze():
+    """A frozen backbone (requires_grad off) and the same weights loaded fresh (all on) give one
+    driving copy: nothing in it requires gradients, and its plan is the same to the bit."""
+    frozen = dell()
+    for p in frozen.backbone_parameters():
+        p.requires_grad_(False)
+    loaded = dell()
+    loaded.load_state_dict(frozen.state_dict())
+    td = random_obs(4)
+    a, b = frozen.driving_copy(), loaded.driving_copy()
+    assert not any(p.requires_grad for m in (a, b) for p in m.parameters())
+    assert any(p.requires_grad for p in frozen.parameters())  # the model itself is left as it was
+    with torch.no_grad():
+        out_a, out_b = a(td.clone()), b(td.clone())
+    assert torch.equal(out_a[keys.MODEL_WAYPOINTS], out_b[keys.MODEL_WAYPOINTS])
+    assert torch.equal(out_a[outputs.MODEL_TARGET_SPEED], out_b[outputs.MODEL_TARGET_SPEED])
+
+
 def test_wrong_observation_shape_is_named():
     td = random_obs(2)
     td.set(keys.OBS_EGO, torch.zeros(2, 5))
