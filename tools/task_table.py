@@ -3,9 +3,9 @@ markdown (with ``--summary``: the mean SR by ability and strategy over the run s
 ``--ceiling FILE``, the per-ability SR of a ``dell eval --policy expert_plan --out FILE``
 beside it)::
 
-    python tools/task_table.py docs/results/task-cpu
+    python tools/task_table.py docs/results/task-cpu-fb
     python tools/task_table.py --summary --ceiling docs/results/expert-ceiling/expert_plan_50_seed1.json \\
-        docs/results/task-cpu docs/results/task-cpu-fb
+        docs/results/task-cpu-fb docs/results/task-cpu-d10k
 """
 
 import argparse
