@@ -194,7 +194,9 @@ class _Run:
                 resume = task_progress if task_progress and task_progress["index"] == i else None
                 history = [a for a, _ in tasks[:i]]
                 stream = {a: self.dagger.aggregate(a, d) if self.dagger else d for a, d in tasks[:i]}
-                stats = self.trainer.train_task(i, ability, data, history, stream=stream, resume=resume)
+                parts = {a: self.storages[a] for a in self.cfg.abilities} if self.strategy.joint else None
+                stats = self.trainer.train_task(i, ability, data, history, stream=stream, resume=resume,
+                                                parts=parts)
                 self.state["train"].append(stats)
                 self._artifacts(i, ability, data)
                 if self.probes is not None:

@@ -13,6 +13,9 @@ the current weights, so the workers always drive the policy as it is now. Routes
 block of training routes that no expert collection of the same data seed uses
 (:data:`DAGGER_ROUTE_BLOCK` + run seed), disjoint from every evaluation route.
 
+Joint training runs every round on each of its abilities, ``frames`` frames each, and trains
+on the aggregates of all of them (:meth:`DaggerRounds.aggregate_parts`).
+
 Schedule: with ``rounds = R`` and ``E`` main-stage epochs, round ``r`` runs after epoch
 ``floor((r + 1) · E / (R + 1))`` (so every round's frames are trained on); ``R <= E - 1``.
 
@@ -148,6 +151,11 @@ class DaggerRounds:
             return expert
         dagger = TaskStorage.open(path)
         return ConcatFrames([expert, dagger]) if len(dagger) else expert
+
+    def aggregate_parts(self, parts: Mapping[str, Any]) -> ConcatFrames:
+        """Joint training: the aggregate of every ability of ``parts`` (ability → its expert
+        frames), read as one in the order of ``parts``."""
+        return ConcatFrames([self.aggregate(a, frames) for a, frames in parts.items()])
 
     # --- one round -----------------------------------------------------------------------------
     def run_round(self, ability: str, round_index: int, policy, progress: bool = True) -> dict:

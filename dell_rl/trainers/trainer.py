@@ -171,8 +171,6 @@ class LifelongTrainer:
         self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)
         self.save_checkpoint = save_checkpoint
         self.dagger = dagger
-        if dagger is not None and strategy.joint:
-            raise ValueError("dagger applies to lifelong strategies; joint trains on fixed data")
         self.progress = progress
         self.batches = ReplayBatches if batches is None else batches
         self.logger = _make_logger(cfg.logger, log_dir)
@@ -201,7 +199,8 @@ class LifelongTrainer:
 
     # --- one task ------------------------------------------------------------------------------
     def train_task(self, index: int, ability: str, data, history: list[str], *,
-                   stream: dict[str, Any] | None = None, resume: dict[str, Any] | None = None) -> dict:
+                   stream: dict[str, Any] | None = None, resume: dict[str, Any] | None = None,
+                   parts: dict[str, Any] | None = None) -> dict:
         """Learn one task from ``data`` (``len`` + ``[index_tensor]``); returns its statistics.
 
         Args:
@@ -212,12 +211,14 @@ class LifelongTrainer:
             stream: ability → frames of every task seen so far (for rehearsal strategies), put
                 in ``ctx.state["stream"]``.
             resume: the ``"task_progress"`` entry of a checkpoint written during this task.
+            parts: (joint training) ability → its expert frames, ``data`` read as one; the
+                DAgger rounds then run on every one of these abilities.
         """
         if len(data) < 2:
             raise ValueError(f"task {ability} has {len(data)} frames; a task needs at least 2")
-        expert = data
+        expert = dict(parts) if parts else data
         if self.dagger is not None:
-            data = self.dagger.aggregate(ability, expert)
+            data = self._aggregate(ability, expert)
         ctx = TaskContext(index, ability, data, self.model, self.loss, self.seed, self.device,
                           list(history), {"stream": {**(stream or {}), ability: data}, "expert": expert})
         threads = torch.get_num_threads()
@@ -285,17 +286,27 @@ class LifelongTrainer:
             "trainable_params": trainable,
         }
 
+    def _aggregate(self, ability: str, expert):
+        """The expert frames plus the DAgger frames of ``ability``, or of every ability of a
+        joint task (``expert`` then maps each to its expert frames)."""
+        if isinstance(expert, dict):
+            return self.dagger.aggregate_parts(expert)
+        return self.dagger.aggregate(ability, expert)
+
     def _dagger_round(self, ctx: TaskContext, stage: Stage, epoch: int) -> None:
         """A DAgger round after this epoch if the schedule says so; then train on the aggregate."""
         if self.dagger is None or stage.name != "main":
             return
         schedule = round_epochs(self.dagger.cfg, stage.epochs)
-        done = self.dagger.rounds_done(ctx.ability)
+        expert = ctx.state["expert"]
+        abilities = list(expert) if isinstance(expert, dict) else [ctx.ability]
+        done = min(self.dagger.rounds_done(a) for a in abilities)
         if done >= len(schedule) or schedule[done] != epoch + 1:
             return
         policy = self.strategy.eval_policy(self.model.driving_copy())
-        self.dagger.run_round(ctx.ability, done, policy, progress=self.progress)
-        ctx.data = self.dagger.aggregate(ctx.ability, ctx.state["expert"])
+        for ability in abilities:
+            self.dagger.run_round(ability, done, policy, progress=self.progress)
+        ctx.data = self._aggregate(ctx.ability, expert)
         ctx.state["stream"][ctx.ability] = ctx.data
         self.refit.after_new_data(ctx.index, ctx.data, ctx.generator(100 + done))
         self._configure(stage)
