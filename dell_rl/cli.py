@@ -15,6 +15,10 @@ Commands:
     dell dagger-study  DAgger vs plain imitation at equal expert-labelled frames, per ability
     dell report    report.md and plots from run directories
 
+Under ``torchrun --nproc_per_node N -m dell_rl.cli lifelong ...`` (or ``dell task``) every
+rank runs the command and trains its shard (:mod:`dell_rl.trainers.distributed`); only rank 0
+logs INFO lines and prints.
+
 Example:
     >>> from dell_rl.cli import build_parser
     >>> args = build_parser().parse_args(["eval", "--policy", "expert", "--routes-per-ability", "2"])
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -74,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = argv
-    _log_to_stderr()
+    _log_to_stderr(quiet=not _main_rank())
     from dell_rl.data.atomic import DirectoryBusyError, DiskFullError
 
     try:
@@ -88,8 +93,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 _version = dist_version
 
 
-def _log_to_stderr() -> None:
-    """dell-rl's INFO lines (per-epoch losses, refits, per-task results) on stderr."""
+def _main_rank() -> bool:
+    """Not a torchrun rank other than 0 (``RANK``, as :class:`dell_rl.trainers.distributed.World`
+    reads it; read here without importing torch)."""
+    return os.environ.get("RANK", "0") == "0"
+
+
+def _log_to_stderr(quiet: bool = False) -> None:
+    """dell-rl's INFO lines (per-epoch losses, refits, per-task results) on stderr (``quiet``:
+    warnings only, the torchrun ranks other than 0)."""
     import logging
 
     log = logging.getLogger("dell_rl")
@@ -97,7 +109,7 @@ def _log_to_stderr() -> None:
         handler = logging.StreamHandler()
         handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s", "%H:%M:%S"))
         log.addHandler(handler)
-        log.setLevel(logging.INFO)
+        log.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
 def _mapping_arg(text: str | None, flag: str) -> dict | None:
@@ -548,10 +560,11 @@ def _lifelong_command(p: argparse.ArgumentParser) -> Runner:
                                    progress=not args.no_progress)
         except _study_errors() as err:
             raise _CommandError(str(err)) from None
-        print(comparison_table([results]))
-        print(comparison_notes([results]))
-        print(f"wrote {out / 'results.json'}")
-        print(_report_line(out / REPORT_FILE))
+        if _main_rank():
+            print(comparison_table([results]))
+            print(comparison_notes([results]))
+            print(f"wrote {out / 'results.json'}")
+            print(_report_line(out / REPORT_FILE))
         return 0
 
     return run
@@ -617,6 +630,8 @@ def _task_command(p: argparse.ArgumentParser) -> Runner:
                                   routes=args.routes, progress=not args.no_progress)
         except _study_errors() as err:
             raise _CommandError(str(err)) from None
+        if not _main_rank():
+            return 0
         print(f"{args.strategy} on {args.ability} (seed {args.seed}): SR {row['success_rate']:.1f} %, "
               f"DS {row['driving_score']:.1f} over {row['routes']} routes; {row['frames_seen']} frames "
               f"seen in {row['train_wall_time_s']:.0f} s ({row['dagger_frames']} DAgger frames)")

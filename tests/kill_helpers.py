@@ -11,6 +11,9 @@ Two ways to choose the moment:
 
 Also the comparison the drills make: :func:`strip_timings` drops what differs between two runs
 of the same seed (wall times, versions).
+
+The driver (:data:`DRIVER`) also runs under torchrun (:mod:`torchrun_helpers`): ``rank`` limits
+the kill to one rank, ``dump`` saves each rank's model and strategy state after every task.
 """
 
 from __future__ import annotations
@@ -26,13 +29,14 @@ from collections.abc import Callable
 #: keys (substrings) of results that may differ between two runs of the same seed
 TIMING_KEYS = ("wall_time", "started", "versions", "eval_wall_time_s")
 
-_DRIVER = r"""
+DRIVER = r"""
 import importlib, json, os, signal, sys
 
 spec = json.loads(sys.argv[1])
+rank = os.environ.get("RANK", "0")
 
 
-def patch(target, hook):
+def patch(target, hook, after=None):
     module, _, attr = target.partition(":")
     owner = importlib.import_module(module)
     *path, name = attr.split(".")
@@ -42,7 +46,10 @@ def patch(target, hook):
 
     def wrapped(*args, **kwargs):
         hook()
-        return original(*args, **kwargs)
+        result = original(*args, **kwargs)
+        if after is not None:
+            after(args, result)
+        return result
 
     setattr(owner, name, wrapped)
 
@@ -64,9 +71,21 @@ def kill():
             os.kill(os.getpid(), signal.SIGKILL)
 
 
-if spec["after"] is not None:
-    patch(spec["after"][0], arm)
-patch(spec["kill"][0], kill)
+if spec["kill"] is not None and spec.get("rank") in (None, int(rank)):
+    if spec["after"] is not None:
+        patch(spec["after"][0], arm)
+    patch(spec["kill"][0], kill)
+if spec.get("dump"):
+    import torch
+
+
+    def dump(args, result):
+        trainer, index = args[0], args[1]
+        torch.save({"model": trainer.model.state_dict(), "strategy": trainer.strategy.state_dict()},
+                   os.path.join(spec["dump"], f"rank{rank}_task{index}.pt"))
+
+
+    patch("dell_rl.trainers.trainer:LifelongTrainer.train_task", lambda: None, after=dump)
 from dell_rl.cli import main
 
 sys.exit(main(spec["argv"]))
@@ -98,7 +117,7 @@ def dell_killed(kill: tuple[str, int], *args: str, after: tuple[str, int] | None
                     after=("dell_rl.trainers.refit:KnowledgeSpaceRefit.refit_features", 3))
     """
     spec = {"kill": list(kill), "after": None if after is None else list(after), "argv": list(args)}
-    proc = subprocess.run([sys.executable, "-c", _DRIVER, json.dumps(spec)], capture_output=True,
+    proc = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(spec)], capture_output=True,
                           text=True, timeout=timeout)
     assert proc.returncode == -signal.SIGKILL, (
         f"dell {' '.join(args)} was not killed at {kill} (exit {proc.returncode}):\n{proc.stderr[-3000:]}")

@@ -44,7 +44,7 @@ from torchrl.data import (
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
 
-__all__ = ["ConcatFrames", "FramePrefix", "FrameStorage", "TaskStream", "frames_buffer"]
+__all__ = ["ConcatFrames", "FramePrefix", "FrameRows", "FrameStorage", "TaskStream", "frames_buffer"]
 
 
 class TaskStream:
@@ -177,6 +177,32 @@ class FramePrefix:
         if index.numel() and (index.min() < 0 or index.max() >= self.frames):
             raise IndexError(f"index out of range for {self.frames} frames")
         return self.source[index]
+
+
+class FrameRows:
+    """The frames ``rows`` of a frame source (``len`` + ``[index_tensor]``), in that order:
+    index ``i`` reads ``source[rows[i]]`` in place (one rank's shard of an epoch,
+    :func:`dell_rl.trainers.distributed.epoch_shard`).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> some = FrameRows(TensorDict({"x": torch.arange(10, 20)}, [10]), torch.tensor([7, 2, 5]))
+        >>> len(some), some[torch.tensor([2, 0])]["x"].tolist()
+        (3, [15, 17])
+    """
+
+    def __init__(self, source, rows: torch.Tensor):
+        rows = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
+        if rows.numel() and (rows.min() < 0 or rows.max() >= len(source)):
+            raise IndexError(f"FrameRows: rows out of range for a source of {len(source)} frames")
+        self.source, self.rows = source, rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, index) -> TensorDictBase:
+        return self.source[self.rows[torch.as_tensor(index, dtype=torch.int64).reshape(-1)]]
 
 
 class FrameStorage(Storage):

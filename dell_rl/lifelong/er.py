@@ -182,14 +182,17 @@ class ExperienceReplay(Strategy):
 
     def sample_memory(self, ctx: TaskContext, count: int, step: int) -> torch.Tensor:
         """``[count, 2]`` memory references for optimizer step ``step`` (without replacement
-        while ``count`` fits in the memory)."""
+        while the step's draw fits in the memory). Under torchrun the step draws ``count`` per
+        rank at once and rank ``r`` takes the ``r``-th ``count``: the ranks replay disjoint
+        memory frames, as one process replaying ``count × ranks`` would."""
         g = ctx.generator(_SALT, step)
         n = len(self.memory)
-        if count <= n:
-            pick = torch.randperm(n, generator=g)[:count]
+        total = count * ctx.world_size
+        if total <= n:
+            pick = torch.randperm(n, generator=g)[:total]
         else:
-            pick = torch.randint(n, (count,), generator=g)
-        return self.memory[pick]
+            pick = torch.randint(n, (total,), generator=g)
+        return self.memory[pick[ctx.rank * count:(ctx.rank + 1) * count]]
 
     def process_batch(self, ctx: TaskContext, batch: TensorDictBase, step: int) -> TensorDictBase:
         count = self.replay_size(batch.shape[0]) if batch.batch_dims == 1 else 0
@@ -206,7 +209,7 @@ class ExperienceReplay(Strategy):
             if missing:
                 raise KeyError(f"er: the memory frames of {self._abilities[task_index]!r} lack {missing}")
             parts.append(frames.select(*keys).to(batch.device))
-        self._replayed += count
+        self._replayed += count * ctx.world_size  # every rank replays as many
         return torch.cat([batch, *parts], 0)
 
     # --- state and cost ------------------------------------------------------------------------

@@ -96,6 +96,10 @@ class TaskContext:
         device: where the model lives.
         history: the abilities learned before this one, in order.
         state: free room for the trainer's bookkeeping (strategies must not rely on it).
+        rank, world_size: this process's place under torchrun (0 of 1 otherwise): a strategy
+            that draws frames itself (ER's memory) draws its share of a global draw; the
+            trainer shards the task's batches, all-reduces gradients (the penalty's included)
+            and gives every rank rank 0's strategy state after each task.
     """
 
     index: int
@@ -107,6 +111,8 @@ class TaskContext:
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     history: list[str] = field(default_factory=list)
     state: dict = field(default_factory=dict)
+    rank: int = 0
+    world_size: int = 1
 
     def generator(self, *salt: int) -> torch.Generator:
         """A torch generator seeded by ``(seed, task index, *salt)``: the same every run."""

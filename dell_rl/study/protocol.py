@@ -24,7 +24,13 @@ Run directory (``RUN_DIR``)::
     trajectory_anchors.npz    DeLL: the trajectory anchors after each task
 
 A run killed at any point (mid-epoch, mid-evaluation) and resumed ends with the same
-``results.json``, wall times aside. The run directory records what it is a run of: its
+``results.json``, wall times aside.
+
+Under ``torchrun --nproc_per_node N`` every rank runs this function: all ranks train
+(:mod:`dell_rl.trainers.distributed`), rank 0 alone takes the directory lock, evaluates,
+computes the artifacts and probes, and writes the checkpoint, ``results.json`` and the report
+while the others wait; every rank returns rank 0's results. A resumed run loads the same
+checkpoint on every rank and must have the same ``N`` (refused otherwise). The run directory records what it is a run of: its
 checkpoint holds the config, the strategy and the seed (:func:`recorded_run`), so
 ``dell lifelong --resume RUN_DIR`` needs nothing else.
 """
@@ -34,6 +40,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +64,16 @@ from dell_rl.trainers import (
     CHECKPOINT_FILE,
     CheckpointError,
     LifelongTrainer,
+    World,
+    current_world,
     fused_features,
     load_checkpoint,
     protocol_stages,
+    rank_batch_size,
     save_checkpoint,
 )
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
+from dell_rl.trainers.distributed import ONE_PROCESS
 from dell_rl.trainers.refit import read_key, sample_rows
 
 __all__ = ["REPORT_FILE", "RESULTS_FILE", "model_for", "open_tasks", "recorded_run", "run_lifelong"]
@@ -138,8 +149,9 @@ class _Run:
     """The state of one run and the steps that advance it (kept small and checkpointable)."""
 
     def __init__(self, cfg: StudyConfig, strategy_name: str, seed: int, out_dir: Path,
-                 progress: bool) -> None:
+                 progress: bool, world: World = ONE_PROCESS) -> None:
         self.cfg, self.seed, self.out, self.progress = cfg, int(seed), Path(out_dir), progress
+        self.world = world
         self.strategy_name = strategy_name
         self.strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
         self.hash = f"{cfg.hash()}-{strategy_name}-{self.seed}"
@@ -167,9 +179,13 @@ class _Run:
                         config_hash=self.hash)
 
     def save(self) -> None:
+        """Checkpoint between tasks (every rank calls it; rank 0 writes, the others wait)."""
         if self.probes is not None:
             self.state["probe_state"] = self.probes.state_dict()
-        self._save({"trainer": self.trainer.state_dict(), "task_progress": None})
+        trainer = self.trainer.state_dict()
+        if self.world.main:
+            self._save({"trainer": trainer, "task_progress": None})
+        self.world.barrier()
 
     def restore(self) -> dict | None:
         ckpt = load_checkpoint(self.out / CHECKPOINT_FILE, config_hash=self.hash)
@@ -185,7 +201,10 @@ class _Run:
             return [("joint", ConcatFrames([self.storages[a] for a in self.cfg.abilities]))]
         return [(a, self.storages[a]) for a in self.cfg.abilities]
 
-    def run(self, task_progress: dict | None) -> dict:
+    def run(self, task_progress: dict | None) -> dict | None:
+        """Train and evaluate the remaining tasks; the results (on rank 0; None on the others,
+        which skip the evaluations, artifacts and probes: their state is never written)."""
+        main = self.world.main
         tasks = self.tasks()
         for i, (ability, data) in enumerate(tasks):
             if i < self.state["task"]:
@@ -196,15 +215,17 @@ class _Run:
                 stream = {a: self.dagger.aggregate(a, d) if self.dagger else d for a, d in tasks[:i]}
                 stats = self.trainer.train_task(i, ability, data, history, stream=stream, resume=resume)
                 self.state["train"].append(stats)
-                self._artifacts(i, ability, data)
-                if self.probes is not None:
-                    self.state["probes"].append(self.probes.after_task(self.model, ability))
+                if main:
+                    self._artifacts(i, ability, data)
+                    if self.probes is not None:
+                        self.state["probes"].append(self.probes.after_task(self.model, ability))
                 self.state["phase"] = "eval"
                 self.save()
-            self._evaluate(i, ability)
+            if main:
+                self._evaluate(i, ability)
             self.state.update(task=i + 1, phase="train")
             self.save()
-        return self.results()
+        return self.results() if main else None
 
     def _artifacts(self, i: int, ability: str, data) -> None:
         if not isinstance(self.model, DeLLModel):
@@ -387,12 +408,15 @@ def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out
     """
     cfg = config if isinstance(config, StudyConfig) else load_config(config)
     out = Path(out_dir)
-    with directory_lock(out):
-        return _run_lifelong_locked(cfg, strategy, seed, out, resume, progress, report)
+    world = current_world(cfg.train.device)
+    rank_batch_size(cfg.train, world)  # under torchrun: a batch the ranks cannot share fails before any write
+    with directory_lock(out) if world.main else nullcontext(out):
+        results = _run_lifelong_locked(cfg, strategy, seed, out, resume, progress, report, world)
+    return world.broadcast(results)
 
 
 def _run_lifelong_locked(cfg: StudyConfig, strategy: str, seed: int, out: Path, resume: bool,
-                         progress: bool, report: bool) -> dict:
+                         progress: bool, report: bool, world: World) -> dict | None:
     done = out / RESULTS_FILE
     ckpt = out / CHECKPOINT_FILE
     if not resume and (done.exists() or ckpt.exists()):
@@ -400,20 +424,23 @@ def _run_lifelong_locked(cfg: StudyConfig, strategy: str, seed: int, out: Path, 
             f"{out} already holds a run; pass resume=True (--resume) to continue it, or choose "
             "another output directory"
         )
-    run = _Run(cfg, strategy, seed, out, progress)
+    world.barrier()  # every rank has looked at the directory before rank 0 writes to it
+    run = _Run(cfg, strategy, seed, out, progress, world)
     task_progress = None
     if resume and ckpt.exists():
         task_progress = run.restore()
         if done.exists() and run.state["task"] >= len(run.tasks()):
             results = json.loads(done.read_text())
-            if report:
+            if report and world.main:
                 write_run_report(out, results)
             return results
     elif resume and done.exists():
         raise CheckpointError(f"{out} has results but no checkpoint to check them against")
-    out.mkdir(parents=True, exist_ok=True)
+    if world.main:
+        out.mkdir(parents=True, exist_ok=True)
     results = run.run(task_progress)
-    write_json_atomic(done, results)
-    if report:
-        write_run_report(out, results)
+    if world.main:
+        write_json_atomic(done, results)
+        if report:
+            write_run_report(out, results)
     return results

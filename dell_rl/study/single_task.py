@@ -18,6 +18,9 @@ A run directory with a ``results.json`` of the same config, strategy, ability, s
 setting is read back (of another: refused); an interrupted run is cleared and done from the
 start (one task: minutes on a CPU); a directory holding anything else is refused.
 
+Under torchrun every rank trains (:mod:`dell_rl.trainers.distributed`); rank 0 alone clears,
+evaluates and writes, and every rank returns its row.
+
 Example:
     >>> from dell_rl.study.single_task import run_single_task
     >>> row = run_single_task("default", "finetune", "Merge", 0, "runs/task/Merge")  # doctest: +SKIP
@@ -31,6 +34,7 @@ import json
 import logging
 import shutil
 from collections.abc import Mapping, Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +45,14 @@ from dell_rl.lifelong import make_strategy, parse_strategies
 from dell_rl.study.config import StudyConfig, load_config
 from dell_rl.study.protocol import RESULTS_FILE, model_for, open_tasks
 from dell_rl.study.report import md_table
-from dell_rl.trainers import CHECKPOINT_FILE, CheckpointError, LifelongTrainer, save_checkpoint
+from dell_rl.trainers import (
+    CHECKPOINT_FILE,
+    CheckpointError,
+    LifelongTrainer,
+    current_world,
+    rank_batch_size,
+    save_checkpoint,
+)
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
 
 __all__ = ["run_single_task", "train_and_evaluate"]
@@ -53,9 +64,10 @@ _RUN_ENTRIES = {RESULTS_FILE, CHECKPOINT_FILE, "eval.json", "logs", "dagger"}
 
 
 def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed: int, data,
-                       run_dir: Path, *, dagger: bool, routes: int, progress: bool) -> dict[str, Any]:
+                       run_dir: Path, *, dagger: bool, routes: int, progress: bool) -> dict[str, Any] | None:
     """Train ``ability`` as a first task on ``data`` (with DAgger rounds or not), evaluate it;
-    writes ``run_dir/eval.json`` and returns the run's row."""
+    writes ``run_dir/eval.json`` and returns the run's row (under torchrun: rank 0 evaluates,
+    writes and returns it, the other ranks return None)."""
     strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
     if strategy.joint:
         raise ValueError("joint trains on every task at once; a single-task run needs a lifelong strategy")
@@ -67,8 +79,12 @@ def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed:
     trainer = LifelongTrainer(model, strategy, cfg.train, seed=seed, log_dir=run_dir / "logs",
                               dagger=rounds, progress=progress)
     stats = trainer.train_task(0, ability, data, [])
+    state = trainer.state_dict()  # a collective under torchrun
+    world = trainer.world
+    if not world.main:
+        return None
     save_checkpoint(run_dir / CHECKPOINT_FILE,
-                    {"trainer": trainer.state_dict(), "config": cfg.to_dict(), "config_name": cfg.name,
+                    {"trainer": state, "config": cfg.to_dict(), "config_name": cfg.name,
                      "strategy": strategy_name,
                      "seed": seed, "ability": ability}, config_hash=f"{cfg.hash()}-{strategy_name}-{seed}")
     policy = strategy.eval_policy(model.driving_copy())
@@ -122,8 +138,11 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
     if ability not in cfg.abilities:
         raise ValueError(f"{ability!r} is not an ability of the config ({', '.join(cfg.abilities)})")
     out = Path(out_dir)
-    with directory_lock(out):
-        return _run_locked(cfg, strategy, ability, int(seed), out, data, dagger, routes, extra, progress)
+    world = current_world(cfg.train.device)
+    rank_batch_size(cfg.train, world)  # under torchrun: a batch the ranks cannot share fails before any write
+    with directory_lock(out) if world.main else nullcontext(out):
+        row = _run_locked(cfg, strategy, ability, int(seed), out, data, dagger, routes, extra, progress)
+    return world.broadcast(row)
 
 
 def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: Path, data, dagger: bool,
@@ -142,6 +161,7 @@ def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: P
         return row
     if data is None:
         data = open_tasks(cfg, [ability])[ability]
+    world = current_world()
     if out.exists():  # an interrupted run: redone from the start
         foreign = sorted(p.name for p in out.iterdir() if p.name not in _RUN_ENTRIES)
         if foreign:
@@ -149,10 +169,14 @@ def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: P
                 f"{out} is not a run directory (it holds {', '.join(foreign[:5])}); choose another "
                 "output directory (--out)"
             )
+    world.barrier()  # every rank has looked before rank 0 clears the directory
+    if world.main and out.exists():
         shutil.rmtree(out)
     logger.info("%s %s seed %d%s -> %s", strategy, ability, seed, " with DAgger" if dagger else "", out)
     row = train_and_evaluate(cfg, strategy, ability, int(seed), data, out, dagger=dagger,
                              routes=int(routes or cfg.eval.routes_per_ability), progress=progress)
+    if row is None:  # not rank 0
+        return None
     row.update(extra or {})
     write_json_atomic(done, {**row, "versions": versions(), "config": cfg.to_dict()})
     return row

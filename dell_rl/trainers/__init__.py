@@ -1,4 +1,5 @@
-"""dell_rl.trainers: the lifelong trainer, its DPMM refit hook, checkpoints, the ``train:`` config.
+"""dell_rl.trainers: the lifelong trainer, its DPMM refit hook, checkpoints, the ``train:`` config,
+and the ranks of a torchrun run (:mod:`dell_rl.trainers.distributed`).
 
 Example:
     >>> from dell_rl.trainers import TrainConfig, protocol_stages
@@ -13,6 +14,7 @@ from dell_rl.trainers.checkpoint import (
     save_checkpoint,
 )
 from dell_rl.trainers.config import RefitConfig, TrainConfig
+from dell_rl.trainers.distributed import World, current_world
 from dell_rl.trainers.refit import (
     KnowledgeSpaceRefit,
     fused_features,
@@ -24,6 +26,7 @@ from dell_rl.trainers.trainer import (
     make_loss,
     make_optimizer,
     protocol_stages,
+    rank_batch_size,
     resolve_device,
     trainable_parameters,
 )
@@ -35,11 +38,14 @@ __all__ = [
     "LifelongTrainer",
     "RefitConfig",
     "TrainConfig",
+    "World",
+    "current_world",
     "fused_features",
     "load_checkpoint",
     "make_loss",
     "make_optimizer",
     "protocol_stages",
+    "rank_batch_size",
     "refit_feature_space",
     "refit_trajectory_space",
     "resolve_device",

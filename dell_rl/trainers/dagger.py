@@ -20,6 +20,9 @@ Resume: the checkpoint keeps the record of every finished round; a resumed run d
 rounds a storage holds beyond them (:meth:`~dell_rl.data.storage.TaskStorage.keep_rounds`), so
 a redone round collects the same routes and the run ends with the same frames.
 
+Under torchrun rank 0 alone collects and writes the rounds (the trainer hands the other ranks
+its record) and rolls the storages back on resume; the other ranks read the frames once it has.
+
 Example:
     >>> from dell_rl.trainers.dagger import DaggerConfig, round_epochs
     >>> round_epochs(DaggerConfig(enabled=True, rounds=2), epochs=3)
@@ -46,6 +49,7 @@ from dell_rl.collectors.env_factory import config_hash
 from dell_rl.data.sections import section_from_dict, section_to_dict
 from dell_rl.data.storage import TaskStorage
 from dell_rl.data.stream import ConcatFrames
+from dell_rl.trainers.distributed import current_world
 
 __all__ = ["DAGGER_ROUTE_BLOCK", "DaggerConfig", "DaggerRounds", "round_epochs"]
 
@@ -193,6 +197,8 @@ class DaggerRounds:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.records = copy.deepcopy(list(state["records"]))
-        # drop rounds an interrupted run committed after this checkpoint
-        for meta in self.root.glob("*/meta.json"):
-            TaskStorage.open(meta.parent).keep_rounds(self.rounds_done(meta.parent.name))
+        world = current_world()
+        if world.main:  # drop rounds an interrupted run committed after this checkpoint
+            for meta in self.root.glob("*/meta.json"):
+                TaskStorage.open(meta.parent).keep_rounds(self.rounds_done(meta.parent.name))
+        world.barrier()

@@ -16,6 +16,13 @@ Each refit uses a seeded subsample of at most ``max_points`` frames. Spaces no m
 (an ablation) are not refit. New anchors enter the modules' buffers in place, so the optimizer
 is untouched.
 
+Under torchrun (a ``world`` of several ranks, :mod:`dell_rl.trainers.distributed`) the DPMMs
+run on rank 0 only: every rank draws the same subsample, computes the fused features of its
+contiguous part of it, rank 0 gathers them (in the subsample's order), fits, and broadcasts the
+knowledge space (anchor table and DPMM state), so every rank holds the same knowledge spaces.
+The trajectory space needs no network: rank 0 reads the waypoints and fits alone. The fit
+itself does not scale with the ranks; the feature pass does.
+
 Example:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -38,6 +45,7 @@ import torch
 from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel
 from dell_rl.modules.model import route_frame_base
+from dell_rl.trainers.distributed import ONE_PROCESS, World
 
 __all__ = ["KnowledgeSpaceRefit", "fused_features", "refit_feature_space", "refit_trajectory_space",
            "read_key", "sample_rows"]
@@ -71,24 +79,34 @@ def fused_features(model: BaselineModel, data, rows: torch.Tensor, batch_size: i
 
 
 def refit_trajectory_space(model: DeLLModel, data, generator: torch.Generator,
-                           max_points: int = 4000, n_laps: int | None = None) -> int:
+                           max_points: int = 4000, n_laps: int | None = None, world: World = ONE_PROCESS) -> int:
     """Refit the TKS on expert waypoints of ``data`` (with ``model.route_frame``: relative to
-    the route, :func:`~dell_rl.modules.model.route_frame_base`); returns the number of anchors."""
-    rows = sample_rows(len(data), max_points, generator)
-    waypoints = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
-    if model.cfg.route_frame:
-        waypoints = waypoints - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
-    device = model.trajectory_space.means.device
-    return model.trajectory_space.refit(waypoints.to(device), n_laps=n_laps)
+    the route, :func:`~dell_rl.modules.model.route_frame_base`); returns the number of anchors.
+    Under torchrun rank 0 fits and every rank receives its space."""
+    space = model.trajectory_space
+    if world.main:
+        rows = sample_rows(len(data), max_points, generator)
+        waypoints = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
+        if model.cfg.route_frame:
+            waypoints = waypoints - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
+        space.refit(waypoints.to(space.means.device), n_laps=n_laps)
+    world.broadcast_module(space)
+    return space.num_active
 
 
 def refit_feature_space(model: DeLLModel, data, generator: torch.Generator, max_points: int = 4000,
-                        n_laps: int | None = None, batch_size: int = 64) -> int:
-    """Refit the FKS on the current network's fused features of ``data``; returns the anchors."""
-    rows = sample_rows(len(data), max_points, generator)
-    feats = fused_features(model, data, rows, batch_size)
-    device = model.feature_space.means.device
-    return model.feature_space.refit(feats.to(device), n_laps=n_laps)
+                        n_laps: int | None = None, batch_size: int = 64, world: World = ONE_PROCESS) -> int:
+    """Refit the FKS on the current network's fused features of ``data``; returns the anchors.
+    Under torchrun each rank computes the features of its part of the subsample, rank 0 fits
+    on all of them and every rank receives its space."""
+    rows = world.split(sample_rows(len(data), max_points, generator))
+    parts = world.gather(fused_features(model, data, rows, batch_size) if len(rows) else None)
+    space = model.feature_space
+    if world.main:
+        feats = torch.cat([p for p in parts if p is not None])
+        space.refit(feats.to(space.means.device), n_laps=n_laps)
+    world.broadcast_module(space)
+    return space.num_active
 
 
 class KnowledgeSpaceRefit:
@@ -98,11 +116,12 @@ class KnowledgeSpaceRefit:
         model: the model; a :class:`~dell_rl.modules.BaselineModel` makes every call a no-op.
         max_points, every_epoch, n_laps, batch_size: see
             :class:`~dell_rl.trainers.config.RefitConfig`.
+        world: the ranks of a torchrun run (every rank calls every hook; rank 0 fits).
     """
 
     def __init__(self, model: BaselineModel, max_points: int = 4000, every_epoch: bool = True,
-                 n_laps: int | None = None, batch_size: int = 64) -> None:
-        self.model = model
+                 n_laps: int | None = None, batch_size: int = 64, world: World = ONE_PROCESS) -> None:
+        self.model, self.world = model, world
         is_dell = isinstance(model, DeLLModel)
         self.trajectory = is_dell and model.cfg.uses_trajectory_anchors
         self.feature = is_dell and model.cfg.uses_feature_anchors
@@ -128,13 +147,13 @@ class KnowledgeSpaceRefit:
 
     def before_task(self, index: int, data, generator: torch.Generator) -> None:
         if self.trajectory:
-            refit_trajectory_space(self.model, data, generator, self.max_points, self.n_laps)
+            refit_trajectory_space(self.model, data, generator, self.max_points, self.n_laps, self.world)
             self._log("trajectory", index)
 
     def refit_features(self, index: int, data, generator: torch.Generator) -> None:
         if self.feature:
             refit_feature_space(self.model, data, generator, self.max_points, self.n_laps,
-                                self.batch_size)
+                                self.batch_size, self.world)
             self._log("feature", index)
 
     def before_stage(self, index: int, stage, data, generator: torch.Generator) -> None:

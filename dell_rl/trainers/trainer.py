@@ -46,6 +46,13 @@ uninterrupted one (same machine, same thread count).
 Tasks 2..N: the backbone (perception, aux heads, scene decoder) is frozen, in eval mode, and
 the auxiliary losses are skipped (with the heads that compute them frozen they have no
 gradient to give).
+
+Under ``torchrun`` (:mod:`dell_rl.trainers.distributed`) every rank runs this loop on its shard
+of each epoch's batches, with ``DistributedDataParallel`` around the loss (the strategy's
+penalty included); rank 0 refits the DPMMs and broadcasts them, collects the DAgger rounds and
+writes the checkpoints and logs; after each task every rank takes rank 0's strategy state.
+``train.batch_size`` stays the global batch (each rank trains on ``batch_size / ranks`` frames),
+and the statistics count the frames of every rank.
 """
 
 from __future__ import annotations
@@ -58,19 +65,24 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
 from dell_rl.data import keys
-from dell_rl.data.stream import frames_buffer
+from dell_rl.data.stream import FrameRows, frames_buffer
 from dell_rl.lifelong.strategy import Stage, Strategy, TaskContext
 from dell_rl.modules import BaselineModel, DeLLModel
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
+from dell_rl.trainers.checkpoint import CheckpointError
 from dell_rl.trainers.config import TrainConfig
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
+from dell_rl.trainers.distributed import World, current_world, epoch_shard
 from dell_rl.trainers.refit import KnowledgeSpaceRefit
 
-__all__ = ["CosineSchedule", "IndexBatches", "LifelongTrainer", "ReplayBatches", "make_loss",
-           "protocol_stages", "resolve_device"]
+__all__ = ["CosineSchedule", "IndexBatches", "LifelongTrainer", "LossStep", "ReplayBatches", "make_loss",
+           "protocol_stages", "rank_batch_size", "resolve_device"]
 
 logger = logging.getLogger(__name__)
 
@@ -82,6 +94,28 @@ def resolve_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise ValueError("train.device is 'cuda' but no CUDA device is visible; use 'auto' or 'cpu'")
     return torch.device(name)
+
+
+def rank_batch_size(cfg: TrainConfig, world: World) -> int:
+    """Frames each rank trains on per step: ``train.batch_size`` divided among ``world``'s
+    ranks. Refuses a world size that does not divide it, or leaves a rank fewer than the 2
+    frames batch norm needs (ValueError naming the fix).
+
+    Example:
+        >>> from dell_rl.trainers import TrainConfig
+        >>> from dell_rl.trainers.distributed import World
+        >>> rank_batch_size(TrainConfig(batch_size=32), World(rank=0, size=4))
+        8
+        >>> rank_batch_size(TrainConfig(batch_size=30), World(rank=0, size=4))
+        Traceback (most recent call last):
+        ...
+        ValueError: train.batch_size=30 does not divide among 4 ranks (torchrun --nproc_per_node 4): ...
+    """
+    per_rank = world.rank_batch(cfg.batch_size)
+    if world.distributed and per_rank < 2:
+        raise ValueError(f"train.batch_size={cfg.batch_size} gives each of {world.size} ranks {per_rank} "
+                         f"frame a step; batch norm needs 2: set train.batch_size >= {2 * world.size}")
+    return per_rank
 
 
 def make_loss(model: BaselineModel):
@@ -149,6 +183,11 @@ class LifelongTrainer:
         batches: the batch source of an epoch, called as ``batches(data, batch_size, generator,
             keys)``: :class:`ReplayBatches` (torchrl replay buffers), or :class:`IndexBatches`,
             the index path it replaced (the same batches; ``benchmarks/batches.py`` times both).
+            Under torchrun it is also given ``world=`` (only :class:`ReplayBatches` shards).
+
+    Under torchrun every rank builds its trainer (the same model, seed and config); rank 0
+    alone logs, shows progress and calls ``save_checkpoint``. :meth:`state_dict` is then a
+    collective: every rank calls it at the same point.
     """
 
     def __init__(self, model: BaselineModel, strategy: Strategy, cfg: TrainConfig, *, seed: int = 0,
@@ -158,6 +197,9 @@ class LifelongTrainer:
                  batches: Callable[..., Any] | None = None) -> None:
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
+        self.world = current_world(self.device)
+        rank_batch_size(cfg, self.world)  # a world size that does not divide the batch fails now
+        self.device = self.world.device(self.device)
         self.model = model.to(self.device)
         self.strategy = strategy
         self.seed = int(seed)
@@ -168,20 +210,23 @@ class LifelongTrainer:
         self.loss.start_weight = cfg.start_weight
         self._coefs = {n: getattr(self.loss, n) for n in ("sem_coef", "det_coef", "traj_coef", "speed_coef")}
         r = cfg.refit
-        self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)
+        self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size,
+                                         world=self.world)
         self.save_checkpoint = save_checkpoint
         self.dagger = dagger
         if dagger is not None and strategy.joint:
             raise ValueError("dagger applies to lifelong strategies; joint trains on fixed data")
-        self.progress = progress
+        self.progress = progress and self.world.main
         self.batches = ReplayBatches if batches is None else batches
-        self.logger = _make_logger(cfg.logger, log_dir)
+        self.logger = _make_logger(cfg.logger, log_dir if self.world.main else None)
         self.global_step = 0
         strategy.setup(self.model)
 
     # --- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {
+        """The trainer's state (a collective under torchrun: rank 0's state, plus the world
+        size and every rank's torch RNG state)."""
+        state = {
             "model": self.model.state_dict(),
             "strategy": self.strategy.state_dict(),
             "torch_rng": torch.get_rng_state(),
@@ -189,11 +234,24 @@ class LifelongTrainer:
             "refit_events": list(self.refit.events),
             "dagger": None if self.dagger is None else self.dagger.state_dict(),
         }
+        if self.world.distributed:
+            state.update(world_size=self.world.size, torch_rng_ranks=self.world.gather(state["torch_rng"]))
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load a :meth:`state_dict`; a checkpoint of an ``N``-rank run resumes with ``N`` ranks
+        only (each rank's batches and RNG state depend on it)."""
+        written = int(state.get("world_size", 1))
+        if written != self.world.size:
+            how = ("without torchrun" if written == 1 else f"with torchrun --nproc_per_node {written}")
+            raise CheckpointError(
+                f"the checkpoint was written by a {written}-process run and this run has "
+                f"{self.world.size}: resume it {how} (each rank's batches and RNG state depend on "
+                "the number of processes)")
         self.model.load_state_dict(state["model"])
         self.strategy.load_state_dict(state["strategy"])
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng_ranks"][self.world.rank] if self.world.distributed
+                            else state["torch_rng"])
         self.global_step = int(state["global_step"])
         self.refit.events = [tuple(e) for e in state["refit_events"]]
         if self.dagger is not None:
@@ -213,13 +271,16 @@ class LifelongTrainer:
                 in ``ctx.state["stream"]``.
             resume: the ``"task_progress"`` entry of a checkpoint written during this task.
         """
-        if len(data) < 2:
-            raise ValueError(f"task {ability} has {len(data)} frames; a task needs at least 2")
+        need = 2 * self.world.size
+        if len(data) < need:
+            raise ValueError(f"task {ability} has {len(data)} frames; a task needs at least {need}"
+                             + (f" with {self.world.size} ranks" if self.world.distributed else ""))
         expert = data
         if self.dagger is not None:
             data = self.dagger.aggregate(ability, expert)
         ctx = TaskContext(index, ability, data, self.model, self.loss, self.seed, self.device,
-                          list(history), {"stream": {**(stream or {}), ability: data}, "expert": expert})
+                          list(history), {"stream": {**(stream or {}), ability: data}, "expert": expert},
+                          rank=self.world.rank, world_size=self.world.size)
         threads = torch.get_num_threads()
         if self.cfg.threads:
             torch.set_num_threads(self.cfg.threads)
@@ -271,6 +332,7 @@ class LifelongTrainer:
                 if not (last and s_idx + 1 == len(stages)):
                     self._checkpoint(ctx, prog)
         self.strategy.after_task(ctx)
+        self._share_strategy()
         self.refit.after_task()
         self._restore_coefs()
         self.model.eval()
@@ -293,24 +355,43 @@ class LifelongTrainer:
         done = self.dagger.rounds_done(ctx.ability)
         if done >= len(schedule) or schedule[done] != epoch + 1:
             return
-        policy = self.strategy.eval_policy(self.model.driving_copy())
-        self.dagger.run_round(ctx.ability, done, policy, progress=self.progress)
+        record = None
+        if self.world.main:  # rank 0 drives and writes the round; the others wait for its frames
+            policy = self.strategy.eval_policy(self.model.driving_copy())
+            record = self.dagger.run_round(ctx.ability, done, policy, progress=self.progress)
+        record = self.world.broadcast(record)
+        if not self.world.main:
+            self.dagger.records.append(record)
         ctx.data = self.dagger.aggregate(ctx.ability, ctx.state["expert"])
         ctx.state["stream"][ctx.ability] = ctx.data
         self.refit.after_new_data(ctx.index, ctx.data, ctx.generator(100 + done))
         self._configure(stage)
 
     def _checkpoint(self, ctx: TaskContext, prog: dict) -> None:
-        if self.save_checkpoint is not None:
-            self.save_checkpoint({"trainer": self.state_dict(),
-                                  "task_progress": {"index": ctx.index, **prog}})
+        if self.save_checkpoint is None:
+            return
+        payload = {"trainer": self.state_dict(), "task_progress": {"index": ctx.index, **prog}}
+        if self.world.main:
+            self.save_checkpoint(payload)
+        self.world.barrier()
+
+    def _share_strategy(self) -> None:
+        """Every rank takes rank 0's strategy state (an EWC Fisher, PackNet masks, an ER memory,
+        an LwF teacher), so the ranks cannot drift apart through a strategy's own arithmetic."""
+        state = self.world.broadcast(self.strategy.state_dict() if self.world.main else None)
+        if not self.world.main:
+            self.strategy.load_state_dict(state)
 
     # --- one epoch -----------------------------------------------------------------------------
     def _epoch(self, ctx: TaskContext, stage: Stage, s_idx: int, epoch: int, opt, sched,
                step0: int) -> dict:
         wanted = list(dict.fromkeys([*self.loss.in_keys, keys.TASK]))
-        batches = self.batches(ctx.data, self.cfg.batch_size, ctx.generator(s_idx, epoch), wanted)
+        shard = {"world": self.world} if self.world.distributed else {}
+        batches = self.batches(ctx.data, self.cfg.batch_size, ctx.generator(s_idx, epoch), wanted, **shard)
         n_batches = len(batches)
+        # stages that train the backbone leave parts of it without gradient (the aux stage: the
+        # planning part; the last fusion layer's object branch feeds nothing); frozen ones do not
+        step = self.world.wrap(LossStep(self.loss, self.strategy, ctx), find_unused_parameters=stage.train_backbone)
         params = [p for g in opt.param_groups for p in g["params"]]
         frames = steps = 0
         sums: dict[str, float] = {}
@@ -321,10 +402,7 @@ class LifelongTrainer:
             for b, batch in enumerate(batches):
                 batch = batch.to(self.device)
                 batch = self.strategy.process_batch(ctx, batch, step0 + steps)
-                losses = self.loss(batch)
-                extra = self.strategy.penalty(ctx, batch, losses)
-                for k, v in extra.items():
-                    losses.set(k, v)
+                losses = TensorDict(step(batch), batch_size=[])
                 total = total_loss(losses)
                 if not torch.isfinite(total):
                     raise FloatingPointError(
@@ -338,7 +416,7 @@ class LifelongTrainer:
                 sched.set(epoch + b / n_batches)
                 opt.step()
                 steps += 1
-                frames += batch.numel()
+                frames += batch.numel() * self.world.size  # every rank's step has this many frames
                 self.global_step += 1
                 for k, v in losses.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
@@ -354,6 +432,8 @@ class LifelongTrainer:
         finally:
             batches.close()
             bar.close()
+            del step  # a DDP wrapper lives for one epoch
+        self.world.average_batch_norm(self.model)
         wall = time.perf_counter() - t0
         return {"steps": steps, "frames": frames, "wall_time_s": wall,
                 "mean": {k: v / max(steps, 1) for k, v in sums.items()}}
@@ -394,6 +474,38 @@ class LifelongTrainer:
         for name, value in self._coefs.items():
             setattr(self.loss, name, value)
         self.model.compute_aux = True
+
+
+class LossStep(nn.Module):
+    """One step's loss terms: ``loss(batch)`` and the strategy's ``penalty`` (EWC, LwF), as a
+    dict of tensors: the module the trainer wraps in ``DistributedDataParallel`` under
+    torchrun, so that the all-reduced gradients include the penalty's.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from dell_rl.lifelong import Strategy, TaskContext
+        >>> class Square(torch.nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__(); self.w = torch.nn.Parameter(torch.ones(()))
+        ...     def forward(self, td):
+        ...         return TensorDict({"loss_sq": (self.w * td["x"]).pow(2).mean()}, [])
+        >>> out = LossStep(Square(), Strategy(), TaskContext(0, "EmgBrake", None, None, None))(
+        ...     TensorDict({"x": torch.tensor([1.0, 3.0])}, [2]))
+        >>> {k: v.item() for k, v in out.items()}
+        {'loss_sq': 5.0}
+    """
+
+    def __init__(self, loss: nn.Module, strategy: Strategy, ctx: TaskContext) -> None:
+        super().__init__()
+        self.loss = loss
+        self.strategy, self.ctx = strategy, ctx  # not modules: a teacher's weights stay out of DDP
+
+    def forward(self, batch) -> dict[str, torch.Tensor]:
+        losses = self.loss(batch)
+        for k, v in self.strategy.penalty(self.ctx, batch, losses).items():
+            losses.set(k, v)
+        return dict(losses.items())
 
 
 class CosineSchedule:
@@ -440,19 +552,36 @@ class ReplayBatches:
     The buffer lives for one epoch: a new epoch (or a resumed one) reads ``data`` as it is then
     and seeds its sampler afresh, so no sampler state needs to outlive the epoch.
 
+    Under torchrun (``world`` of several ranks) the buffer walks, in order, this rank's shard
+    of the epoch's permutation (:func:`~dell_rl.trainers.distributed.epoch_shard`: its slice of
+    every global batch, ``batch_size / ranks`` frames a step, the same number of steps on
+    every rank).
+
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
+        >>> from dell_rl.trainers.distributed import World
         >>> data = TensorDict({"x": torch.arange(5), "y": torch.zeros(5)}, [5])
         >>> batches = ReplayBatches(data, 2, torch.Generator().manual_seed(0), ["x"])
         >>> len(batches), [(b["x"].tolist(), list(b.keys())) for b in batches]  # frame 2 alone: dropped
         (2, [([4, 0], ['x']), ([1, 3], ['x'])])
         >>> batches.close()
+        >>> batches = ReplayBatches(data, 2, torch.Generator().manual_seed(0), ["x"], world=World(1, 2))
+        >>> [b["x"].tolist() for b in batches]  # rank 1 of 2: the second frame of each batch
+        [[0], [3]]
+        >>> batches.close()
     """
 
-    def __init__(self, data, batch_size: int, generator: torch.Generator, keys: list, prefetch: int = 1) -> None:
-        self.n_batches, self.keys = _num_batches(len(data), batch_size), list(keys)
-        self.buffer = frames_buffer(data, batch_size, generator=generator, prefetch=prefetch)
+    def __init__(self, data, batch_size: int, generator: torch.Generator, keys: list, prefetch: int = 1,
+                 world: World | None = None) -> None:
+        self.keys = list(keys)
+        if world is None or not world.distributed:
+            self.n_batches = _num_batches(len(data), batch_size)
+            self.buffer = frames_buffer(data, batch_size, generator=generator, prefetch=prefetch)
+            return
+        rows, per_rank, self.n_batches = epoch_shard(len(data), batch_size, generator, world)
+        self.buffer = frames_buffer(FrameRows(data, rows), per_rank, prefetch=prefetch,
+                                    sampler=SamplerWithoutReplacement(drop_last=False, shuffle=False))
 
     def __len__(self) -> int:
         return self.n_batches
