@@ -83,6 +83,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from dell_rl.data.atomic import DirectoryBusyError, DiskFullError
 
     try:
+        if os.environ.get("WORLD_SIZE", "1") != "1" and args.command not in _TORCHRUN_COMMANDS:
+            raise _CommandError(
+                f"dell {args.command} does not run under torchrun (WORLD_SIZE="
+                f"{os.environ['WORLD_SIZE']}): every rank would do the same work into the same files; "
+                f"run it as one process. Under torchrun: dell {' or dell '.join(sorted(_TORCHRUN_COMMANDS))}"
+                + ("; run `torchrun ... dell lifelong --strategy S --seed N --out DIR/S/seed_N` per run, "
+                   "then `dell report DIR --out DIR`" if args.command == "benchmark" else ""))
         return int(args.run(args) or 0)
     except (_CommandError, ValueError, DiskFullError, DirectoryBusyError) as err:
         print(f"dell {args.command}: error: {err}", file=sys.stderr)
@@ -91,6 +98,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # --- helpers ---------------------------------------------------------------------------------
 _version = dist_version
+
+
+#: the subcommands that train data-parallel under torchrun (dell_rl.trainers.distributed)
+_TORCHRUN_COMMANDS = ("lifelong", "task")
 
 
 def _main_rank() -> bool:

@@ -37,6 +37,28 @@ def torchrun_dell(workdir: Path, *args: str, ranks: int = 2, dump: Path | None =
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
+def leaves(obj, path: str = ""):
+    """``(path, value)`` of every tensor and plain value inside nested dicts / lists / tuples."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from leaves(v, f"{path}/{k}")
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            yield from leaves(v, f"{path}/{i}")
+    else:
+        yield path, obj
+
+
+def assert_same(a, b, what: str = "") -> None:
+    """``a`` and ``b`` hold the same entries with bit-identical tensors and equal plain values."""
+    pairs = list(zip(leaves(a), leaves(b), strict=True))
+    assert pairs, f"{what}: nothing to compare"
+    for (pa, va), (pb, vb) in pairs:
+        assert pa == pb, f"{what}: {pa} vs {pb}"
+        same = torch.equal(va, vb) if isinstance(va, torch.Tensor) else va == vb
+        assert same, f"{what}: {pa} differs"
+
+
 def rank_dumps(dump: Path, ranks: int = 2) -> dict[int, list[dict]]:
     """Task index → every rank's dumped state after that task (``weights_only`` loads)."""
     tasks = sorted({int(p.stem.split("_task")[1]) for p in dump.glob("rank*_task*.pt")})

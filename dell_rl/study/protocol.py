@@ -408,8 +408,8 @@ def run_lifelong(config: StudyConfig | str | Path, strategy: str, seed: int, out
     """
     cfg = config if isinstance(config, StudyConfig) else load_config(config)
     out = Path(out_dir)
+    rank_batch_size(cfg.train, World.from_env())  # torchrun: a batch the ranks cannot share fails before any write
     world = current_world(cfg.train.device)
-    rank_batch_size(cfg.train, world)  # under torchrun: a batch the ranks cannot share fails before any write
     with directory_lock(out) if world.main else nullcontext(out):
         results = _run_lifelong_locked(cfg, strategy, seed, out, resume, progress, report, world)
     return world.broadcast(results)

@@ -49,6 +49,7 @@ from dell_rl.trainers import (
     CHECKPOINT_FILE,
     CheckpointError,
     LifelongTrainer,
+    World,
     current_world,
     rank_batch_size,
     save_checkpoint,
@@ -138,8 +139,8 @@ def run_single_task(config: StudyConfig | str | Path, strategy: str, ability: st
     if ability not in cfg.abilities:
         raise ValueError(f"{ability!r} is not an ability of the config ({', '.join(cfg.abilities)})")
     out = Path(out_dir)
+    rank_batch_size(cfg.train, World.from_env())  # torchrun: a batch the ranks cannot share fails before any write
     world = current_world(cfg.train.device)
-    rank_batch_size(cfg.train, world)  # under torchrun: a batch the ranks cannot share fails before any write
     with directory_lock(out) if world.main else nullcontext(out):
         row = _run_locked(cfg, strategy, ability, int(seed), out, data, dagger, routes, extra, progress)
     return world.broadcast(row)
