@@ -34,7 +34,8 @@ What each piece does under ``N`` ranks (the trainer, :mod:`dell_rl.trainers.refi
 * **refits, evaluation, writes** — rank 0 fits the DPMMs (on fused features the ranks compute
   for a slice of the frames each, :meth:`World.gather`) and broadcasts the knowledge spaces
   (:meth:`World.broadcast_module`); rank 0 alone evaluates, collects DAgger rounds and writes
-  checkpoints, logs and results while the others wait at a :meth:`World.barrier`.
+  checkpoints, logs and results while the others wait at a :meth:`World.barrier` (for up to
+  :data:`TIMEOUT`).
 * **state** — a checkpoint of an ``N``-rank run records ``N`` and every rank's torch RNG state,
   so a resumed run (started with the same ``N``) continues each rank where it was.
 
@@ -63,13 +64,20 @@ import atexit
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 import torch
 from torch import nn
 from torch.utils._pytree import tree_map
 
-__all__ = ["ONE_PROCESS", "World", "current_world", "epoch_shard"]
+__all__ = ["ONE_PROCESS", "TIMEOUT", "World", "current_world", "epoch_shard"]
+
+#: how long a rank waits in a collective: the others wait at a barrier while rank 0 evaluates
+#: every ability closed loop or collects a DAgger round (hours at the paper's scale), far past
+#: torch's default of 30 minutes; a rank that dies ends the job at once anyway (torchrun stops
+#: the others)
+TIMEOUT = timedelta(hours=12)
 
 
 @dataclass(frozen=True)
@@ -279,7 +287,7 @@ def current_world(device: torch.device | str | None = None) -> World:
     if not dist.is_initialized():
         name = "cpu" if device is None else str(device)  # a torch.device, or train.device's "auto"
         cuda = name.startswith("cuda") or (name == "auto" and torch.cuda.is_available())
-        dist.init_process_group("cpu:gloo,cuda:nccl" if cuda else "gloo")
+        dist.init_process_group("cpu:gloo,cuda:nccl" if cuda else "gloo", timeout=TIMEOUT)
         atexit.register(_leave)
     if _JOINED is not None and _JOINED != world:
         raise RuntimeError(f"the torchrun environment changed from {_JOINED} to {world} in one process")

@@ -9,8 +9,10 @@ the line before it:
   ``dell collect --config tiny`` finds them complete), through ``dell_rl.cli.main`` (the
   console script's function) in this process;
 - ``<!-- readme-test: parse ... -->``: too long to run here (default / cpu configs, 50-route
-  evaluations, user data): every ``dell`` command must parse with the CLI's own parser and
-  every ``make`` target must exist.
+  evaluations, user data, torchrun on GPUs or a cluster): every ``dell`` command must parse with
+  the CLI's own parser and every ``make`` target must exist; a ``torchrun`` line (also after
+  ``srun``) counts as the ``dell`` command it starts (``-m dell_rl.cli ARGS`` or ``--no-python
+  dell ARGS``) and must parse too.
 """
 
 import contextlib
@@ -48,14 +50,27 @@ def cli_blocks(text: str) -> list[tuple[str | None, list[list[str]], int]]:
             i += 1
             continue
         end = next(j for j in range(i + 1, len(lines)) if lines[j].startswith("```"))
-        commands = [argv for argv in (shlex.split(line, comments=True) for line in lines[i + 1:end])
-                    if argv and argv[0] in ("dell", "make")]
+        commands = [argv for argv in (_command(shlex.split(line, comments=True)) for line in lines[i + 1:end])
+                    if argv]
         if commands:
             before = next((lines[k].strip() for k in range(i - 1, -1, -1) if lines[k].strip()), "")
             marker = MARK.fullmatch(before)
             blocks.append((marker.group(1) if marker else None, commands, i + 1))
         i = end + 1
     return blocks
+
+
+def _command(argv: list[str]) -> list[str] | None:
+    """A ``dell`` or ``make`` command as written; a torchrun line as ``["torchrun", *dell ARGS]``
+    (the dell command it starts on every rank); None for any other line."""
+    if argv and argv[0] in ("dell", "make"):
+        return argv
+    if "torchrun" not in argv:
+        return None
+    for i, word in enumerate(argv[:-1]):
+        if (word, argv[i - 1]) == ("dell_rl.cli", "-m") or (word == "dell" and "--no-python" in argv[:i]):
+            return ["torchrun", *argv[i + 1:]]
+    return ["torchrun"]  # a torchrun line that starts no dell command: fails to parse below
 
 
 def _run(argv: list[str]) -> str:
@@ -98,6 +113,8 @@ def test_every_cli_block_is_marked_and_its_commands_parse():
             if argv[0] == "make":
                 assert set(argv[1:]) <= targets, f"README.md line {line}: {shlex.join(argv)}: no such target"
                 continue
+            if argv[0] == "torchrun":
+                assert argv[1:2] in (["lifelong"], ["task"]), f"README.md line {line}: torchrun runs lifelong or task"
             try:
                 parser.parse_args(argv[1:])
             except SystemExit:
