@@ -24,15 +24,15 @@ Run directory (``RUN_DIR``)::
     trajectory_anchors.npz    DeLL: the trajectory anchors after each task
 
 A run killed at any point (mid-epoch, mid-evaluation) and resumed ends with the same
-``results.json``, wall times aside.
+``results.json``, wall times aside. The run directory records what it is a run of: its
+checkpoint holds the config, the strategy and the seed (:func:`recorded_run`), so
+``dell lifelong --resume RUN_DIR`` needs nothing else.
 
 Under ``torchrun --nproc_per_node N`` every rank runs this function: all ranks train
 (:mod:`dell_rl.trainers.distributed`), rank 0 alone takes the directory lock, evaluates,
 computes the artifacts and probes, and writes the checkpoint, ``results.json`` and the report
 while the others wait; every rank returns rank 0's results. A resumed run loads the same
-checkpoint on every rank and must have the same ``N`` (refused otherwise). The run directory records what it is a run of: its
-checkpoint holds the config, the strategy and the seed (:func:`recorded_run`), so
-``dell lifelong --resume RUN_DIR`` needs nothing else.
+checkpoint on every rank and must have the same ``N`` (refused otherwise).
 """
 
 from __future__ import annotations

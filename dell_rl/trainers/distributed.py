@@ -25,12 +25,13 @@ What each piece does under ``N`` ranks (the trainer, :mod:`dell_rl.trainers.refi
   forward computes the losses and the strategy's penalty (no buffer sync before each
   forward, see below).
 * **batch norm** — no ``SyncBatchNorm``: each rank normalises its own ``batch_size / N`` frames
-  (what DDP does by default; a ``SyncBatchNorm`` all-reduce per layer per step would cost more
-  than the convolution of the ``tiny``/``default`` backbones on a CPU, and it only matters for
-  task 1: later tasks run the backbone frozen, in eval mode). The running statistics, which
-  every rank updates from its own frames, are averaged over the ranks after every epoch
-  (:meth:`World.average_batch_norm`), so evaluation, the refits and the checkpoint see the same
-  statistics on every rank (and the average describes the whole epoch, not rank 0's shard).
+  (DDP's default). ``SyncBatchNorm`` refuses CPU modules ("SyncBatchNorm layers only work with
+  GPU modules", torch 2.13), so the CPU path could not use it, and one behaviour on every
+  device keeps runs comparable; it only matters for task 1 (later tasks run the backbone
+  frozen, in eval mode). The running statistics, which every rank updates from its own
+  frames, are averaged over the ranks after every epoch (:meth:`World.average_batch_norm`), so
+  evaluation, the refits and the checkpoint see the same statistics on every rank (and the
+  average describes the whole epoch, not rank 0's shard).
 * **refits, evaluation, writes** — rank 0 fits the DPMMs (on fused features the ranks compute
   for a slice of the frames each, :meth:`World.gather`) and broadcasts the knowledge spaces
   (:meth:`World.broadcast_module`); rank 0 alone evaluates, collects DAgger rounds and writes

@@ -378,6 +378,8 @@ class LifelongTrainer:
     def _share_strategy(self) -> None:
         """Every rank takes rank 0's strategy state (an EWC Fisher, PackNet masks, an ER memory,
         an LwF teacher), so the ranks cannot drift apart through a strategy's own arithmetic."""
+        if not self.world.distributed:
+            return
         state = self.world.broadcast(self.strategy.state_dict() if self.world.main else None)
         if not self.world.main:
             self.strategy.load_state_dict(state)

@@ -65,7 +65,7 @@ def _command(argv: list[str]) -> list[str] | None:
     (the dell command it starts on every rank); None for any other line."""
     if argv and argv[0] in ("dell", "make"):
         return argv
-    if "torchrun" not in argv:
+    if argv[:1] != ["torchrun"] and argv[:2] != ["srun", "torchrun"]:
         return None
     for i, word in enumerate(argv[:-1]):
         if (word, argv[i - 1]) == ("dell_rl.cli", "-m") or (word == "dell" and "--no-python" in argv[:i]):
