@@ -6,7 +6,7 @@ with ``WORLD_SIZE``, ``RANK`` and ``LOCAL_RANK`` in their environment. :func:`cu
 reads them and, when ``WORLD_SIZE > 1``, joins the process group (``gloo`` on the CPU,
 ``cpu:gloo,cuda:nccl`` when training runs on CUDA, each rank on ``cuda:LOCAL_RANK``). Without
 them it returns the one-process :class:`World`, whose collectives do nothing: a run outside
-torchrun takes exactly the code path it took before this module existed.
+torchrun gives, bit for bit, what it gave before this module existed (the resume tests pin it).
 
 What each piece does under ``N`` ranks (the trainer, :mod:`dell_rl.trainers.refit` and
 :mod:`dell_rl.study.protocol` call them):
@@ -14,7 +14,8 @@ What each piece does under ``N`` ranks (the trainer, :mod:`dell_rl.trainers.refi
 * **batches** — :func:`epoch_shard`: every rank draws the *same* seeded permutation of the
   epoch, cut into global batches of ``train.batch_size`` frames as one process cuts it; rank
   ``r`` takes the ``r``-th slice of ``batch_size / N`` frames of each. The ranks' shards are
-  disjoint, and step ``k`` of an ``N``-rank run sees the frames of step ``k`` of a 1-rank run.
+  disjoint, and step ``k`` of an ``N``-rank run sees the frames of step ``k`` of a 1-rank run
+  (every full batch).
   The last, short global batch of ``rest`` frames is split the same way, ``rest // N`` frames
   per rank, when each rank gets at least 2 (batch norm); its last ``rest % N`` frames (all
   ``rest`` when ``rest < 2N``) are not seen in that epoch (another permutation next epoch).
