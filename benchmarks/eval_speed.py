@@ -10,7 +10,13 @@ In one run, with the same policy on the same evaluation routes and the same work
    a learned policy now).
 
 Each is timed as a whole ``evaluate`` call (pool start included) and reported as env steps/s
-(the routes' steps over the wall time); the ratio lockstep / reference is printed. The routes
+(the routes' steps over the wall time); the ratio lockstep / reference is printed.
+
+3. **split** (``--split``): the lockstep routes once more, in this process on one thread, with
+   the time in the policy step (observation batching, the batched forward, the controller)
+   apart from the rest (the env steps and resets). From it, the rate lockstep could reach if
+   the policy step cost nothing, ``workers × steps / env seconds``, over the reference: an
+   upper bound of the ratio for this model and env (it assumes perfect scaling over workers). The routes
 are the same; their step counts may differ a little, since the batched forward rounds
 differently and a marginal route can end another way, so the ratio is of rates, not of times.
 The two modes alternate ``--repeats`` times so that a change of load hits both.
@@ -65,6 +71,36 @@ def measure(policy, abilities, routes, seed, workers, envs, env_config) -> dict:
             "success_rate": result.summary["success_rate"]}
 
 
+def split(policy, abilities, routes, seed, envs, env_config) -> dict:
+    """Policy-step and env seconds of one in-process lockstep evaluation (module docstring)."""
+    from dell_rl.data.keys import ABILITIES
+    from dell_rl.evaluation.evaluate import route_jobs
+    from dell_rl.evaluation.rollout import LockstepRoutes
+
+    class Timed(LockstepRoutes):
+        policy_s = 0.0
+
+        def _act(self, slots):
+            t = time.perf_counter()
+            try:
+                return super()._act(slots)
+            finally:
+                self.policy_s += time.perf_counter() - t
+
+    runner = Timed(policy, env_config=env_config, envs=envs)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        t0 = time.perf_counter()
+        records = [r for _, r in runner.run(route_jobs(list(abilities or ABILITIES), routes, seed))]
+        wall = time.perf_counter() - t0
+    finally:
+        runner.close()
+        torch.set_num_threads(threads)
+    steps = sum(r.steps for r in records)
+    return {"env_steps": steps, "wall_s": wall, "policy_s": runner.policy_s, "env_s": wall - runner.policy_s}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", default=None, help="a run directory whose trained model drives")
@@ -76,6 +112,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--envs-per-worker", type=int, default=8)
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--split", action="store_true", help="also time the policy step apart from the env")
     p.add_argument("--json", default=None)
     args = p.parse_args()
 
@@ -105,6 +142,14 @@ def main() -> None:
         print(f"{k:10s} " + "  ".join(f"{r['env_steps_per_s']:7.1f} steps/s ({r['env_steps']} steps, "
                                         f"{r['wall_s']:.1f} s, SR {r['success_rate']:.0f} %)" for r in v))
     print(f"lockstep / reference: {out['ratio']:.2f}x")
+    if args.split:
+        sp = split(policy, abilities, args.routes, args.seed, args.envs_per_worker, {**env, "expert_labels": False})
+        bound = args.workers * sp["env_steps"] / sp["env_s"]
+        out["split"] = {**sp, "bound_env_steps_per_s": bound, "bound_ratio": bound / rate["reference"]}
+        print(f"split (1 process, 1 thread, {sp['env_steps']} steps in {sp['wall_s']:.1f} s): policy step "
+              f"{100 * sp['policy_s'] / sp['wall_s']:.0f} %, env {100 * sp['env_s'] / sp['wall_s']:.0f} %; "
+              f"with a free policy step: at most {bound:.0f} steps/s on {args.workers} workers, "
+              f"{out['split']['bound_ratio']:.2f}x the reference")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
