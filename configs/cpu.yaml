@@ -43,7 +43,7 @@ data:
     observation:
       semantic_stride: 4
 
-# train: plan losses only (aux_coef 0), 10 epochs with DAgger rounds after 2, 4, 6, 8
+# train: plan losses only (aux_coef 0), 10 epochs
 train:
   batch_size: 64
   epochs_aux: 0
@@ -62,10 +62,13 @@ train:
   refit:
     max_points: 1500
 
+# four rounds of 10K learner-driven frames (expert-labelled) after epochs 2, 4, 6, 8; with 5K,
+# run seeds 1-3, eval seed 1, 50 routes: TSign 92/86/76 -> 80/98/100, Merge 88/88/76 ->
+# 86/94/82, GiveWay 78/72/68 -> 80/82/72 (README, "Now: 10K-frame DAgger rounds")
 dagger:
   enabled: true
   rounds: 4
-  frames: 5000
+  frames: 10000
   beta: 0.0
   workers: 2
 
