@@ -72,7 +72,7 @@ class DrivingEnv(AbstractEnv):
         self.env_config = EnvConfig.from_dict(self.ability, config)
         self.obs_builder = ObservationBuilder(self.env_config.observation)
         spec = self.env_config.observation
-        self.expert = ExpertPlanner(perception=(spec.object_range, spec.max_objects))
+        self.expert = ExpertPlanner(perception=(spec.object_range, spec.max_objects), **self.env_config.expert)
         self.confounders = ConfounderSampler(self.env_config.confounders, self.env_config.observation.bev_resolution)
         self.world: World | None = None
         self.monitor: InfractionMonitor | None = None

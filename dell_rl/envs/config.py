@@ -11,7 +11,7 @@ Example:
     >>> EnvConfig.from_dict("Merge", {"polcy_frequency": 5})
     Traceback (most recent call last):
     ...
-    ValueError: unknown env config key 'polcy_frequency'; valid keys: policy_frequency, simulation_frequency, observation, confounders, reference_observation, expert_labels, scenario
+    ValueError: unknown env config key 'polcy_frequency'; valid keys: policy_frequency, simulation_frequency, observation, confounders, reference_observation, expert_labels, scenario, expert
 """
 
 from __future__ import annotations
@@ -68,6 +68,9 @@ class EnvConfig:
             group) into the observation. Closed-loop evaluation of a learned policy, which
             never sees them, turns this off: the expert is about a third of a step's cost.
         scenario: the ability's own knobs (see its scenario module).
+        expert: scalar settings of the env's :class:`~dell_rl.expert.ExpertPlanner` (e.g.
+            ``{"line_setback": 2.0}``); its defaults where absent. They change the labels, so a
+            storage collected with them has another config hash.
     """
 
     policy_frequency: int = 10
@@ -77,6 +80,7 @@ class EnvConfig:
     reference_observation: bool = False
     expert_labels: bool = True
     scenario: Any = None
+    expert: dict = field(default_factory=dict)
 
     @classmethod
     def from_dict(cls, ability: str, data: dict | None) -> EnvConfig:
@@ -92,6 +96,8 @@ class EnvConfig:
             elif key == "confounders":
                 _check_keys("env config confounders", value, Confounders)
                 kw[key] = Confounders(**value)
+            elif key == "expert":
+                kw[key] = _expert_settings(value)
             elif key != "scenario":
                 kw[key] = value
         scenario_cls = scenario_config_class(ability)
@@ -124,6 +130,22 @@ class EnvConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _expert_settings(value: Any) -> dict:
+    """The ``expert`` section: names of the planner's scalar settings and numbers."""
+    from dell_rl.expert import ExpertPlanner
+
+    scalar = {f.name for f in dataclasses.fields(ExpertPlanner) if f.type in ("float", float)}
+    if not isinstance(value, dict):
+        raise ValueError(f"env config expert must be a mapping of planner settings; got {value!r}")
+    unknown = sorted(set(value) - scalar)
+    if unknown:
+        raise ValueError(f"unknown env config expert setting(s) {unknown}; valid: {', '.join(sorted(scalar))}")
+    for k, v in value.items():
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            raise ValueError(f"env config expert.{k} must be a number; got {v!r}")
+    return {k: float(v) for k, v in value.items()}
 
 
 def _check_keys(what: str, data: Any, cls) -> None:

@@ -49,7 +49,7 @@ import numpy as np
 from dell_rl.control import ACCELERATION_RANGE, WaypointController
 from dell_rl.data.keys import NUM_WAYPOINTS, WAYPOINT_SPACING
 from dell_rl.world.agents import IDM, idm_acceleration, idm_travel_times
-from dell_rl.world.regulations import STOP_SIGN, YELLOW
+from dell_rl.world.regulations import STOP_SIGN, STOP_ZONE, YELLOW
 from dell_rl.world.world import LANE_CAPTURE, EgoPath, World
 
 ARC = WAYPOINT_SPACING * np.arange(1, NUM_WAYPOINTS + 1)
@@ -145,6 +145,10 @@ class ExpertPlanner:
         keep_right_bias: advantage credited to the preferred lane.
         pass_margin: seconds of margin between the end of a pass and the oncoming traffic.
         cross_margin: seconds between the ego's and a priority vehicle's use of a conflict.
+        line_setback: metres short of a stop-sign or traffic-light line (beyond
+            ``stop_margin``) where the ego stands, inside the 6 m stop zone where a stop counts:
+            room for a learner that brakes a little late to still stand before the line (env
+            config ``expert: {line_setback: 2.0}``; 0 by default).
         perception: ``(radius m, count)``: plan with only the ``count`` agents nearest to the
             ego within ``radius`` (None: every agent of the world).
     """
@@ -163,6 +167,7 @@ class ExpertPlanner:
     occupancy_slack: float = 0.5  # s added to the ego's predicted time to clear a conflict
     junction_speed: float = 8.0
     stop_margin: float = 1.0
+    line_setback: float = 0.0
     overlap: float = 2.3  # m of lateral offset below which the ego still blocks a lane
     obstacle_gap: float = 6.0  # m left before a standing obstacle, room to steer around it
     stop_onset: float = 0.8
@@ -175,6 +180,11 @@ class ExpertPlanner:
     def __post_init__(self) -> None:
         if self.controller is None:
             self.controller = WaypointController()
+        if not 0.0 <= self.line_setback + self.stop_margin < STOP_ZONE:
+            raise ValueError(
+                f"ExpertPlanner: line_setback + stop_margin ({self.line_setback} + {self.stop_margin} m) must lie "
+                f"in [0, {STOP_ZONE}) m, the stop zone before a stop-sign line where a stop counts"
+            )
         self._route_stop_cache = None
         self._visible = None  # (world, mask): the agents perceived in the state being planned
 
@@ -270,7 +280,7 @@ class ExpertPlanner:
             gap = line.s - front_route
             if line.kind != STOP_SIGN and line.state(world.time) == YELLOW and ego.speed**2 / (2 * 4.0) > gap - 0.5:
                 continue  # too close to stop for a yellow: go through
-            stops.append((line.s, self.stop_onset))
+            stops.append((line.s - self.line_setback, self.stop_onset))
         for gw in world.give_ways:
             if front_route < gw.s_line + 0.5:
                 if not self._clear_to_go(world, gw):

@@ -11,6 +11,7 @@ from dell_rl.control import ACCELERATION_RANGE, STEERING_RANGE
 from dell_rl.data import keys
 from dell_rl.envs import env_id
 from dell_rl.expert import ExpertPlan, ExpertPlanner
+from dell_rl.world.regulations import STOP_SIGN, STOP_ZONE
 
 SEEDS = (0, 1, 2)
 
@@ -238,3 +239,41 @@ def test_a_standing_ego_creeps_to_a_wait_point_ahead():
     assert planner._stop_at(0.0, 8.0, onset=0.0) == np.inf  # free: the IDM moves it off
     assert planner._stop_at(3.0, 8.0, onset=0.0) < 0.0  # moving: brakes to stop at the point
     assert planner._stop_at(0.0, planner.stop_margin - 0.1, onset=0.0) < 0.0  # at it: stays
+
+
+def _stop_sign_stands(env_config, seeds=range(4)):
+    """Distance (m) from the ego's front to each stop-sign line where the expert's stop counted."""
+    env = gym.make(env_id("TSign"), config=env_config)
+    stands = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        world = env.unwrapped.world
+        for _ in range(2000):
+            served = set(world.served_stops)
+            obs, _, terminated, truncated, info = env.step(obs["expert"]["action"])
+            front = world.route_s + world.ego.LENGTH / 2.0
+            stands += [ln.s - front for ln in world.stop_lines
+                       if ln.kind == STOP_SIGN and ln.index in world.served_stops - served]
+            if terminated or truncated:
+                break
+        assert info["success"], info
+    assert stands, "no stop-sign route among the TSign seeds"
+    return stands
+
+
+def test_line_setback_stands_the_expert_further_short_of_a_stop_sign_line():
+    """By default the expert stands ``stop_margin`` (1 m) before a stop-sign line; the env
+    config ``expert: {line_setback: 2.0}`` makes it 3 m, still inside the 6 m zone where the
+    stop counts (room for a learner that brakes a little late: on TSign it crossed at 1.5 m/s
+    where the expert stood 1 m short). Settings the planner has not, or beyond the zone, are
+    refused."""
+    plain = _stop_sign_stands({})
+    assert 0.5 <= min(plain) and max(plain) <= 1.5
+    back = _stop_sign_stands({"expert": {"line_setback": 2.0}})
+    assert 2.5 <= min(back) and max(back) <= 3.5
+    with pytest.raises(ValueError, match="stop zone"):
+        ExpertPlanner(line_setback=STOP_ZONE)
+    with pytest.raises(ValueError, match="unknown env config expert setting"):
+        gym.make(env_id("TSign"), config={"expert": {"line_sidestep": 2.0}})
+    with pytest.raises(ValueError, match="must be a number"):
+        gym.make(env_id("TSign"), config={"expert": {"line_setback": "far"}})
