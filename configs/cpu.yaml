@@ -42,6 +42,12 @@ data:
   env:
     observation:
       semantic_stride: 4
+    # the expert stands 3 m short of stop-sign / traffic-light lines (1 m by default), inside
+    # the 6 m zone where a stop counts: TSign run seeds 1-3, eval seed 1, 50 routes: 80 / 98 /
+    # 100 % without, 96 / 100 / 96 with (stop-sign failures 8 / 0 / 0 -> 1 / 0 / 0). Only TSign
+    # has such lines: the other abilities' labels are the same bit for bit
+    expert:
+      line_setback: 2.0
 
 # train: plan losses only (aux_coef 0), 10 epochs
 train:

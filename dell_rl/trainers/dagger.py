@@ -13,8 +13,10 @@ the current weights, so the workers always drive the policy as it is now. Routes
 block of training routes that no expert collection of the same data seed uses
 (:data:`DAGGER_ROUTE_BLOCK` + run seed), disjoint from every evaluation route.
 
-Joint training runs every round on each of its abilities, ``frames`` frames each, and trains
-on the aggregates of all of them (:meth:`DaggerRounds.aggregate_parts`).
+A round of an ability collects ``frames`` frames, or ``ability_frames[ability]`` where that
+names it (:meth:`DaggerConfig.frames_for`). Joint training runs every round on each of its
+abilities, that many frames each, and trains on the aggregates of all of them
+(:meth:`DaggerRounds.aggregate_parts`).
 
 Schedule: with ``rounds = R`` and ``E`` main-stage epochs, round ``r`` runs after epoch
 ``floor((r + 1) · E / (R + 1))`` (so every round's frames are trained on); ``R <= E - 1``.
@@ -32,6 +34,9 @@ Example:
     [1, 2]
     >>> [round(DaggerConfig(beta=0.5, beta_decay=0.5).beta_of(r), 3) for r in range(3)]
     [0.5, 0.25, 0.125]
+    >>> cfg = DaggerConfig(frames=10000, ability_frames={"GiveWay": 20000})
+    >>> cfg.frames_for("GiveWay"), cfg.frames_for("Merge")
+    (20000, 10000)
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ import copy
 import logging
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +54,7 @@ import torch
 from dell_rl.collectors.collect import ROUTES_PER_SEED
 from dell_rl.collectors.dagger import collect_dagger
 from dell_rl.collectors.env_factory import config_hash
+from dell_rl.data.keys import ABILITIES
 from dell_rl.data.sections import section_from_dict, section_to_dict
 from dell_rl.data.storage import TaskStorage
 from dell_rl.data.stream import ConcatFrames
@@ -70,6 +76,8 @@ class DaggerConfig:
         enabled: run DAgger rounds (``dell lifelong --dagger`` turns it on).
         rounds: rounds per task (<= main-stage epochs − 1).
         frames: expert-labelled frames per round.
+        ability_frames: frames per round of the abilities it names (ability -> frames), in place
+            of ``frames``.
         beta: β of the first round (probability that the expert drives).
         beta_decay: β of round r = ``beta · beta_decay**r``.
         per: mix per ``"step"`` or per ``"episode"``.
@@ -80,6 +88,7 @@ class DaggerConfig:
     enabled: bool = False
     rounds: int = 2
     frames: int = 400
+    ability_frames: Mapping[str, int] = field(default_factory=dict)
     beta: float = 0.5
     beta_decay: float = 0.5
     per: str = "step"
@@ -89,10 +98,21 @@ class DaggerConfig:
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.frames < 1 or self.workers < 1 or self.steps_per_batch < 1:
             raise ValueError("dagger.rounds, frames, workers and steps_per_batch must be >= 1")
+        if not isinstance(self.ability_frames, Mapping):
+            raise ValueError(f"dagger.ability_frames must map abilities to frames, got {self.ability_frames!r}")
+        for ability, n in self.ability_frames.items():
+            if ability not in ABILITIES:
+                raise ValueError(f"dagger.ability_frames names {ability!r}; abilities: {', '.join(ABILITIES)}")
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                raise ValueError(f"dagger.ability_frames.{ability} must be an int >= 1, got {n!r}")
         if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
             raise ValueError("dagger.beta and dagger.beta_decay must lie in [0, 1]")
         if self.per not in ("step", "episode"):
             raise ValueError(f"dagger.per must be 'step' or 'episode', got {self.per!r}")
+
+    def frames_for(self, ability: str) -> int:
+        """Frames per round of ``ability``."""
+        return int(self.ability_frames.get(ability, self.frames))
 
     def beta_of(self, round_index: int) -> float:
         return self.beta * self.beta_decay ** int(round_index)
@@ -140,7 +160,7 @@ class DaggerRounds:
         path = self.root / ability
         if (path / "meta.json").exists():
             return TaskStorage.open(path)
-        capacity = self.cfg.rounds * self.cfg.frames + 4096
+        capacity = self.cfg.rounds * self.cfg.frames_for(ability) + 4096
         st = TaskStorage.create(path, ability, capacity, env_config=self.env_config,
                                 config_hash=config_hash(self.env_config), target_frames=0)
         block = DAGGER_ROUTE_BLOCK + self.seed % DAGGER_ROUTE_BLOCK
@@ -173,7 +193,7 @@ class DaggerRounds:
         t0 = time.perf_counter()
         threads = torch.get_num_threads()
         try:
-            st = collect_dagger(learner, ability, self.cfg.frames, self.root, beta, per=self.cfg.per,
+            st = collect_dagger(learner, ability, self.cfg.frames_for(ability), self.root, beta, per=self.cfg.per,
                                 workers=self.cfg.workers, seed=self.seed, env_config=self.env_config,
                                 progress=progress, steps_per_batch=self.cfg.steps_per_batch)
         finally:

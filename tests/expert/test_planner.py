@@ -241,6 +241,29 @@ def test_a_standing_ego_creeps_to_a_wait_point_ahead():
     assert planner._stop_at(0.0, planner.stop_margin - 0.1, onset=0.0) < 0.0  # at it: stays
 
 
+@pytest.mark.parametrize("ability", ["EmgBrake", "Merge", "Overtake", "GiveWay"])
+def test_line_setback_leaves_the_abilities_without_stop_lines_alone(ability):
+    """Only TSign has stop-sign and traffic-light lines, so a config with the setback labels
+    every other ability exactly as one without it (the cpu config's storages of those abilities
+    stay valid): the same expert labels, step for step."""
+    runs = []
+    for env_config in ({}, {"expert": {"line_setback": 2.0}}):
+        env = gym.make(env_id(ability), config=env_config)
+        obs, _ = env.reset(seed=3)
+        labels = []
+        for _ in range(80):
+            labels.append((obs["expert"]["waypoints"].copy(), float(obs["expert"]["target_speed"])))
+            obs, _, terminated, truncated, _ = env.step(obs["expert"]["action"])
+            if terminated or truncated:
+                break
+        runs.append(labels)
+    plain, back = runs
+    assert len(plain) == len(back)
+    for (wp_a, v_a), (wp_b, v_b) in zip(plain, back, strict=True):
+        np.testing.assert_array_equal(wp_a, wp_b)
+        assert v_a == v_b
+
+
 def _stop_sign_stands(env_config, seeds=range(4)):
     """Distance (m) from the ego's front to each stop-sign line where the expert's stop counted."""
     env = gym.make(env_id("TSign"), config=env_config)

@@ -53,21 +53,23 @@ def test_trainer_trains_on_the_aggregate(tiny_config, tmp_path):
 
 def test_joint_training_runs_each_round_on_every_ability(tiny_config, tmp_path):
     """Joint training with DAgger: every round drives each ability's training routes
-    (``frames`` each), and the epochs after it train on all the aggregates at once."""
+    (``frames`` each, ``ability_frames`` where it names the ability), and the epochs after it
+    train on all the aggregates at once."""
     from dell_rl.data.stream import ConcatFrames
     from dell_rl.lifelong import make_strategy
 
     cfg = load_config(tiny_config)
     torch.manual_seed(0)
     model = make_model(ModelConfig.from_size("tiny", architecture="baseline"), cfg.data.observation)
-    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=40), tmp_path / "dagger", cfg.data.env)
+    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=40, ability_frames={"EmgBrake": 300}),
+                          tmp_path / "dagger", cfg.data.env)
     parts = {a: TaskStorage.open(cfg.data_dir / a) for a in ("Merge", "EmgBrake")}
     trainer = LifelongTrainer(model, make_strategy("joint"), dataclasses.replace(cfg.train, epochs=2),
                               dagger=rounds, progress=False)
     stats = trainer.train_task(0, "joint", ConcatFrames(list(parts.values())), [], parts=parts)
     added = {a: len(TaskStorage.open(tmp_path / "dagger" / a)) for a in parts}
     assert [r["ability"] for r in rounds.records] == ["Merge", "EmgBrake"]
-    assert min(added.values()) >= 40 and rounds.frames == sum(added.values())
+    assert 40 <= added["Merge"] < 300 <= added["EmgBrake"] and rounds.frames == sum(added.values())
     expert = sum(len(p) for p in parts.values())
     assert stats["task_frames"] == expert + sum(added.values())
     assert stats["frames_seen"] == 2 * expert + expert + sum(added.values())
