@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import pytest
 import torch
 
 from dell_rl.data import keys
@@ -11,6 +12,20 @@ from dell_rl.modules import DrivingPolicy, ModelConfig, make_model
 from dell_rl.study.config import load_config
 from dell_rl.trainers import LifelongTrainer
 from dell_rl.trainers.dagger import DaggerConfig, DaggerRounds
+
+
+@pytest.mark.parametrize("value, message", [
+    ({"Giveway": 20000}, "names 'Giveway'; abilities: EmgBrake"),
+    ({"GiveWay": 0}, "ability_frames.GiveWay must be an int >= 1"),
+    ({"GiveWay": 2.5}, "ability_frames.GiveWay must be an int >= 1"),
+    ([20000], "must map abilities to frames"),
+])
+def test_ability_frames_refuses_what_it_cannot_use(value, message):
+    """A misspelt ability or a count that is not a positive int is named in the error, not
+    silently ignored (a misspelt name would otherwise fall back to ``frames``)."""
+    with pytest.raises(ValueError, match=message):
+        DaggerConfig.from_dict({"frames": 10000, "ability_frames": value})
+    assert DaggerConfig.from_dict({"ability_frames": {"GiveWay": 7}}).frames_for("GiveWay") == 7
 
 
 def test_a_round_labels_the_learners_states(tiny_config, tmp_path):
