@@ -57,7 +57,7 @@ class WaypointController:
             acc = -max(2.0, 4.0 * speed)  # hold the standstill firmly
         else:
             acc = self.speed_gain * (target_speed - speed)
-        return float(np.clip(acc, *ACCELERATION_RANGE))
+        return float(min(max(acc, ACCELERATION_RANGE[0]), ACCELERATION_RANGE[1]))
 
     def steering(self, waypoints, speed: float) -> float:
         pts = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
@@ -66,9 +66,9 @@ class WaypointController:
             return 0.0
         dist2 = float(target @ target)
         curvature = 2.0 * target[1] / dist2
-        sin_beta = np.clip(curvature * WHEELBASE / 2.0, -0.999, 0.999)
+        sin_beta = min(max(curvature * WHEELBASE / 2.0, -0.999), 0.999)
         steer = np.arctan(2.0 * np.tan(np.arcsin(sin_beta)))
-        return float(np.clip(steer, *STEERING_RANGE))
+        return float(min(max(steer, STEERING_RANGE[0]), STEERING_RANGE[1]))
 
     def _lookahead_point(self, pts: np.ndarray, speed: float) -> np.ndarray | None:
         """The point at the look-ahead distance along the polyline origin → waypoints.
@@ -82,7 +82,7 @@ class WaypointController:
         total = float(seg_len.sum())
         if np.linalg.norm(pts, axis=1).max() < 0.5:
             return None
-        lookahead = float(np.clip(self.lookahead_time * speed, self.min_lookahead, self.max_lookahead))
+        lookahead = float(min(max(self.lookahead_time * speed, self.min_lookahead), self.max_lookahead))
         if total >= lookahead:
             cum = np.concatenate([[0.0], np.cumsum(seg_len)])
             i = int(np.searchsorted(cum, lookahead, side="right") - 1)

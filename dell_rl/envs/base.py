@@ -130,7 +130,7 @@ class DrivingEnv(AbstractEnv):
             raise ValueError(f"action must be [acceleration, steering]; got shape {np.shape(action)}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite; got {a.tolist()}")
-        a = np.clip(a, ACTION_LOW, ACTION_HIGH)
+        a = np.minimum(np.maximum(a, ACTION_LOW), ACTION_HIGH)
         world, monitor = self.world, self.monitor
         s_before = world.max_route_s
         infractions: list[str] = []

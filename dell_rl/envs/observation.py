@@ -57,7 +57,8 @@ class StaticRaster:
 
     def _index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ij = np.floor((xy - self.origin) / _WORLD_RES).astype(np.int64)
-        return np.clip(ij[..., 0], 0, self.shape[0] - 1), np.clip(ij[..., 1], 0, self.shape[1] - 1)
+        return (np.minimum(np.maximum(ij[..., 0], 0), self.shape[0] - 1),
+                np.minimum(np.maximum(ij[..., 1], 0), self.shape[1] - 1))
 
     def _strip(self, path: Path, layer: int, width: float, value) -> None:
         s = np.arange(0.0, path.length, _WORLD_RES / 2.0)[:, None]
@@ -78,7 +79,8 @@ class StaticRaster:
     def sample(self, xy: np.ndarray) -> np.ndarray:
         """Layer values at world points ``xy[..., 2]`` → ``[4, ...]``."""
         i, j = self._index(xy)
-        return self.layers[:, i, j]
+        # a flat take gathers the same values ~3x faster than layers[:, i, j]
+        return self.layers.reshape(len(self.LAYERS), -1).take(i * self.shape[1] + j, axis=1)
 
 
 class ObservationBuilder:
@@ -106,7 +108,10 @@ class ObservationBuilder:
         ego = world.ego
         d = np.asarray(xy, dtype=np.float64) - ego.position
         c, s = np.cos(ego.heading), np.sin(ego.heading)
-        return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+        out = np.empty(d.shape[:-1] + (2,))
+        out[..., 0] = c * d[..., 0] + s * d[..., 1]
+        out[..., 1] = -s * d[..., 0] + c * d[..., 1]
+        return out
 
     def _to_world(self, world: World, local: np.ndarray) -> np.ndarray:
         ego = world.ego
@@ -259,7 +264,7 @@ class ObservationBuilder:
         times.sort()
         times += [(keys.YIELD_ETA_CLIP, keys.YIELD_ETA_CLIP)] * 2
         (eta, clear), (next_eta, _) = ((min(a, keys.YIELD_ETA_CLIP), min(b, keys.YIELD_ETA_CLIP)) for a, b in times[:2])
-        return {"yield_dist": float(np.clip(min(ahead, default=_CLIP), 0.0, _CLIP)),
+        return {"yield_dist": float(min(max(min(ahead, default=_CLIP), 0.0), _CLIP)),
                 "yield_eta": float(eta), "yield_clear": float(clear), "yield_next_eta": float(next_eta)}
 
     def _by_lane(self, world: World, perceived: list[int]) -> dict[str, float]:
@@ -305,7 +310,7 @@ class ObservationBuilder:
                 continue
             if mask.any():
                 k = int(np.where(mask, np.abs(rel), np.inf).argmin())
-                out[f"{prefix}{where}_gap"] = float(np.clip(gap[k], 0.0, _CLIP))
+                out[f"{prefix}{where}_gap"] = float(min(max(gap[k], 0.0), _CLIP))
                 out[f"{prefix}{where}_speed"] = float(along[k])
             else:
                 out[f"{prefix}{where}_gap"] = _CLIP

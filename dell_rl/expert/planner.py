@@ -317,7 +317,7 @@ class ExpertPlanner:
                 acc = min(acc, idm_acceleration(self.idm, v, desired, gap, v_lead))
         for s_stop, onset in self._stops(world, lane):
             acc = min(acc, self._stop_at(v, s_stop - lane.s_ego - world.ego.LENGTH / 2.0, onset))
-        return float(np.clip(acc, *ACCELERATION_RANGE))
+        return float(min(max(acc, ACCELERATION_RANGE[0]), ACCELERATION_RANGE[1]))
 
     def _stop_at(self, v: float, gap: float, onset: float | None = None) -> float:
         """Stopping law for a standing target ``gap`` metres ahead (front bumper to stop point).
@@ -465,7 +465,7 @@ class ExpertPlanner:
                 if s_front - s_rear < need:
                     continue
                 # a spot just far enough behind the front car and ahead of the rear car
-                spot = np.clip(lane.s_ego, s_rear + need / 2.0, s_front - need / 2.0)
+                spot = min(max(lane.s_ego, s_rear + need / 2.0), s_front - need / 2.0)
                 d = spot - lane.s_ego
                 rel = desired - v_gap if d > 0 else 5.0
                 if rel < 0.5:
@@ -475,8 +475,8 @@ class ExpertPlanner:
                     continue
                 if t < best_t:
                     # close in on the spot at up to 8 m/s relative, then ride at the gap's speed
-                    v_star = min(desired, v_gap + float(np.clip(0.5 * d, -5.0, 8.0)))
-                    acc = float(np.clip(v_star - v, -self.idm.b_comf, self.idm.a_max))
+                    v_star = min(desired, v_gap + float(min(max(0.5 * d, -5.0), 8.0)))
+                    acc = float(min(max(v_star - v, -self.idm.b_comf), self.idm.a_max))
                     best_t, best_acc = t, acc
         return np.inf if best_acc is None else best_acc
 

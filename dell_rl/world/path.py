@@ -66,6 +66,7 @@ class Path:
         self._heading_list = self.seg_heading.tolist()
         self._limit_s_list = self._limit_s.tolist()
         self._limit_v_list = self._limit_v.tolist()
+        self._lane_starts_list = [] if self.lane_starts is None else np.asarray(self.lane_starts).tolist()
 
     # --- construction ------------------------------------------------------------------------
     @classmethod
@@ -104,8 +105,8 @@ class Path:
 
     # --- queries -----------------------------------------------------------------------------
     def _locate(self, s):
-        s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
-        i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.seg_len) - 1)
+        s = np.minimum(np.maximum(np.asarray(s, dtype=np.float64), 0.0), self.length)
+        i = np.minimum(np.maximum(np.searchsorted(self.s, s, side="right") - 1, 0), len(self.seg_len) - 1)
         return i, s - self.s[i]
 
     def _segment(self, s: float) -> int:
@@ -122,7 +123,7 @@ class Path:
             ds = s - self._s_list[i]
             return np.array([px + dx * ds - dy * lat, py + dy * ds + dx * lat])
         s_arr = np.asarray(s, dtype=np.float64)
-        i = np.clip(np.searchsorted(self.s, s_arr, side="right") - 1, 0, len(self.seg_len) - 1)
+        i = np.minimum(np.maximum(np.searchsorted(self.s, s_arr, side="right") - 1, 0), len(self.seg_len) - 1)
         ds = s_arr - self.s[i]
         d = self.seg_dir[i]
         normal = np.stack([-d[..., 1], d[..., 0]], axis=-1)
@@ -138,7 +139,7 @@ class Path:
     def speed_limit(self, s) -> np.ndarray:
         if isinstance(s, (float, int)):
             return self._limit_v_list[max(bisect_right(self._limit_s_list, s) - 1, 0)]
-        j = np.clip(np.searchsorted(self._limit_s, np.asarray(s), side="right") - 1, 0, None)
+        j = np.maximum(np.searchsorted(self._limit_s, np.asarray(s), side="right") - 1, 0)
         return self._limit_v[j]
 
     def next_speed_limit(self, s: float) -> tuple[float, float]:
@@ -151,7 +152,7 @@ class Path:
     def lane_index_at(self, s: float):
         if not self.lane_indices:
             return None
-        j = int(np.clip(np.searchsorted(self.lane_starts, s, side="right") - 1, 0, len(self.lane_indices) - 1))
+        j = min(max(bisect_right(self._lane_starts_list, s) - 1, 0), len(self.lane_indices) - 1)
         return self.lane_indices[j]
 
     def project(self, xy: np.ndarray, s_hint=None, window: float | None = None):
@@ -163,7 +164,7 @@ class Path:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         rel = xy[:, None, :] - self.points[None, :-1, :]
         t = np.einsum("nmk,mk->nm", rel, self.seg_dir)
-        t_c = np.clip(t, 0.0, self.seg_len[None, :])
+        t_c = np.minimum(np.maximum(t, 0.0), self.seg_len)
         # extend the two end segments so points beyond the ends project linearly
         if len(self.seg_len) == 1:
             t_c[:, 0] = t[:, 0]

@@ -42,12 +42,12 @@ class EgoVehicle(Vehicle):
     MAX_SPEED = 40.0
 
     def step(self, dt: float) -> None:
-        self.action["acceleration"] = float(np.clip(self.action["acceleration"], *ACCELERATION_RANGE))
-        self.action["steering"] = float(np.clip(self.action["steering"], *STEERING_RANGE))
+        self.action["acceleration"] = float(min(max(self.action["acceleration"], ACCELERATION_RANGE[0]), ACCELERATION_RANGE[1]))
+        self.action["steering"] = float(min(max(self.action["steering"], STEERING_RANGE[0]), STEERING_RANGE[1]))
         if self.speed + self.action["acceleration"] * dt < 0.0:
             self.action["acceleration"] = -self.speed / dt
         super().step(dt)
-        self.speed = float(np.clip(self.speed, 0.0, self.MAX_SPEED))
+        self.speed = float(min(max(self.speed, 0.0), self.MAX_SPEED))
 
 
 @dataclass
@@ -229,18 +229,24 @@ class World:
             on &= (along > -0.5) | (np.abs(lat_all) < ONCOMING_CAPTURE)
             with np.errstate(divide="ignore", invalid="ignore"):
                 t_clear = np.where(np.abs(v_lat) > 0.3, (np.sign(v_lat) * LANE_CAPTURE - lat_all) / v_lat, np.inf)
-            for i in members:
+            # one row per member: what lies ahead of it on its path ([member, ego + agents])
+            rows = np.arange(len(members))
+            s_m = np.array([[self.agents[i].s] for i in members], dtype=np.float64)
+            ahead = on & (s_all > s_m)
+            ahead[rows, np.array(members) + 1] = False  # not itself
+            ahead &= s_all - s_m < 120.0
+            length_m = np.array([[self.agents[i].LENGTH] for i in members], dtype=np.float64)
+            speed_m = np.array([[max(self.agents[i].speed, 0.1)] for i in members], dtype=np.float64)
+            t_arrive = (s_all - s_m - (length + length_m) / 2.0) / speed_m
+            ahead &= ~crossing | (t_clear > t_arrive - CROSSING_SLACK)
+            nearest = np.where(ahead, s_all, np.inf).argmin(axis=1)
+            has_leader = ahead.any(axis=1)
+            for r, i in enumerate(members):
                 agent = self.agents[i]
-                j = i + 1  # index in the [ego] + agents arrays
-                ahead = on & (s_all > agent.s)
-                ahead[j] = False
-                ahead &= s_all - agent.s < 120.0
-                t_arrive = (s_all - agent.s - (length + agent.LENGTH) / 2.0) / max(agent.speed, 0.1)
-                ahead &= ~crossing | (t_clear > t_arrive - CROSSING_SLACK)
                 acc = self._agent_free_acc(agent)
                 agent.leader_is_ego = False
-                if ahead.any():
-                    k = int(np.where(ahead, s_all, np.inf).argmin())
+                if has_leader[r]:
+                    k = int(nearest[r])
                     gap = s_all[k] - agent.s - (length[k] + agent.LENGTH) / 2.0
                     lead_acc = idm_acceleration(agent.idm, agent.speed, self._desired(agent), gap, max(along[k], 0.0) if k else along[k])
                     if lead_acc < acc:
