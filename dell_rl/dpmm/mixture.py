@@ -476,6 +476,28 @@ class DPMM:
         st.frozen = st.frozen + stats
         return self
 
+    def restart(self) -> DPMM:
+        """Drop the fit so far (feature map, prior, components) before any task has ended.
+
+        The next :meth:`fit` sets everything up from its own data, as the first fit did; ids
+        continue after the ones given so far (a restarted component is a new component) and
+        the random stream goes on. For data whose distribution moves while the first task
+        trains (fused features of a network being trained): the map and the prior then come
+        from the last data rather than the first.
+
+        Raises:
+            RuntimeError: a task has ended (its frozen statistics live in the current map).
+        """
+        if self._task_index > 0:
+            raise RuntimeError(
+                f"DPMM.restart after {self._task_index} finished task(s) would drop their frozen "
+                "statistics; restart only within the first task"
+            )
+        self._fmap = None
+        self._prior = None
+        self._fit = FitState(next_id=self._fit.next_id)
+        return self
+
     def end_task(self) -> DPMM:
         """Fold the current task's memo into the frozen past memo (no data is kept)."""
         st = self._fit

@@ -121,6 +121,11 @@ class ModelConfig:
         dpmm_feature_projection_dim: PCA dimension the feature space's DPMM clusters in
             (``None``: the full ``11·D`` space, where a diagonal DPMM tends to collapse to one
             cluster; see ``notes/dpmm.md``).
+        dpmm_feature_restart_first_task: every FKS refit of the first task starts its DPMM
+            afresh, so the PCA map, scaling and prior it keeps for later tasks come from the
+            fused features of the network trained so far (at the task's last refit: the trained
+            scene decoder), not from the first refit's, when the decoder is still at its random
+            initialisation (issue 21's deviation 1). Off by default (today's code).
         size: the preset the values started from (informative; ``from_dict`` applies it first).
     """
 
@@ -162,6 +167,7 @@ class ModelConfig:
     dpmm_n_laps: int = 10
     dpmm_merge_frozen: bool = True
     dpmm_feature_projection_dim: int | None = 32
+    dpmm_feature_restart_first_task: bool = False
     size: str = "default"
 
     def __post_init__(self) -> None:

@@ -72,11 +72,14 @@ class KnowledgeSpace(nn.Module):
         seed: seed of the DPMM.
         dpmm_kwargs: more keyword arguments of :class:`dell_rl.dpmm.DPMM` (e.g.
             ``projection_dim``, ``prior_variance``).
+        restart_first_task: while no task has ended, every :meth:`refit` restarts the DPMM
+            (:meth:`dell_rl.dpmm.DPMM.restart`), so its feature map, scaling and prior come
+            from that refit's data instead of the first refit's.
     """
 
     def __init__(
         self, dim: int, max_anchors: int, *, gamma0: float = 5.0, n_laps: int = 10, seed: int = 0,
-        dpmm_kwargs: Mapping[str, Any] | None = None,
+        dpmm_kwargs: Mapping[str, Any] | None = None, restart_first_task: bool = False,
     ) -> None:
         super().__init__()
         if dim < 1 or max_anchors < 1:
@@ -87,6 +90,7 @@ class KnowledgeSpace(nn.Module):
         self.n_laps = int(n_laps)
         self.seed = int(seed)
         self.dpmm_kwargs = dict(dpmm_kwargs or {})
+        self.restart_first_task = bool(restart_first_task)
         self.register_buffer("ids", torch.full((max_anchors,), -1, dtype=torch.int64))
         self.register_buffer("means", torch.zeros(max_anchors, dim))
         self.register_buffer("variances", torch.ones(max_anchors, dim))
@@ -217,7 +221,8 @@ class KnowledgeSpace(nn.Module):
         """Fit the DPMM to ``x`` (``[N, dim]`` or shapes flattening to it) and load its anchors.
 
         The first call creates the DPMM; later calls continue it (the current task's data
-        replace the task's memo; finished tasks stay, see :meth:`end_task`).
+        replace the task's memo; finished tasks stay, see :meth:`end_task`), or, with
+        ``restart_first_task`` and no task ended yet, restart it.
         Returns the number of active anchors.
         """
         x = self._flatten(x, "refit data").detach()
@@ -225,6 +230,8 @@ class KnowledgeSpace(nn.Module):
             raise ValueError(f"{type(self).__name__}.refit needs at least 2 points, got {x.shape[0]}")
         if self.dpmm is None:
             self.dpmm = self._make_dpmm(x.device)
+        elif self.restart_first_task and self.dpmm.task_index == 0:
+            self.dpmm.restart()
         self.dpmm.fit(x, n_laps=self.n_laps if n_laps is None else int(n_laps))
         return self.load_components()
 
@@ -312,7 +319,8 @@ class KnowledgeSpace(nn.Module):
                                       unexpected, errors)
 
     def extra_repr(self) -> str:
-        return f"dim={self.dim}, max_anchors={self.max_anchors}, active={self.num_active}"
+        restart = ", restart_first_task=True" if self.restart_first_task else ""
+        return f"dim={self.dim}, max_anchors={self.max_anchors}, active={self.num_active}{restart}"
 
 
 class FeatureKnowledgeSpace(KnowledgeSpace):

@@ -265,6 +265,7 @@ class DeLLModel(BaselineModel):
             n_laps=cfg.dpmm_n_laps,
             dpmm_kwargs={"projection_dim": cfg.dpmm_feature_projection_dim,
                          "merge_frozen": cfg.dpmm_merge_frozen},
+            restart_first_task=cfg.dpmm_feature_restart_first_task,
         )
         self.trajectory_space = TrajectoryKnowledgeSpace(
             cfg.trajectory_anchors_max, gamma0=cfg.dpmm_gamma0, n_laps=cfg.dpmm_n_laps,

@@ -406,3 +406,30 @@ def test_merge_frozen_off_keeps_a_finished_tasks_component_out_of_merges():
     assert not any(m.kind == "merge" for m in kept._history) and kept.n_components == 2
     assert drift_kept < drift_merged
     assert DPMM(dim=2).load_state_dict(kept.state_dict()).merge_frozen is False
+
+
+def test_restart_sets_the_map_up_again_from_the_next_fit_within_the_first_task():
+    """Issue 21's deviation 1: data whose distribution moves during the first task (fused
+    features of a network in training). A restarted DPMM standardises with the next fit's data
+    and gives new ids; the continued one keeps the first fit's scaling; after ``end_task`` a
+    restart would drop frozen statistics and is refused."""
+    g = torch.Generator().manual_seed(0)
+    first = torch.randn(300, 2, generator=g) * 0.1
+    later = torch.cat([torch.randn(300, 2, generator=g) + torch.tensor([20.0, -5.0]) + 6 * i for i in range(3)])
+    continued = DPMM(dim=2, seed=0).fit(first)
+    restarted = DPMM(dim=2, seed=0).fit(first)
+    ids_before = set(restarted.ids.tolist())
+    continued.fit(later)
+    restarted.restart()
+    assert not restarted.is_fitted
+    restarted.fit(later)
+    assert torch.allclose(restarted._fmap.shift, later.double().mean(0))
+    assert torch.allclose(continued._fmap.shift, first.double().mean(0))
+    assert restarted.n_components == 3
+    assert not ids_before & set(restarted.ids.tolist())
+    assert min(restarted.ids.tolist()) > max(ids_before)
+    again = DPMM(dim=2).load_state_dict(restarted.state_dict())
+    assert torch.equal(again.predict(later), restarted.predict(later))
+    restarted.end_task()
+    with pytest.raises(RuntimeError, match="restart only within the first task"):
+        restarted.restart()

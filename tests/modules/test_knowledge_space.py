@@ -87,3 +87,31 @@ def test_load_into_a_table_of_another_size():
     tiny = TrajectoryKnowledgeSpace(max_anchors=3)
     with pytest.raises(RuntimeError, match="anchors_max >= 4"):
         tiny.load_state_dict(big.state_dict())
+
+
+def test_restart_first_task_refits_from_scratch_until_a_task_ends():
+    """``restart_first_task`` (``model.dpmm_feature_restart_first_task``): every refit before
+    the first ``end_task`` starts the DPMM afresh (new ids, the map of the latest data); from
+    the second task on the space continues, so the first task's anchors persist."""
+    waypoints = _families()
+    shifted = waypoints + torch.tensor([0.0, 30.0])
+    space = TrajectoryKnowledgeSpace(max_anchors=16, restart_first_task=True, seed=0)
+    space.refit(waypoints)
+    first_ids = set(space.active_ids().tolist())
+    space.refit(shifted)
+    assert not first_ids & set(space.active_ids().tolist())
+    assert torch.allclose(space.dpmm._fmap.shift.float(), shifted.reshape(len(shifted), -1).mean(0), atol=1e-4)
+    space.end_task()
+    task1_ids = set(space.active_ids().tolist())
+    space.refit(waypoints)
+    assert task1_ids <= set(space.active_ids().tolist())
+    assert "restart_first_task=True" in repr(space)
+
+
+def test_the_model_config_switch_reaches_the_feature_space_only():
+    from dell_rl.modules import DeLLModel, ModelConfig
+
+    on = DeLLModel(ModelConfig.from_size("tiny", dpmm_feature_restart_first_task=True))
+    off = DeLLModel(ModelConfig.from_size("tiny"))
+    assert on.feature_space.restart_first_task and not on.trajectory_space.restart_first_task
+    assert not off.feature_space.restart_first_task
