@@ -433,3 +433,19 @@ def test_restart_sets_the_map_up_again_from_the_next_fit_within_the_first_task()
     restarted.end_task()
     with pytest.raises(RuntimeError, match="restart only within the first task"):
         restarted.restart()
+
+
+@pytest.mark.xfail(strict=True, reason="issue 18: the decorrelating rotation is arbitrary where the "
+                   "standardised data's eigenvalues coincide, and mixes the cluster axis into the noise axis")
+def test_colinear_blobs_survive_the_decorrelating_rotation():
+    """Three blobs 20 sigma apart along x. Standardised, x and y are uncorrelated with unit
+    variance, so the principal axes of the lossless PCA (``decorrelate``, the default for
+    ``dim <= 256``) are any rotation: the one the SVD returns turns the blobs into parallel
+    diagonal stripes that no diagonal component fits, and the fit keeps one component
+    (measured: K = 1 at separations 6, 8, 12 and 20; ``decorrelate=False``: K = 3 from 8 on).
+    Real route-frame waypoints meet the same degeneracy: EmgBrake's x and y blocks have
+    principal eigenvalues 9.99 and 9.94 (``data/cpu``, 1500 frames)."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.randn(300, 2, generator=g) + torch.tensor([20.0 * i, 0.0]) for i in range(3)])
+    assert DPMM(dim=2, seed=0, decorrelate=False).fit(x).n_components == 3
+    assert DPMM(dim=2, seed=0).fit(x).n_components == 3
