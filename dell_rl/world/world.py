@@ -230,14 +230,12 @@ class World:
             with np.errstate(divide="ignore", invalid="ignore"):
                 t_clear = np.where(np.abs(v_lat) > 0.3, (np.sign(v_lat) * LANE_CAPTURE - lat_all) / v_lat, np.inf)
             # one row per member: what lies ahead of it on its path ([member, ego + agents])
-            rows = np.arange(len(members))
+            own = np.array(members) + 1  # rows of the members in the [ego] + agents arrays
             s_m = np.array([[self.agents[i].s] for i in members], dtype=np.float64)
             ahead = on & (s_all > s_m)
-            ahead[rows, np.array(members) + 1] = False  # not itself
+            ahead[np.arange(len(members)), own] = False  # not itself
             ahead &= s_all - s_m < 120.0
-            length_m = np.array([[self.agents[i].LENGTH] for i in members], dtype=np.float64)
-            speed_m = np.array([[max(self.agents[i].speed, 0.1)] for i in members], dtype=np.float64)
-            t_arrive = (s_all - s_m - (length + length_m) / 2.0) / speed_m
+            t_arrive = (s_all - s_m - (length + length[own, None]) / 2.0) / np.maximum(speed[own, None], 0.1)
             ahead &= ~crossing | (t_clear > t_arrive - CROSSING_SLACK)
             nearest = np.where(ahead, s_all, np.inf).argmin(axis=1)
             has_leader = ahead.any(axis=1)
