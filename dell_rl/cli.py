@@ -29,6 +29,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -162,6 +163,30 @@ def _env_config(text: str | None) -> dict:
     return _mapping_arg(text, "--env-config") or {}
 
 
+def _add_backend(p: argparse.ArgumentParser, help_text: str) -> None:
+    from dell_rl.cluster import BACKENDS
+
+    p.add_argument("--backend", choices=BACKENDS, default=None, help=help_text)
+    p.add_argument("--ray-address", default=None, metavar="ADDR",
+                   help="the Ray cluster of --backend ray (what `ray start --head` prints; default "
+                        "RAY_ADDRESS, else a Ray started on this machine for the command)")
+
+
+@contextlib.contextmanager
+def _backend_errors(args: argparse.Namespace, backend: str):
+    """``--ray-address`` into ``RAY_ADDRESS``; a missing Ray or cluster as a command error."""
+    if args.ray_address:
+        if backend != "ray":
+            raise _CommandError("--ray-address needs --backend ray")
+        os.environ["RAY_ADDRESS"] = args.ray_address
+    try:
+        yield
+    except (ImportError, ConnectionError) as err:
+        if "ray" not in str(err).lower():
+            raise
+        raise _CommandError(str(err)) from None
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -200,6 +225,8 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
                    help="env config: a JSON object or a .json/.yaml file")
     p.add_argument("--out", type=Path, default=None, metavar="FILE.json",
                    help="write summary, per-route records, config and versions here (atomically)")
+    _add_backend(p, "drive the routes in: this machine's processes, or --workers Ray tasks on a "
+                    "Ray cluster (the same records; default local)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def run(args: argparse.Namespace) -> int:
@@ -222,16 +249,19 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
                 env_config = dict(run["config"].data.env)
         else:
             policy = make_policy(args.policy)
-        result = evaluate(
-            policy,
-            abilities=args.abilities,
-            routes_per_ability=args.routes_per_ability,
-            seed=args.seed,
-            workers=args.workers,
-            env_config=env_config,
-            progress=not args.no_progress,
-            envs_per_worker=args.envs_per_worker,
-        )
+        backend = args.backend or "local"
+        with _backend_errors(args, backend):
+            result = evaluate(
+                policy,
+                abilities=args.abilities,
+                routes_per_ability=args.routes_per_ability,
+                seed=args.seed,
+                workers=args.workers,
+                env_config=env_config,
+                progress=not args.no_progress,
+                envs_per_worker=args.envs_per_worker,
+                backend=backend,
+            )
         result.config["policy"] = name
         result.config["argv"] = args.argv
         cfg = result.config
@@ -278,6 +308,8 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("--envs-per-worker", type=_positive_int, default=None, metavar="N",
                    help="sub-envs each worker steps in lockstep, one batched TorchRL step for all "
                         "(default: up to 8, fewer for a small collection)")
+    _add_backend(p, "collect on: this machine's processes, or --workers Ray actors on a Ray "
+                    "cluster (default: the config's data.backend, else local)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def run(args: argparse.Namespace) -> int:
@@ -296,7 +328,7 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
             sizes = {a: cfg.data.frames(a) for a in abilities}
             out = args.out or cfg.data_dir
             env_config, workers, seed = dict(cfg.data.env), cfg.data.workers, cfg.data.seed
-            perturbation = cfg.data.perturbation
+            perturbation, backend = cfg.data.perturbation, args.backend or cfg.data.backend
             resume = True  # a study's storages are completed, never refused
         else:
             if args.out is None:
@@ -306,14 +338,15 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
                      for a in abilities}
             out, env_config = args.out, _env_config(args.env_config)
             workers, seed, resume = args.workers, args.seed, args.resume
-            perturbation = None
+            perturbation, backend = None, args.backend or "local"
         for ability in abilities:
             frames = sizes[ability]
             try:
-                st = collect_task(ability, frames, out, workers=workers, seed=seed,
-                                  resume=resume, env_config=env_config, perturbation=perturbation,
-                                  progress=not args.no_progress, steps_per_batch=args.steps_per_batch,
-                                  envs_per_worker=args.envs_per_worker)
+                with _backend_errors(args, backend):
+                    st = collect_task(ability, frames, out, workers=workers, seed=seed,
+                                      resume=resume, env_config=env_config, perturbation=perturbation,
+                                      progress=not args.no_progress, steps_per_batch=args.steps_per_batch,
+                                      envs_per_worker=args.envs_per_worker, backend=backend)
             except StorageError as err:
                 raise _CommandError(str(err)) from None
             last = st.meta["rounds"][-1] if st.meta["rounds"] else {}

@@ -7,7 +7,7 @@ import dell_rl
 
 #: top floor first (README "Layout"); a floor may import from any floor after it
 FLOORS = ["cli", "study", "trainers", "collectors", "evaluation", "envs", "lifelong", "objectives",
-          "modules", "expert", "world", "control", "dpmm", "data"]
+          "modules", "expert", "world", "control", "dpmm", "data", "cluster"]
 ROOT = Path(dell_rl.__file__).parent
 
 

@@ -16,8 +16,12 @@ while the collector keeps stepping (the memmap writes release the GIL).
 Routes: collection seed ``seed`` owns route indices ``[seed * 2**20, (seed + 1) * 2**20)`` of
 :func:`dell_rl.envs.seeds.train_seeds`; with ``W`` workers of ``N`` sub-envs, sub-env ``i`` of
 worker ``w`` drives indices ``first + w*N + i + k*W*N``. The stored ``episode`` key is the route
-index. With one worker the storage is a deterministic function of (ability, frames, seed,
-sub-envs, env config); with several, which episodes finish first depends on timing.
+index. Finished episodes are committed in route order, whatever order the workers finish them
+in: an episode waits until every route before it is committed, and the round ends at the first
+route where the storage holds ``frames``. So the expert's storage is a deterministic function of
+(ability, frames, seed, env config), the same for any number of workers and sub-envs; a DAgger
+round's is one of (ability, frames, seed, env config, policy weights, workers, sub-envs), since
+the learner's batched forward may round differently in another batch layout.
 
 Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
 scales them by one factor.
@@ -33,6 +37,7 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -45,6 +50,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tqdm.auto import tqdm
 
+from dell_rl.cluster import check_backend, ray_session
 from dell_rl.collectors.env_factory import EnvFactory, config_hash
 from dell_rl.collectors.perturbation import Perturbation, PerturbedExpert
 from dell_rl.data import keys
@@ -125,8 +131,11 @@ def expert_policy() -> TensorDictModule:
     return TensorDictModule(ExpertPolicy(), in_keys=[keys.EXPERT_ACTION], out_keys=[keys.ACTION])
 
 
-def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int):
-    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of spawn workers.
+def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int,
+                    backend: str = "local"):
+    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of spawn workers;
+    with ``backend="ray"``, a ``RayCollector`` of one remote ``Collector`` per factory (Ray must
+    be connected: :func:`dell_rl.cluster.ray_session`).
 
     Each worker steps its factory's ``envs`` sub-envs ``ceil(steps_per_worker / envs)`` times
     per batch and starts its next batch as soon as the main process has taken the last one (the
@@ -146,7 +155,18 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
     frames = -(-steps_per_worker // envs) * envs  # whole lockstep steps of every sub-env
     common = dict(total_frames=-1, auto_register_policy_transforms=False)
     schemes = []
-    if len(factories) == 1:
+    if backend == "ray":
+        from torchrl.collectors.distributed import RayCollector
+
+        collector = RayCollector(
+            list(factories), policy, collector_class=Collector, frames_per_batch=frames,
+            num_collectors=len(factories), remote_configs={"num_cpus": 1}, sync=False,
+            # torchrl 0.15's RayCollector iterates while collected < total_frames: -1 (endless
+            # for the other collectors) would yield nothing; the round stops it itself
+            total_frames=2**62, collector_kwargs={"auto_register_policy_transforms": False},
+        )
+        collector.update_policy_weights_(policy)  # the remote copies start from these weights
+    elif len(factories) == 1:
         collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
         schemes.append(SharedMemWeightSyncScheme(atomic=True))
@@ -189,6 +209,8 @@ class _EpisodeAssembler:
 
     def __init__(self):
         self.pending: dict[int, list[TensorDictBase]] = {}
+        #: episodes whose first frames never came (they are skipped, not waited for)
+        self.dropped: set[int] = set()
 
     def add(self, batch: TensorDictBase) -> list[list[TensorDictBase]]:
         rows, steps = batch.shape
@@ -210,6 +232,7 @@ class _EpisodeAssembler:
                     logger.warning("dropping %d frames of episode %d: they do not start at step 0",
                                    part.shape[0], episode)
                     self.pending.pop(episode)
+                    self.dropped.add(episode)
                     continue
                 chunks.append(part)
                 if bool(done[r, end]):
@@ -281,6 +304,7 @@ def collect_task(
     envs_per_worker: int | None = None,
     headroom: int = DEFAULT_HEADROOM,
     perturbation: Perturbation | Mapping | None = None,
+    backend: str = "local",
 ) -> TaskStorage:
     """Collect at least ``frames`` expert frames of ``ability`` into ``<out_dir>/<ability>/``.
 
@@ -300,11 +324,14 @@ def collect_task(
         perturbation: steering bursts on the executed expert action
             (:class:`~dell_rl.collectors.perturbation.Perturbation`, or its mapping); the storage
             records it and a resume must use the same.
+        backend: ``"local"`` (this machine's processes) or ``"ray"`` (``workers`` Ray actors on
+            the cluster :func:`dell_rl.cluster.ray_session` connects to); the same storage.
 
     Returns:
         the opened :class:`~dell_rl.data.storage.TaskStorage`.
     """
     keys.task_id(ability)
+    backend = check_backend(backend)
     for name, value, low in (("frames", frames, 1), ("workers", workers, 1),
                              ("steps_per_batch", steps_per_batch, 1), ("headroom", headroom, 0)):
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -336,7 +363,7 @@ def collect_task(
     else:
         policy, source = expert_policy(), "expert"
     return _run_round(st, ability, frames, policy, source, workers, seed, env_config, progress,
-                      steps_per_batch, envs_per_worker)
+                      steps_per_batch, envs_per_worker, backend)
 
 
 def default_envs_per_worker(frames: int, workers: int) -> int:
@@ -355,7 +382,7 @@ def default_envs_per_worker(frames: int, workers: int) -> int:
 
 def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, workers: int,
                seed: int, env_config: dict, progress: bool, steps_per_batch: int,
-               envs: int | None = None) -> TaskStorage:
+               envs: int | None = None, backend: str = "local") -> TaskStorage:
     """One collection round into ``st`` until it holds ``frames`` frames.
 
     The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
@@ -374,12 +401,20 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     factories = [EnvFactory(ability, env_config, first_route + w * envs, workers * envs, envs)
                  for w in range(workers)]
     rounds = st.meta["rounds"] + [{
-        "round": round_id, "source": source, "workers": workers, "envs_per_worker": envs,
+        "round": round_id, "source": source, "backend": backend, "workers": workers,
+        "envs_per_worker": envs,
         "seed": seed, "first_route": first_route, "frames_before": len(st), "started": time.time(),
         "finished": None,
     }]
     st.update_meta(rounds=rounds, target_frames=frames, complete=False)
+    with ray_session() if backend == "ray" else contextlib.nullcontext():
+        return _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend,
+                            progress, source, round_id, first_route)
 
+
+def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend, progress,
+                 source, round_id, first_route) -> TaskStorage:
+    """The collector loop of :func:`_run_round`: ordered commits, then the round's record."""
     bar = tqdm(total=frames, initial=len(st), desc=f"collect {ability} ({source})", unit="frame",
                disable=not progress, dynamic_ncols=True)
     assembler = _EpisodeAssembler()
@@ -387,7 +422,9 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     committed, capacity = len(st), st.meta["capacity"]  # frames handed to the committer
     episodes, successes, learner_frames = 0, 0, 0
     first_batch = None  # (time, env steps) when the first batch arrived: the end of the startup
-    collector, schemes = _make_collector(factories, policy, steps_per_batch, seed)
+    ready: dict[int, list[TensorDictBase]] = {}  # finished episodes waiting for an earlier route
+    next_episode = first_route  # the route the storage commits next
+    collector, schemes = _make_collector(factories, policy, steps_per_batch, seed, backend)
     committer = _Committer(st, bar)
     failed = True
     try:
@@ -396,11 +433,16 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
             if first_batch is None:
                 first_batch = (time.perf_counter(), env_steps)
             stored = STORED_KEYS + ((keys.SOURCE,) if keys.SOURCE in batch.keys() else ())
-            finished = assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True).clone())
+            for parts in assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True).clone()):
+                ready[int(parts[0][keys.EPISODE][0])] = parts
             chunks, eps = [], []
-            for parts in finished:
-                if committed >= frames:
+            while committed < frames:
+                while next_episode in assembler.dropped:
+                    next_episode += 1
+                parts = ready.pop(next_episode, None)
+                if parts is None:
                     break
+                next_episode += 1
                 n = sum(p.shape[0] for p in parts)
                 if committed + n > capacity:
                     logger.warning("an episode of %d frames does not fit the storage; stopping", n)

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
+from dell_rl.cluster import check_backend
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.envs.seeds import eval_seeds
 from dell_rl.evaluation.policies import Policy, make_policy
@@ -180,6 +181,7 @@ def evaluate(
     *,
     make_env: EnvFactory = make_eval_env,
     envs_per_worker: int | None = None,
+    backend: str = "local",
 ) -> EvaluationResult:
     """Run ``policy`` closed-loop on ``routes_per_ability`` evaluation routes of each ability.
 
@@ -198,6 +200,9 @@ def evaluate(
         envs_per_worker: routes each worker drives in lockstep, one policy call per step for
             all of them (:class:`~dell_rl.evaluation.rollout.LockstepRoutes`); default
             :data:`DEFAULT_ENVS_PER_WORKER` for a ``batched`` policy, 1 otherwise.
+        backend: ``"local"`` (worker processes of this machine) or ``"ray"`` (``workers`` Ray
+            tasks on the cluster :func:`dell_rl.cluster.ray_session` connects to, with the same
+            shares of the routes: the same records).
 
     Returns:
         :class:`EvaluationResult` with the per-route records, the summary (percent values,
@@ -205,8 +210,11 @@ def evaluate(
 
     Raises:
         ValueError: unknown ability or policy name, routes_per_ability < 1, workers < 1, a seed
-            outside [0, 64), an unpicklable policy with workers > 1.
+            outside [0, 64), an unpicklable policy with workers > 1 (or on Ray), an unknown
+            backend.
+        ImportError: ``backend="ray"`` without Ray installed.
     """
+    backend = check_backend(backend)
     if isinstance(policy, str):
         policy_name = policy
         policy = make_policy(policy)
@@ -240,6 +248,7 @@ def evaluate(
         "workers": workers,
         "envs_per_worker": envs_per_worker,
         "env_config": env_config,
+        "backend": backend,
     }
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="eval", unit="route", disable=not progress)
@@ -255,7 +264,9 @@ def evaluate(
         bar.update(1)
 
     try:
-        if workers == 1:
+        if backend == "ray":
+            _evaluate_on_ray(policy, run_config, make_env, envs_per_worker, workers, jobs, done)
+        elif workers == 1:
             _evaluate_in_process(LockstepRoutes(policy, make_env, run_config, envs_per_worker), jobs, done)
         else:
             _evaluate_in_workers(policy, run_config, make_env, envs_per_worker, workers, jobs, done)
@@ -282,21 +293,68 @@ def _evaluate_in_process(runner: LockstepRoutes, jobs, done) -> None:
             module.train(was_training)
 
 
-def _evaluate_in_workers(policy, env_config, make_env, envs, workers, jobs, done) -> None:
-    """Worker ``w`` drives routes ``w, w + workers, ...`` in list order (a fixed share, so the
-    lockstep batches, and with them the records, do not depend on timing) and sends each
-    record as its route ends."""
+def _payload(policy, env_config, make_env, envs, where: str) -> bytes:
     try:
-        payload = pickle.dumps((policy, env_config, make_env, envs))
+        return pickle.dumps((policy, env_config, make_env, envs))
     except Exception as err:
         raise ValueError(
-            f"workers={workers} needs a picklable policy and make_env (no lambdas or "
+            f"{where} needs a picklable policy and make_env (no lambdas or "
             f"local functions); pickling failed: {err}. Use workers=1 instead."
         ) from err
+
+
+def _shares(jobs, workers: int) -> list[list[tuple]]:
+    """Worker ``w``'s routes ``w, w + workers, ...`` in list order, each tagged with its
+    position: a fixed share, so the lockstep batches, and with them the records, do not depend
+    on timing or on where the worker runs."""
+    indexed = [(*job, i) for i, job in enumerate(jobs)]
+    return [indexed[w::workers] for w in range(workers)]
+
+
+def _ray_share(payload: bytes, share: list[tuple]):
+    """One worker's share on a Ray worker: yields ``(position, record)`` as routes end."""
+    torch.set_num_threads(1)
+    import dell_rl  # noqa: F401  (registers the envs in the Ray worker)
+
+    policy, env_config, make_env, envs = pickle.loads(payload)
+    if isinstance(policy, torch.nn.Module):
+        policy.eval()
+    runner = LockstepRoutes(policy, make_env, env_config, envs)
+    try:
+        for position, record in _drive(runner, [job[:-1] for job in share]):
+            yield share[position][-1], record
+    finally:
+        runner.close()
+
+
+def _evaluate_on_ray(policy, env_config, make_env, envs, workers, jobs, done) -> None:
+    """The shares of :func:`_evaluate_in_workers` as ``workers`` Ray tasks, each streaming
+    its records back as its routes end."""
+    from dell_rl.cluster import ray_session
+
+    payload = _payload(policy, env_config, make_env, envs, "backend='ray'")
+    with ray_session() as ray:
+        task = ray.remote(num_cpus=1, num_returns="streaming")(_ray_share)
+        ref = ray.put(payload)
+        streams = [task.remote(ref, share) for share in _shares(jobs, workers) if share]
+        while streams:
+            ready, _ = ray.wait(streams, num_returns=1)
+            for stream in ready:
+                try:
+                    item = next(stream)
+                except StopIteration:
+                    streams.remove(stream)
+                    continue
+                done(*ray.get(item))
+
+
+def _evaluate_in_workers(policy, env_config, make_env, envs, workers, jobs, done) -> None:
+    """The workers' :func:`_shares` in ``spawn`` processes; each sends every record as its
+    route ends."""
+    payload = _payload(policy, env_config, make_env, envs, f"workers={workers}")
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
-    indexed = [(*job, i) for i, job in enumerate(jobs)]
-    shares = [indexed[w::workers] for w in range(workers)]
+    shares = _shares(jobs, workers)
     # an executor, not a Pool: a worker that dies (killed, out of memory, a script without the
     # ``if __name__ == "__main__":`` guard re-running itself in the spawned child) breaks the
     # executor and raises here; a Pool respawned it and the evaluation waited forever

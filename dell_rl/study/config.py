@@ -33,6 +33,7 @@ from typing import Any
 
 import yaml
 
+from dell_rl.cluster import check_backend
 from dell_rl.collectors.collect import PAPER_FRAMES
 from dell_rl.collectors.perturbation import Perturbation
 from dell_rl.data.atomic import non_finite
@@ -60,7 +61,7 @@ class DataConfig:
         scale: fraction of the paper's task sizes (184K / 146K / 92K / 78K / 11K frames).
         min_frames: the floor of a task's size (GiveWay at a small scale would otherwise be a
             single episode).
-        workers: collector processes.
+        workers: collector processes (Ray actors with ``backend: ray``).
         seed: collection seed (selects the block of training routes).
         env: env config of every ability (its ``observation`` section sizes the model's input).
         perturbation: steering bursts on the expert's executed action while collecting
@@ -68,6 +69,8 @@ class DataConfig:
             learner; off by default.
         sizes: frames of the named tasks, in place of ``max(min_frames, scale × paper size)``
             (``{GiveWay: 20000}``: the paper's smallest task at the size of its largest).
+        backend: ``local`` or ``ray`` (:mod:`dell_rl.cluster`) for ``dell collect --config``;
+            the same storages either way.
     """
 
     dir: str | None = None
@@ -78,8 +81,10 @@ class DataConfig:
     env: dict = field(default_factory=dict)
     perturbation: Perturbation = field(default_factory=Perturbation)
     sizes: dict = field(default_factory=dict)
+    backend: str = "local"
 
     def __post_init__(self) -> None:
+        check_backend(self.backend)
         if not self.scale > 0 or self.min_frames < 2 or self.workers < 1:
             raise ValueError("data.scale must be > 0, data.min_frames >= 2, data.workers >= 1")
         if not 0 <= self.seed < 64:
@@ -117,14 +122,17 @@ class EvalConfig:
     Attributes:
         routes_per_ability: evaluation routes per ability.
         seed: evaluation seed in [0, 64) (selects the route set; never tuned).
-        workers: evaluation processes.
+        workers: evaluation processes (Ray tasks with ``backend: ray``).
+        backend: ``local`` or ``ray`` (:mod:`dell_rl.cluster`); the same records either way.
     """
 
     routes_per_ability: int = 5
     seed: int = 0
     workers: int = 2
+    backend: str = "local"
 
     def __post_init__(self) -> None:
+        check_backend(self.backend)
         if self.routes_per_ability < 1 or self.workers < 1 or not 0 <= self.seed < 64:
             raise ValueError("eval.routes_per_ability and eval.workers must be >= 1, eval.seed in [0, 64)")
 
@@ -194,8 +202,9 @@ class StudyConfig:
     def hash(self) -> str:
         """A hash of everything that changes results (worker counts and logging excluded)."""
         d = self.to_dict()
-        d["data"].pop("workers")
-        d["eval"].pop("workers")
+        for sec in ("data", "eval"):
+            d[sec].pop("workers")
+            d[sec].pop("backend")
         d["dagger"].pop("workers")
         for k in ("logger", "log_every"):
             d["train"].pop(k)

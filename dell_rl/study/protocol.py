@@ -250,7 +250,8 @@ class _Run:
         ev = self.cfg.eval
         policy = self.strategy.eval_policy(self.model.driving_copy())
         result = evaluate(policy, list(self.cfg.abilities), ev.routes_per_ability, seed=ev.seed,
-                          workers=ev.workers, env_config=self.cfg.data.env, progress=self.progress)
+                          workers=ev.workers, env_config=self.cfg.data.env, progress=self.progress,
+                          backend=ev.backend)
         write_json_atomic(self.out / "eval" / f"stage_{i}.json", result.to_dict())
         s = result.summary
         train = self.state["train"][i]

@@ -124,8 +124,14 @@ class TestCollectTask:
         st = _assert_consistent(tmp_path / "TSign")
         rec = st.meta["rounds"][0]
         assert rec["workers"] == 2 and rec["envs_per_worker"] == 2
-        # 4 sub-envs share the schedule: route r is driven by sub-env r mod 4, never twice
-        assert all(e < 4 * (len(st.meta["episode_ids"]) + 1) for e in st.meta["episode_ids"])
+        # routes are committed in order, whichever sub-env finished first: the storage is the
+        # one a single worker of 3 sub-envs writes, frame for frame
+        assert st.meta["episode_ids"] == list(range(st.meta["episodes"]))
+        one = collect_task("TSign", 400, tmp_path / "one", workers=1, envs_per_worker=3,
+                           progress=False, env_config=SMALL, steps_per_batch=40)
+        assert one.meta["episode_ids"] == st.meta["episode_ids"]
+        assert one.meta["next_route"] == st.meta["next_route"] == st.meta["episodes"]
+        assert (one[:] == st[:]).all()
 
     def test_lockstep_envs_are_deterministic(self, tmp_path):
         runs = [collect_task("Merge", 250, tmp_path / str(i), envs_per_worker=3, progress=False,
