@@ -16,12 +16,15 @@ while the collector keeps stepping (the memmap writes release the GIL).
 Routes: collection seed ``seed`` owns route indices ``[seed * 2**20, (seed + 1) * 2**20)`` of
 :func:`dell_rl.envs.seeds.train_seeds`; with ``W`` workers of ``N`` sub-envs, sub-env ``i`` of
 worker ``w`` drives indices ``first + w*N + i + k*W*N``. The stored ``episode`` key is the route
-index. Finished episodes are committed in route order, whatever order the workers finish them
-in: an episode waits until every route before it is committed, and the round ends at the first
-route where the storage holds ``frames``. So the expert's storage is a deterministic function of
-(ability, frames, seed, env config), the same for any number of workers and sub-envs; a DAgger
-round's is one of (ability, frames, seed, env config, policy weights, workers, sub-envs), since
-the learner's batched forward may round differently in another batch layout.
+index. :func:`collect_task` commits finished episodes in route order, whatever order the
+workers finish them in: an episode waits until every route before it is committed, and the
+round ends at the first route where the storage holds ``frames``. So an expert storage is a
+deterministic function of (ability, frames, seed, env config), the same for any number of
+workers, sub-envs or machines. The price is the routes driven past the cut: 1.53 env steps per
+stored frame against 1.15 in finish order (EmgBrake, 10K frames, 2 workers × 8 sub-envs; Merge
+1.92 against 1.26). DAgger rounds, which run inside every training run, commit in finish order
+(``in_route_order=False``): with several workers, which episodes a round keeps depends on
+timing.
 
 Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
 scales them by one factor.
@@ -382,7 +385,8 @@ def default_envs_per_worker(frames: int, workers: int) -> int:
 
 def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, workers: int,
                seed: int, env_config: dict, progress: bool, steps_per_batch: int,
-               envs: int | None = None, backend: str = "local") -> TaskStorage:
+               envs: int | None = None, backend: str = "local",
+               in_route_order: bool = True) -> TaskStorage:
     """One collection round into ``st`` until it holds ``frames`` frames.
 
     The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
@@ -391,7 +395,8 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     ``outcome``) and the frames the learner drove, and its speed: ``frames_per_s`` (committed
     frames over the whole wall time), ``startup_s`` (until the first batch: process spawn, env
     construction, the first ``steps_per_batch`` steps) and ``steady_env_steps_per_s`` (env
-    steps after the first batch over the time after it).
+    steps after the first batch over the time after it). ``in_route_order`` commits the
+    episodes in route order (module docstring), else as they finish.
     """
     envs = default_envs_per_worker(frames - len(st), workers) if envs is None else envs
     if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
@@ -402,18 +407,18 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                  for w in range(workers)]
     rounds = st.meta["rounds"] + [{
         "round": round_id, "source": source, "backend": backend, "workers": workers,
-        "envs_per_worker": envs,
+        "envs_per_worker": envs, "in_route_order": in_route_order,
         "seed": seed, "first_route": first_route, "frames_before": len(st), "started": time.time(),
         "finished": None,
     }]
     st.update_meta(rounds=rounds, target_frames=frames, complete=False)
     with ray_session() if backend == "ray" else contextlib.nullcontext():
         return _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend,
-                            progress, source, round_id, first_route)
+                            progress, source, round_id, first_route, in_route_order)
 
 
 def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend, progress,
-                 source, round_id, first_route) -> TaskStorage:
+                 source, round_id, first_route, in_route_order) -> TaskStorage:
     """The collector loop of :func:`_run_round`: ordered commits, then the round's record."""
     bar = tqdm(total=frames, initial=len(st), desc=f"collect {ability} ({source})", unit="frame",
                disable=not progress, dynamic_ncols=True)
@@ -437,12 +442,15 @@ def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, 
                 ready[int(parts[0][keys.EPISODE][0])] = parts
             chunks, eps = [], []
             while committed < frames:
-                while next_episode in assembler.dropped:
-                    next_episode += 1
-                parts = ready.pop(next_episode, None)
+                if in_route_order:
+                    while next_episode in assembler.dropped:
+                        next_episode += 1
+                    parts = ready.pop(next_episode, None)
+                    next_episode += parts is not None
+                else:
+                    parts = ready.pop(next(iter(ready))) if ready else None
                 if parts is None:
                     break
-                next_episode += 1
                 n = sum(p.shape[0] for p in parts)
                 if committed + n > capacity:
                     logger.warning("an episode of %d frames does not fit the storage; stopping", n)

@@ -124,7 +124,7 @@ def collect_dagger(
         )
     policy = BetaMixture(learner, beta, per=per, seed=seed, round_id=len(st.meta["rounds"]))
     st = _run_round(st, ability, target, policy, f"dagger beta={beta:g} per={per}", workers, seed,
-                    env_config, progress, steps_per_batch, envs_per_worker)
+                    env_config, progress, steps_per_batch, envs_per_worker, in_route_order=False)
     rounds = st.meta["rounds"]
     rounds[-1]["beta"], rounds[-1]["per"] = beta, per
     st.update_meta(rounds=rounds)
