@@ -61,10 +61,13 @@ def cluster(tmp_path_factory):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     ray_bin = Path(sys.executable).with_name("ray")
-    env = {**os.environ, "RAY_worker_niceness": "0"}
-    subprocess.run([str(ray_bin), "start", "--head", "--num-cpus", "2", "--port", str(port),
-                    "--include-dashboard", "false", "--disable-usage-stats"],
-                   check=True, env=env, capture_output=True, timeout=180)
+    # Ray >= 2.59 refuses `ray start` without an auth token unless told the cluster has none
+    # (this one lives for the module, on this machine)
+    env = {**os.environ, "RAY_worker_niceness": "0", "RAY_AUTH_MODE": "disabled"}
+    started = subprocess.run([str(ray_bin), "start", "--head", "--num-cpus", "2", "--port", str(port),
+                              "--include-dashboard", "false", "--disable-usage-stats"],
+                             env=env, capture_output=True, text=True, timeout=180)
+    assert started.returncode == 0, started.stdout[-2000:] + started.stderr[-2000:]
     try:
         yield f"127.0.0.1:{port}"
     finally:
