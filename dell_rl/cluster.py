@@ -48,6 +48,14 @@ def import_ray():
     return ray
 
 
+def _unreachable(address: str, err: BaseException) -> ConnectionError:
+    return ConnectionError(
+        f"no Ray cluster answers at {address!r} ({err}); start one with `ray start --head` "
+        "and pass the address it prints (--ray-address or RAY_ADDRESS), or leave both unset "
+        "to run Ray on this machine"
+    )
+
+
 def _check_reachable(address: str, timeout: float = 5.0) -> None:
     """A ``ConnectionError`` unless something listens at ``host:port`` (Ray itself retries an
     unreachable address for minutes without a word)."""
@@ -58,11 +66,7 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=timeout).close()
     except (OSError, ValueError) as err:
-        raise ConnectionError(
-            f"no Ray cluster answers at {address!r} ({err}); start one with `ray start --head` "
-            "and pass the address it prints (--ray-address or RAY_ADDRESS), or leave both unset "
-            "to run Ray on this machine"
-        ) from None
+        raise _unreachable(address, err) from None
 
 
 @contextlib.contextmanager
@@ -95,11 +99,7 @@ def ray_session(address: str | None = None) -> Iterator:
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
                  configure_logging=False, runtime_env=runtime_env)
     except ConnectionError as err:
-        raise ConnectionError(
-            f"no Ray cluster answers at {address!r} ({err}); start one with `ray start --head` "
-            "and pass the address it prints (--ray-address or RAY_ADDRESS), or leave both unset "
-            "to run Ray on this machine"
-        ) from None
+        raise _unreachable(address, err) from None
     try:
         yield ray
     finally:
