@@ -227,6 +227,8 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
                    help="write summary, per-route records, config and versions here (atomically)")
     _add_backend(p, "drive the routes in: this machine's processes, or --workers Ray tasks on a "
                     "Ray cluster (the same records; default local)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="where a model policy (--run) runs its batched forward in every worker (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def run(args: argparse.Namespace) -> int:
@@ -261,6 +263,7 @@ def _eval_command(p: argparse.ArgumentParser) -> Runner:
                 progress=not args.no_progress,
                 envs_per_worker=args.envs_per_worker,
                 backend=backend,
+                device=args.device,
             )
         result.config["policy"] = name
         result.config["argv"] = args.argv
@@ -475,11 +478,21 @@ def _size(n: int) -> str:
 
 
 # --- dell lifelong / benchmark / task / dagger-study / report ------------------------------------
+class _DeviceShorthand(argparse.Action):
+    """``--device X``: the same as ``--set train.device=X`` (and checked the same way)."""
+
+    def __call__(self, parser, namespace, value, option_string=None) -> None:
+        namespace.set = [*(namespace.set or []), f"train.device={value}"]
+
+
 def _add_study_config(p: argparse.ArgumentParser, help_text: str, default: str | None = "default") -> None:
     p.add_argument("--config", default=default, metavar="NAME|YAML", help=help_text)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a config value (YAML), repeatable: --set model.smooth_l1_beta=0.1 "
                         "--set train.epochs=5")
+    p.add_argument("--device", action=_DeviceShorthand, choices=("auto", "cpu", "cuda"),
+                   help="where the model trains, refits and drives the evaluation routes: "
+                        "shorthand for --set train.device=DEVICE (default: the config's, auto)")
 
 
 def _study_config(args: argparse.Namespace):

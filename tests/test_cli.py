@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from dell_rl.cli import build_parser, main
 from dell_rl.data.atomic import write_json_atomic
@@ -20,6 +21,14 @@ def test_parser_has_eval():
     args = build_parser().parse_args(["eval", "--routes-per-ability", "3", "--abilities", "Merge"])
     assert (args.command, args.policy, args.routes_per_ability, args.seed, args.workers) == (
         "eval", "expert", 3, 0, 1)
+
+
+@pytest.mark.parametrize("command", [["task", "--ability", "Merge"], ["lifelong"], ["benchmark"]])
+def test_device_is_a_shorthand_for_train_device(command):
+    args = build_parser().parse_args([*command, "--set", "train.epochs=1", "--device", "cpu"])
+    assert args.set == ["train.epochs=1", "train.device=cpu"]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args([*command, "--device", "tpu"])
 
 
 def test_no_command_is_a_usage_error(capsys):
@@ -45,6 +54,8 @@ def test_non_positive_counts_rejected(flag, capsys):
         (["--env-config", "{not json"], "--env-config must be a JSON object"),
         (["--env-config", "[1, 2]"], "must hold a mapping"),
         (["--env-config", "missing.yaml"], "does not exist"),
+        pytest.param(["--device", "cuda"], "no CUDA device is visible; use 'cpu'",
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")),
     ],
 )
 def test_eval_errors(argv, match, capsys, tmp_path):

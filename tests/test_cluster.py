@@ -19,6 +19,9 @@ import pytest
 from dell_rl.cli import main
 from dell_rl.cluster import check_backend, import_ray, ray_session
 from dell_rl.collectors.collect import collect_task
+from dell_rl.collectors.dagger import collect_dagger
+from dell_rl.data.keys import ObservationSpec
+from dell_rl.modules import DrivingPolicy, ModelConfig, make_model
 from dell_rl.evaluation import evaluate
 
 SMALL = {"observation": {"semantic_stride": 4}}
@@ -97,3 +100,26 @@ def test_evaluation_on_ray_gives_the_local_records(cluster, tmp_path, monkeypatc
     assert remote["config"]["backend"] == "ray"
     strip = [{**r.to_dict(), "wall_time": 0.0} for r in local.records]
     assert [{**r, "wall_time": 0.0} for r in remote["routes"]] == strip
+
+
+def test_a_dagger_round_on_ray_writes_the_local_round(cluster, tmp_path, monkeypatch):
+    """A learner model drives the round on a Ray actor (its weights travel with the collector)
+    and the expert labels the states: the same frames as the same round in a local process."""
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(0)
+    model = make_model(ModelConfig.from_size("tiny", architecture="baseline"), ObservationSpec(**SMALL["observation"]))
+    learner = DrivingPolicy(model.driving_copy())
+    stores = {}
+    for backend in ("local", "ray"):
+        root = tmp_path / backend
+        collect_task("Merge", 60, root, progress=False, env_config=SMALL, headroom=400)
+        if backend == "ray":
+            monkeypatch.setenv("RAY_ADDRESS", cluster)
+        stores[backend] = collect_dagger(learner, "Merge", 120, root, beta=0.0, env_config=SMALL,
+                                         workers=1, envs_per_worker=2, progress=False,
+                                         steps_per_batch=40, backend=backend)
+    local, remote = stores["local"], stores["ray"]
+    assert remote.meta["rounds"][-1]["backend"] == "ray"
+    assert remote.meta["rounds"][-1]["learner_frames"] == local.meta["rounds"][-1]["learner_frames"] > 0
+    assert len(remote) == len(local)
+    assert (remote[:] == local[:]).all()

@@ -24,7 +24,9 @@ workers, sub-envs or machines. The price is the routes driven past the cut: 1.53
 stored frame against 1.15 in finish order (EmgBrake, 10K frames, 2 workers × 8 sub-envs; Merge
 1.92 against 1.26). DAgger rounds, which run inside every training run, commit in finish order
 (``in_route_order=False``): with several workers, which episodes a round keeps depends on
-timing.
+timing. With one worker the round is a function of its inputs on either backend: a local
+worker drives in this process on one torch thread, as a Ray actor or spawned worker does, so
+a learner's float rounding does not depend on the trainer's ``train.threads``.
 
 Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
 scales them by one factor.
@@ -60,7 +62,7 @@ from dell_rl.data import keys
 from dell_rl.data.keys import ABILITIES
 from dell_rl.data.storage import StorageError, TaskStorage, read_meta
 from dell_rl.envs.seeds import train_seeds
-from dell_rl.evaluation.evaluate import _single_threaded_children
+from dell_rl.evaluation.evaluate import _single_threaded_children, one_torch_thread
 
 __all__ = [
     "ExpertPolicy",
@@ -412,7 +414,10 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
         "finished": None,
     }]
     st.update_meta(rounds=rounds, target_frames=frames, complete=False)
-    with ray_session() if backend == "ray" else contextlib.nullcontext():
+    # one local worker drives in this process, on one torch thread like every worker process
+    where = (ray_session() if backend == "ray" else
+             one_torch_thread() if len(factories) == 1 else contextlib.nullcontext())
+    with where:
         return _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend,
                             progress, source, round_id, first_route, in_route_order)
 

@@ -36,6 +36,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from dell_rl.cluster import check_backend
 from dell_rl.collectors.collect import SOURCE_DAGGER, SOURCE_EXPERT, _run_round
 from dell_rl.collectors.env_factory import config_hash
 from dell_rl.data import keys
@@ -105,11 +106,14 @@ def collect_dagger(
     progress: bool = True,
     steps_per_batch: int = 200,
     envs_per_worker: int | None = None,
+    backend: str = "local",
 ) -> TaskStorage:
     """Append one DAgger round of at least ``frames`` frames to ``<out_dir>/<ability>/``.
 
     The task storage must exist (collect it with :func:`~dell_rl.collectors.collect_task` and
     enough ``headroom`` for the rounds to come) and have been collected with ``env_config``.
+    ``backend="ray"`` runs the ``workers`` collectors as Ray actors (:mod:`dell_rl.cluster`; Ray
+    must be connected or startable here); episodes are committed as they finish either way.
     """
     root = Path(out_dir) / ability
     st = TaskStorage.open(root)
@@ -124,7 +128,8 @@ def collect_dagger(
         )
     policy = BetaMixture(learner, beta, per=per, seed=seed, round_id=len(st.meta["rounds"]))
     st = _run_round(st, ability, target, policy, f"dagger beta={beta:g} per={per}", workers, seed,
-                    env_config, progress, steps_per_batch, envs_per_worker, in_route_order=False)
+                    env_config, progress, steps_per_batch, envs_per_worker, backend=check_backend(backend),
+                    in_route_order=False)
     rounds = st.meta["rounds"]
     rounds[-1]["beta"], rounds[-1]["per"] = beta, per
     st.update_meta(rounds=rounds)

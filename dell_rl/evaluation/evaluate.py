@@ -147,9 +147,8 @@ def _init_worker(payload: bytes, results) -> None:
     torch.set_num_threads(1)
     import dell_rl  # noqa: F401  (registers the envs in the spawned process)
 
-    policy, env_config, make_env, envs = pickle.loads(payload)
-    if isinstance(policy, torch.nn.Module):
-        policy.eval()
+    policy, env_config, make_env, envs, device = pickle.loads(payload)
+    policy = _placed(policy, device)
     _WORKER.update(runner=LockstepRoutes(policy, make_env, env_config, envs), results=results)
 
 
@@ -182,6 +181,7 @@ def evaluate(
     make_env: EnvFactory = make_eval_env,
     envs_per_worker: int | None = None,
     backend: str = "local",
+    device: str | torch.device = "cpu",
 ) -> EvaluationResult:
     """Run ``policy`` closed-loop on ``routes_per_ability`` evaluation routes of each ability.
 
@@ -203,6 +203,9 @@ def evaluate(
         backend: ``"local"`` (worker processes of this machine) or ``"ray"`` (``workers`` Ray
             tasks on the cluster :func:`dell_rl.cluster.ray_session` connects to, with the same
             shares of the routes: the same records).
+        device: where a model policy runs its batched forward in every worker (``"cuda"``:
+            each worker process drives its lockstep batch on the GPU; observations and the
+            controller stay on the CPU).
 
     Returns:
         :class:`EvaluationResult` with the per-route records, the summary (percent values,
@@ -215,6 +218,9 @@ def evaluate(
         ImportError: ``backend="ray"`` without Ray installed.
     """
     backend = check_backend(backend)
+    device = str(torch.device(device))
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"evaluation device {device!r}, but no CUDA device is visible; use 'cpu'")
     if isinstance(policy, str):
         policy_name = policy
         policy = make_policy(policy)
@@ -249,6 +255,7 @@ def evaluate(
         "envs_per_worker": envs_per_worker,
         "env_config": env_config,
         "backend": backend,
+        "device": device,
     }
     start = time.perf_counter()
     bar = tqdm(total=len(jobs), desc="eval", unit="route", disable=not progress)
@@ -265,37 +272,56 @@ def evaluate(
 
     try:
         if backend == "ray":
-            _evaluate_on_ray(policy, run_config, make_env, envs_per_worker, workers, jobs, done)
+            _evaluate_on_ray(policy, run_config, make_env, envs_per_worker, device, workers, jobs, done)
         elif workers == 1:
-            _evaluate_in_process(LockstepRoutes(policy, make_env, run_config, envs_per_worker), jobs, done)
+            _evaluate_in_process(LockstepRoutes(policy, make_env, run_config, envs_per_worker), jobs, done,
+                                 device)
         else:
-            _evaluate_in_workers(policy, run_config, make_env, envs_per_worker, workers, jobs, done)
+            _evaluate_in_workers(policy, run_config, make_env, envs_per_worker, device, workers, jobs, done)
     finally:
         bar.close()
     config["wall_time"] = time.perf_counter() - start
     return EvaluationResult(records=list(records), summary=summarize(records), config=config)
 
 
-def _evaluate_in_process(runner: LockstepRoutes, jobs, done) -> None:
+@contextlib.contextmanager
+def one_torch_thread():
+    """torch on one thread for the block, as in every worker process: a policy's float
+    rounding (and so the route it drives) does not depend on where it runs."""
     threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _evaluate_in_process(runner: LockstepRoutes, jobs, done, device: str) -> None:
     module = runner.policy if isinstance(runner.policy, torch.nn.Module) else None
     was_training = module.training if module is not None else False
-    torch.set_num_threads(1)
-    if module is not None:
-        module.eval()
+    home = next(iter(module.parameters()), torch.empty(0)).device if module is not None else None
+    _placed(runner.policy, device)
     try:
-        for i, record in _drive(runner, list(jobs)):
-            done(i, record)
+        with one_torch_thread():
+            for i, record in _drive(runner, list(jobs)):
+                done(i, record)
     finally:
         runner.close()
-        torch.set_num_threads(threads)
         if module is not None:
-            module.train(was_training)
+            module.train(was_training).to(home)
 
 
-def _payload(policy, env_config, make_env, envs, where: str) -> bytes:
+def _placed(policy, device: str):
+    """A worker's policy in eval mode on ``device`` (a module's weights; other policies as
+    they are)."""
+    if isinstance(policy, torch.nn.Module):
+        policy.eval().to(device)
+    return policy
+
+
+def _payload(policy, env_config, make_env, envs, device: str, where: str) -> bytes:
     try:
-        return pickle.dumps((policy, env_config, make_env, envs))
+        return pickle.dumps((policy, env_config, make_env, envs, device))
     except Exception as err:
         raise ValueError(
             f"{where} needs a picklable policy and make_env (no lambdas or "
@@ -316,9 +342,8 @@ def _ray_share(payload: bytes, share: list[tuple]):
     torch.set_num_threads(1)
     import dell_rl  # noqa: F401  (registers the envs in the Ray worker)
 
-    policy, env_config, make_env, envs = pickle.loads(payload)
-    if isinstance(policy, torch.nn.Module):
-        policy.eval()
+    policy, env_config, make_env, envs, device = pickle.loads(payload)
+    policy = _placed(policy, device)
     runner = LockstepRoutes(policy, make_env, env_config, envs)
     try:
         for position, record in _drive(runner, [job[:-1] for job in share]):
@@ -327,12 +352,12 @@ def _ray_share(payload: bytes, share: list[tuple]):
         runner.close()
 
 
-def _evaluate_on_ray(policy, env_config, make_env, envs, workers, jobs, done) -> None:
+def _evaluate_on_ray(policy, env_config, make_env, envs, device, workers, jobs, done) -> None:
     """The shares of :func:`_evaluate_in_workers` as ``workers`` Ray tasks, each streaming
     its records back as its routes end."""
     from dell_rl.cluster import ray_session
 
-    payload = _payload(policy, env_config, make_env, envs, "backend='ray'")
+    payload = _payload(policy, env_config, make_env, envs, device, "backend='ray'")
     with ray_session() as ray:
         task = ray.remote(num_cpus=1, num_returns="streaming")(_ray_share)
         ref = ray.put(payload)
@@ -348,10 +373,10 @@ def _evaluate_on_ray(policy, env_config, make_env, envs, workers, jobs, done) ->
                 done(*ray.get(item))
 
 
-def _evaluate_in_workers(policy, env_config, make_env, envs, workers, jobs, done) -> None:
+def _evaluate_in_workers(policy, env_config, make_env, envs, device, workers, jobs, done) -> None:
     """The workers' :func:`_shares` in ``spawn`` processes; each sends every record as its
     route ends."""
-    payload = _payload(policy, env_config, make_env, envs, f"workers={workers}")
+    payload = _payload(policy, env_config, make_env, envs, device, f"workers={workers}")
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     shares = _shares(jobs, workers)

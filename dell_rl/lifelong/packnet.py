@@ -292,12 +292,13 @@ class PackNetPolicy(DrivingPolicy):
         if level == self._applied:
             return
         for n, p in self._masked.items():
+            full = self._full[n].to(p.device)  # the policy may have been moved (policy.to)
             if level is None:
-                p.copy_(self._full[n])
+                p.copy_(full)
             else:
-                own = self._owners[n]
+                own = self._owners[n].to(p.device)
                 keep = (own != _FREE) & (own <= level)
-                p.copy_(torch.where(keep, self._full[n], torch.zeros_like(p)))
+                p.copy_(torch.where(keep, full, torch.zeros_like(p)))
         self._applied = level
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -45,7 +45,9 @@ class DrivingPolicy(TensorDictModuleBase):
         controller: the waypoint controller (default: :class:`dell_rl.control.WaypointController`).
 
     Reads ``obs/bev``, ``obs/objects``, ``obs/ego``; writes ``action`` (float32 ``[2]``),
-    ``model/waypoints``, ``model/target_speed_logits`` and ``model/target_speed`` (m/s).
+    ``model/waypoints``, ``model/target_speed_logits`` and ``model/target_speed`` (m/s). The
+    model may live on another device than the observations (``policy.to("cuda")``): they go to
+    it for the forward, and the plan and action come back to the CPU for the controller.
     """
 
     privileged = False
@@ -68,8 +70,11 @@ class DrivingPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        seen = tensordict.select(*self.in_keys, strict=True)
+        device = next(self.model.parameters()).device
+        seen = seen.to(device) if seen.device != device else seen.clone(False)
         with self.model.planning():
-            out = self.model(tensordict.select(*self.in_keys, strict=True).clone(False))
+            out = self.model(seen)
         waypoints = out.get(keys.MODEL_WAYPOINTS)
         speed_target = out.get(outputs.MODEL_TARGET_SPEED)
         ego_speed = tensordict.get(keys.OBS_EGO)[..., _SPEED]
@@ -81,10 +86,10 @@ class DrivingPolicy(TensorDictModuleBase):
             [self.controller(wp[i], target_speed=float(ts[i]), speed=float(sp[i]))
              for i in range(wp.shape[0])]
         ).astype(np.float32)
-        action = torch.from_numpy(actions).reshape(*lead, 2).to(waypoints.device)
+        action = torch.from_numpy(actions).reshape(*lead, 2)
         tensordict.set(keys.ACTION, action)
         for key in self.out_keys[1:]:
-            tensordict.set(key, out.get(key))
+            tensordict.set(key, out.get(key).to(action.device))
         return tensordict
 
     def reset(self) -> None:

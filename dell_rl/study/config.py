@@ -206,6 +206,7 @@ class StudyConfig:
             d[sec].pop("workers")
             d[sec].pop("backend")
         d["dagger"].pop("workers")
+        d["dagger"].pop("backend")
         for k in ("logger", "log_every"):
             d["train"].pop(k)
         text = json.dumps(d, sort_keys=True, default=str)

@@ -251,7 +251,7 @@ class _Run:
         policy = self.strategy.eval_policy(self.model.driving_copy())
         result = evaluate(policy, list(self.cfg.abilities), ev.routes_per_ability, seed=ev.seed,
                           workers=ev.workers, env_config=self.cfg.data.env, progress=self.progress,
-                          backend=ev.backend)
+                          backend=ev.backend, device=self.trainer.device)
         write_json_atomic(self.out / "eval" / f"stage_{i}.json", result.to_dict())
         s = result.summary
         train = self.state["train"][i]

@@ -91,7 +91,8 @@ def train_and_evaluate(cfg: StudyConfig, strategy_name: str, ability: str, seed:
     policy = strategy.eval_policy(model.driving_copy())
     ev = cfg.eval
     result = evaluate(policy, [ability], routes, seed=ev.seed, workers=ev.workers,
-                      env_config=cfg.data.env, progress=progress, backend=ev.backend)
+                      env_config=cfg.data.env, progress=progress, backend=ev.backend,
+                      device=trainer.device)
     write_json_atomic(run_dir / "eval.json", result.to_dict())
     s = result.summary
     return {

@@ -19,7 +19,10 @@ from typing import Any
 
 from dell_rl.data.sections import section_from_dict, section_to_dict
 
-__all__ = ["RefitConfig", "TrainConfig"]
+__all__ = ["PRECISIONS", "RefitConfig", "TrainConfig"]
+
+#: ``train.precision``: full fp32, or bfloat16 autocast of the forward and losses
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,12 @@ class TrainConfig:
         weight_decay: AdamW weight decay.
         grad_clip: gradient-norm clip (0: off).
         threads: torch CPU threads while training (0: leave torch's default).
-        device: ``"auto"`` (CUDA when present), ``"cpu"`` or ``"cuda"``.
+        device: ``"auto"`` (CUDA when present), ``"cpu"`` or ``"cuda"``: where the model
+            trains, refits its knowledge spaces and drives the evaluation routes.
+        precision: ``"fp32"``, or ``"bf16"``: the training forward and losses under
+            ``torch.autocast`` in bfloat16 (weights, gradients and optimizer state stay fp32;
+            no loss scaling is needed with bf16). For GPUs: on the 2-core CPU machine a cpu-config
+            step was 0.85x as fast as in fp32.
         log_every: optimizer steps between two logged loss rows.
         logger: ``"csv"`` (torchrl ``CSVLogger``), ``"tensorboard"`` or ``"none"``.
         refit: the DPMM refit schedule (:class:`RefitConfig`).
@@ -83,6 +91,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     threads: int = 0
     device: str = "auto"
+    precision: str = "fp32"
     log_every: int = 20
     logger: str = "csv"
     refit: RefitConfig = RefitConfig()
@@ -111,6 +120,8 @@ class TrainConfig:
             raise ValueError(f"train.logger must be csv, tensorboard or none, got {self.logger!r}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"train.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"train.precision must be {' or '.join(PRECISIONS)}, got {self.precision!r}")
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any] | None) -> TrainConfig:

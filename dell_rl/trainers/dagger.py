@@ -51,6 +51,7 @@ from typing import Any
 
 import torch
 
+from dell_rl.cluster import check_backend
 from dell_rl.collectors.collect import ROUTES_PER_SEED
 from dell_rl.collectors.dagger import collect_dagger
 from dell_rl.collectors.env_factory import config_hash
@@ -81,8 +82,10 @@ class DaggerConfig:
         beta: β of the first round (probability that the expert drives).
         beta_decay: β of round r = ``beta · beta_decay**r``.
         per: mix per ``"step"`` or per ``"episode"``.
-        workers: collector processes per round.
+        workers: collector processes per round (Ray actors with ``backend: ray``).
         steps_per_batch: env steps per worker between two commits.
+        backend: ``local`` or ``ray`` (:mod:`dell_rl.cluster`): where the rounds' collectors
+            run. The learner's weights travel to the Ray actors with the collector.
     """
 
     enabled: bool = False
@@ -94,8 +97,10 @@ class DaggerConfig:
     per: str = "step"
     workers: int = 1
     steps_per_batch: int = 200
+    backend: str = "local"
 
     def __post_init__(self) -> None:
+        check_backend(self.backend)
         if self.rounds < 1 or self.frames < 1 or self.workers < 1 or self.steps_per_batch < 1:
             raise ValueError("dagger.rounds, frames, workers and steps_per_batch must be >= 1")
         if not isinstance(self.ability_frames, Mapping):
@@ -195,7 +200,8 @@ class DaggerRounds:
         try:
             st = collect_dagger(learner, ability, self.cfg.frames_for(ability), self.root, beta, per=self.cfg.per,
                                 workers=self.cfg.workers, seed=self.seed, env_config=self.env_config,
-                                progress=progress, steps_per_batch=self.cfg.steps_per_batch)
+                                progress=progress, steps_per_batch=self.cfg.steps_per_batch,
+                                backend=self.cfg.backend)
         finally:
             torch.set_num_threads(threads)
         info = st.meta["rounds"][-1]

@@ -414,8 +414,9 @@ class LifelongTrainer:
             for b, batch in enumerate(batches):
                 batch = batch.to(self.device)
                 batch = self.strategy.process_batch(ctx, batch, step0 + steps)
-                losses = TensorDict(step(batch), batch_size=[])
-                total = total_loss(losses)
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
+                    losses = TensorDict(step(batch), batch_size=[])
+                    total = total_loss(losses)
                 if not torch.isfinite(total):
                     raise FloatingPointError(
                         f"non-finite loss at {ctx.ability} {stage.name} epoch {epoch} batch {b}: "

@@ -237,6 +237,19 @@ def test_policy_drives_with_the_world_controller(factory):
     assert batch[keys.ACTION].shape == (4, 2)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("factory", [lambda: dell(), lambda: BaselineModel(TINY)])
+def test_a_policy_on_the_gpu_drives_cpu_observations_like_on_the_cpu(factory):
+    model = factory()
+    cpu = DrivingPolicy(model.driving_copy())
+    gpu = DrivingPolicy(model.driving_copy()).to("cuda")
+    td = random_obs(4)
+    a, b = cpu(td.clone()), gpu(td.clone())
+    assert b[keys.ACTION].device.type == "cpu" and b[keys.MODEL_WAYPOINTS].device.type == "cpu"
+    torch.testing.assert_close(b[keys.MODEL_WAYPOINTS], a[keys.MODEL_WAYPOINTS], rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(b[keys.ACTION], a[keys.ACTION], rtol=1e-3, atol=1e-3)
+
+
 CPU_SHAPE = {"bev_stem_stride": 4, "fusion_scales": 1, "decoder_objects": True, "speed_head": "relative"}
 
 

@@ -1,6 +1,7 @@
 """The lifelong trainer on a tiny model and synthetic frames: stages, freezing, hooks, resume."""
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -163,3 +164,25 @@ def test_dell_refits_knowledge_spaces_between_epochs():
 def test_a_task_needs_frames():
     with pytest.raises(ValueError, match="at least 2"):
         LifelongTrainer(model(), Strategy(), CFG, progress=False).train_task(0, "EmgBrake", frames(1, 0), [])
+
+
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_bf16_precision_runs_the_forward_in_bfloat16_and_keeps_fp32_weights(arch):
+    cfg = TrainConfig(batch_size=8, epochs_aux=1, epochs=1, logger="none", threads=1)
+    weights = {}
+    for precision in ("fp32", "bf16"):
+        m = model(arch)
+        seen = set()  # output dtypes of the Linear layers while training
+        hooks = [mod.register_forward_hook(lambda mod, args, out: seen.add(out.dtype) if mod.training else None)
+                 for mod in m.modules() if isinstance(mod, torch.nn.Linear)]
+        trainer = LifelongTrainer(m, Strategy(), dataclasses.replace(cfg, precision=precision), progress=False)
+        stats = trainer.train_task(0, "EmgBrake", frames(16, 0), [])
+        for hook in hooks:
+            hook.remove()
+        assert stats["frames_seen"] == 2 * 16
+        assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in m.parameters())
+        assert seen == ({torch.bfloat16} if precision == "bf16" else {torch.float32})
+        weights[precision] = snapshot(m.head_parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(weights["fp32"], weights["bf16"], strict=True))
+    with pytest.raises(ValueError, match="train.precision must be fp32 or bf16"):
+        TrainConfig(precision="fp16")
