@@ -2,11 +2,13 @@
 
 One run measures, per model (``baseline``, ``dell``) and size, in the same process:
 
-* ``forward_ms_batch1``: median latency of one driving forward pass (eval mode, no gradients,
-  auxiliary heads off, as :class:`dell_rl.modules.DrivingPolicy` runs it), batch 1;
+* ``forward_ms``: median latency of one driving forward pass (eval mode, no gradients,
+  auxiliary heads off, as :class:`dell_rl.modules.DrivingPolicy` runs it), batch 1 (or
+  ``--forward-batch``: 8 is an evaluation worker's lockstep batch);
 * ``train_samples_per_s``: samples per second of a full training step as the trainer runs it
   (forward with the aux heads, the model's loss of :mod:`dell_rl.objectives`, backward, the
-  trainer's fused AdamW step), at the study's batch size (32) by default;
+  trainer's fused AdamW step), at the study's batch size (32) by default; a study config's
+  model (``--sizes cpu``) trains as its ``train.aux_coef`` says (0: no aux heads);
 * ``params``: parameter count;
 * ``peak_memory_mb``: peak memory of the training step (CUDA: ``max_memory_allocated``; CPU:
   growth of the process' peak RSS over that model's warm-up, a coarse upper bound; the model
@@ -16,11 +18,15 @@ and the ratio of DeLL's training-step time to the baseline's (the issue asks for
 DeLL runs with ``--anchors`` active anchors in each knowledge space. The paper's reference
 (26.29 ms forward, 1.69 GB inference memory, on an NVIDIA L40 with camera + LiDAR inputs) is
 printed beside the ``paper`` rows; it is a different input and machine, shown for scale only.
+``--contiguous-reference`` times every model a second time with its convolutions in the
+contiguous (NCHW) layout they had before the models were built channels-last, alternating with
+the channels-last one, and prints the speed-up.
 
 Usage::
 
     python benchmarks/model.py --json runs/bench_model.json            # CPU, 1 thread
     python benchmarks/model.py --device cuda --batch-size 32 --json runs/bench_model_gpu.json
+    python benchmarks/model.py --sizes cpu --batch-size 64 --contiguous-reference --json runs/bench_model_cpu.json
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from dell_rl.data import keys
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.modules import DeLLModel, ModelConfig, make_model
 from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
+from dell_rl.study.config import load_config
 from dell_rl.trainers import TrainConfig, make_optimizer
 
 PAPER = {"forward_ms_batch1": 26.29, "inference_memory_gb": 1.69}
@@ -65,6 +72,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _model_config(size: str, arch: str) -> tuple[ModelConfig, bool]:
+    """The model config of a size (``tiny``, ``default``, ``paper``) or of a study config's
+    ``model:`` section (``cpu``), and whether its training computes the aux heads."""
+    if size in ("tiny", "default", "paper"):
+        return ModelConfig.from_size(size, architecture=arch), True
+    study = load_config(size)
+    return study.model.replace(architecture=arch), study.train.aux_coef > 0
+
+
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -72,11 +88,14 @@ def _peak_rss_mb() -> float:
 class _Subject:
     """One model of the comparison with its loss, optimizer and data, ready to be timed."""
 
-    def __init__(self, arch: str, size: str, args, device: torch.device) -> None:
+    def __init__(self, arch: str, size: str, args, device: torch.device, layout: str = "channels_last") -> None:
         torch.manual_seed(0)
-        cfg = ModelConfig.from_size(size, architecture=arch)
-        self.arch, self.size, self.device = arch, size, device
+        cfg, self.aux = _model_config(size, arch)
+        self.arch, self.size, self.device, self.layout = arch, size, device, layout
         self.model = model = make_model(cfg).to(device)
+        if layout == "contiguous":  # the convolutions as they ran before channels-last
+            model.to(memory_format=torch.contiguous_format)
+        model.compute_aux = self.aux
         if isinstance(model, DeLLModel):
             g = torch.Generator().manual_seed(0)
             n_f = min(args.anchors, cfg.feature_anchors_max)
@@ -86,16 +105,18 @@ class _Subject:
             self.loss = DeLLLoss(model)
         else:
             self.loss = BaselineLoss(model)
+        if not self.aux:  # the trainer with train.aux_coef 0 (the cpu config)
+            self.loss.sem_coef = self.loss.det_coef = 0.0
         self.params = sum(p.numel() for p in model.parameters())
         self.data = synthetic_batch(args.batch_size, device)
-        self.one = synthetic_batch(1, device).select(*model.in_keys)
+        self.one = synthetic_batch(args.forward_batch, device).select(*model.in_keys)
         self.opt = make_optimizer(self.loss.parameters(), TrainConfig())
         self.forward_ms: list[float] = []
         self.step_s: list[float] = []
         self.peak_mb = 0.0
 
     def forward(self, record: bool) -> None:
-        """One driving forward pass at batch 1 (eval mode, no aux heads, no gradients)."""
+        """One driving forward pass at ``--forward-batch`` (eval mode, no aux heads, no gradients)."""
         self.model.eval()
         self.model.compute_aux = False
         with torch.no_grad():
@@ -106,7 +127,7 @@ class _Subject:
         if record:
             self.forward_ms.append((time.perf_counter() - t) * 1000)
         self.model.train()
-        self.model.compute_aux = True
+        self.model.compute_aux = self.aux
 
     def train_step(self, record: bool) -> None:
         _sync(self.device)
@@ -124,7 +145,8 @@ class _Subject:
         return {
             "model": self.arch,
             "size": self.size,
-            "forward_ms_batch1": round(statistics.median(self.forward_ms), 3),
+            "layout": self.layout,
+            "forward_ms": round(statistics.median(self.forward_ms), 3),
             "train_step_ms": round(step_s * 1000, 2),
             "train_samples_per_s": round(batch_size / step_s, 2),
             "params": self.params,
@@ -133,10 +155,12 @@ class _Subject:
 
 
 def bench_size(size: str, args, device: torch.device) -> list[dict]:
-    """Baseline and DeLL at one size. Warm-up (and the memory reading) one model after the
-    other; then the timed forward passes and training steps alternate between the two models,
-    so a change of machine load hits both alike and the ratio stays meaningful."""
-    subjects = [_Subject(arch, size, args, device) for arch in ("baseline", "dell")]
+    """Baseline and DeLL at one size (each also with contiguous convolutions, with
+    ``--contiguous-reference``). Warm-up (and the memory reading) one model after the other;
+    then the timed forward passes and training steps alternate between the models, so a change
+    of machine load hits all alike and the ratios stay meaningful."""
+    layouts = ["channels_last", "contiguous"] if args.contiguous_reference else ["channels_last"]
+    subjects = [_Subject(arch, size, args, device, layout) for arch in ("baseline", "dell") for layout in layouts]
     for sub in subjects:
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
@@ -158,7 +182,8 @@ def bench_size(size: str, args, device: torch.device) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--json", type=Path, required=True, help="where to write the results")
-    p.add_argument("--sizes", nargs="+", default=["default", "paper"], choices=["tiny", "default", "paper"])
+    p.add_argument("--sizes", nargs="+", default=["default", "paper"],
+                   help="model sizes (tiny, default, paper) or study configs whose model: to time (cpu)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (stable numbers)")
     p.add_argument("--batch-size", type=int, default=TrainConfig().batch_size)
@@ -166,6 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--forward-iters", type=int, default=20)
     p.add_argument("--train-iters", type=int, default=10)
+    p.add_argument("--forward-batch", type=int, default=1,
+                   help="frames of the timed driving forward (8: an evaluation worker's lockstep batch)")
+    p.add_argument("--contiguous-reference", action="store_true",
+                   help="also time every model with contiguous (NCHW) convolutions, as before "
+                        "channels-last, and print the speed-up")
     args = p.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cpu":
@@ -176,31 +206,44 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  measured {size}", file=sys.stderr, flush=True)
     ratios = {}
     for size in args.sizes:
-        base = next(r for r in rows if r["size"] == size and r["model"] == "baseline")
-        dell = next(r for r in rows if r["size"] == size and r["model"] == "dell")
+        mine = {(r["model"], r["layout"]): r for r in rows if r["size"] == size}
+        base, dell = mine["baseline", "channels_last"], mine["dell", "channels_last"]
         ratios[size] = {
             "train_step": round(dell["train_step_ms"] / base["train_step_ms"], 3),
-            "forward_batch1": round(dell["forward_ms_batch1"] / base["forward_ms_batch1"], 3),
+            "forward": round(dell["forward_ms"] / base["forward_ms"], 3),
         }
-    header = f"{'model':<9}{'size':<9}{'fwd ms (b=1)':>13}{'train samp/s':>14}{'params':>12}{'peak MB':>10}"
+        for arch in ("baseline", "dell"):
+            if (arch, "contiguous") in mine:
+                old, new = mine[arch, "contiguous"], mine[arch, "channels_last"]
+                ratios[size][f"{arch}_channels_last_speedup"] = {
+                    "train_step": round(old["train_step_ms"] / new["train_step_ms"], 3),
+                    "forward": round(old["forward_ms"] / new["forward_ms"], 3)}
+    fwd = f"fwd ms (b={args.forward_batch})"
+    header = f"{'model':<9}{'size':<9}{'layout':<15}{fwd:>13}{'train samp/s':>14}{'params':>12}{'peak MB':>10}"
     print(header)
     for r in rows:
-        line = (f"{r['model']:<9}{r['size']:<9}{r['forward_ms_batch1']:>13.2f}"
+        line = (f"{r['model']:<9}{r['size']:<9}{r['layout']:<15}{r['forward_ms']:>13.2f}"
                 f"{r['train_samples_per_s']:>14.1f}{r['params']:>12,}{r['peak_memory_mb']:>10.1f}")
-        if r["size"] == "paper":
+        if r["size"] == "paper" and args.forward_batch == 1:
             line += (f"   paper (DeLL, L40, camera+LiDAR): {PAPER['forward_ms_batch1']} ms, "
                      f"{PAPER['inference_memory_gb']} GB")
         print(line)
     for size, r in ratios.items():
         ok = "ok" if r["train_step"] <= 1.3 else "OVER 1.3x"
         print(f"DeLL / baseline at {size}: train step {r['train_step']:.2f}x ({ok}), "
-              f"forward {r['forward_batch1']:.2f}x")
+              f"forward {r['forward']:.2f}x")
+        for arch in ("baseline", "dell"):
+            if f"{arch}_channels_last_speedup" in r:
+                up = r[f"{arch}_channels_last_speedup"]
+                print(f"channels-last / contiguous, {arch} at {size}: train step {up['train_step']:.2f}x "
+                      f"faster, forward {up['forward']:.2f}x")
     result = {
         "rows": rows,
         "ratios_dell_over_baseline": ratios,
         "paper_reference": PAPER,
         "setup": {
             "device": str(device), "threads": torch.get_num_threads(), "batch_size": args.batch_size,
+            "forward_batch": args.forward_batch,
             "anchors": args.anchors, "torch": torch.__version__, "platform": platform.platform(),
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         },

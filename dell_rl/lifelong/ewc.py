@@ -20,6 +20,7 @@ Example:
     >>> s.cfg.fisher_batches, s.cfg.online
     (20, True)
     >>> lin = torch.nn.Linear(2, 1)
+    >>> _ = torch.nn.init.constant_(lin.weight, 0.5)  # (0.5 + 1) - 0.5 is exact in float32
     >>> s.fisher, s.anchor = {"weight": torch.ones(1, 2)}, {"weight": lin.weight.detach() + 1.0}
     >>> s.penalty_of(lin)
     tensor(20., grad_fn=<MulBackward0>)

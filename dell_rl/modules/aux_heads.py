@@ -96,6 +96,7 @@ class AuxiliaryHeads(nn.Module):
         self.offset = _head(c, 2)
         self.size = _head(c, 2)
         self.yaw = _head(c, 2)
+        self.to(memory_format=torch.channels_last)  # as the backbone's maps
 
     def forward(
         self, bev_map: torch.Tensor, stage_maps: tuple[torch.Tensor, torch.Tensor]

@@ -338,6 +338,10 @@ class PerceptionBackbone(nn.Module):
         self.fuse2 = _CrossModalFusion(c2, d, cfg.fusion_heads, s // 8)
         self.to_map = nn.Sequential(nn.Conv2d(c2, d, 1), nn.BatchNorm2d(d), nn.ReLU(inplace=True))
         self.pool = nn.Identity() if s == 64 else nn.AdaptiveAvgPool2d(8)
+        # oneDNN's channels-last convolutions: the cpu config's training step 1.15x (baseline) and
+        # 1.1x (DeLL) as fast (benchmarks/model.py --contiguous-reference); the raster follows
+        # the weights' layout, so model.to(memory_format=torch.contiguous_format) undoes it
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, bev: torch.Tensor, objects: torch.Tensor) -> BackboneOutput:
         if bev.shape[-3] != self.in_channels:
@@ -345,8 +349,13 @@ class PerceptionBackbone(nn.Module):
                 f"obs/bev has {bev.shape[-3]} channels, the contract has {self.in_channels} "
                 f"({', '.join(keys.BEV_CHANNELS)})"
             )
-        dtype = self.stem[0].weight.dtype
-        bev = bev.to(dtype) if bev.is_floating_point() else bev.to(dtype) / keys.BEV_SCALE
+        weight = self.stem[0].weight
+        layout = (torch.channels_last if weight.is_contiguous(memory_format=torch.channels_last)
+                  else torch.contiguous_format)
+        scale = 1.0 if bev.is_floating_point() else keys.BEV_SCALE
+        bev = bev.to(weight.dtype, memory_format=layout)
+        if scale != 1.0:
+            bev = bev / scale
         obj, pad = self.objects(objects)
         x0 = self.stage0(self.stem(bev))
         x1 = self.stage1(x0)
