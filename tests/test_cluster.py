@@ -21,8 +21,8 @@ from dell_rl.cluster import check_backend, import_ray, ray_session
 from dell_rl.collectors.collect import collect_task
 from dell_rl.collectors.dagger import collect_dagger
 from dell_rl.data.keys import ObservationSpec
-from dell_rl.modules import DrivingPolicy, ModelConfig, make_model
 from dell_rl.evaluation import evaluate
+from dell_rl.modules import DrivingPolicy, ModelConfig, make_model
 
 SMALL = {"observation": {"semantic_stride": 4}}
 

@@ -173,8 +173,11 @@ def test_bf16_precision_runs_the_forward_in_bfloat16_and_keeps_fp32_weights(arch
     for precision in ("fp32", "bf16"):
         m = model(arch)
         seen = set()  # output dtypes of the Linear layers while training
-        hooks = [mod.register_forward_hook(lambda mod, args, out: seen.add(out.dtype) if mod.training else None)
-                 for mod in m.modules() if isinstance(mod, torch.nn.Linear)]
+        def record(mod, args, out, seen=seen):
+            if mod.training:
+                seen.add(out.dtype)
+
+        hooks = [mod.register_forward_hook(record) for mod in m.modules() if isinstance(mod, torch.nn.Linear)]
         trainer = LifelongTrainer(m, Strategy(), dataclasses.replace(cfg, precision=precision), progress=False)
         stats = trainer.train_task(0, "EmgBrake", frames(16, 0), [])
         for hook in hooks:
