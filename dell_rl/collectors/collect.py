@@ -170,7 +170,10 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
             # for the other collectors) would yield nothing; the round stops it itself
             total_frames=2**62, collector_kwargs={"auto_register_policy_transforms": False},
         )
-        collector.update_policy_weights_(policy)  # the remote copies start from these weights
+        # no update_policy_weights_: each remote Collector unpickles the policy with its weights
+        # (tests/test_cluster.py: a learner's Ray round writes the local round's frames), while
+        # torchrl's Ray weight sync sends them over gloo, which refuses the channels-last
+        # convolution weights ("input tensor has to be contiguous")
     elif len(factories) == 1:
         collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
