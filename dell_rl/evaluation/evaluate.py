@@ -359,7 +359,10 @@ def _evaluate_on_ray(policy, env_config, make_env, envs, device, workers, jobs, 
 
     payload = _payload(policy, env_config, make_env, envs, device, "backend='ray'")
     with ray_session() as ray:
-        task = ray.remote(num_cpus=1, num_returns="streaming")(_ray_share)
+        # a Ray task that asks for no GPU sees none (CUDA_VISIBLE_DEVICES is emptied): the
+        # shares of a CUDA evaluation each ask for their part of one
+        gpus = 1.0 / workers if device.startswith("cuda") else 0
+        task = ray.remote(num_cpus=1, num_gpus=gpus, num_returns="streaming")(_ray_share)
         ref = ray.put(payload)
         streams = [task.remote(ref, share) for share in _shares(jobs, workers) if share]
         while streams:
