@@ -98,6 +98,14 @@ class ModelConfig:
         feature_anchors_max / trajectory_anchors_max: sizes ``K_max`` of the preallocated
             anchor tables of the feature and trajectory knowledge spaces.
         enhancement_heads: heads of the FFEM / TFEM attentions.
+        tfem_identity_init: TFEM starts as the identity (the output projection of its anchor
+            attention zero-initialised, as residual branches are in ReZero or ControlNet), so
+            before it has learned to read the trajectory anchors it passes the trajectory
+            tokens through unchanged. With the default random initialisation its output is a
+            random function of an anchor table that every refit of the trajectory space
+            changes; the anchor loss sends it almost no gradient to learn otherwise (issue 13:
+            GiveWay run seeds 1-3, eval seed 1, 50 routes: DeLL 82 / 86 / 72 %, without TFEM
+            88 / 94 / 82). Off by default (today's code).
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
         executed_plan_loss: ``DeLLLoss`` also regresses the executed plan ``Ŷ_traj`` (paper eq.
             9 as written; issue 21's deviation 3). Off by default: ``L_best`` trains the
@@ -154,6 +162,7 @@ class ModelConfig:
     feature_anchors_max: int = 64
     trajectory_anchors_max: int = 64
     enhancement_heads: int = 4
+    tfem_identity_init: bool = False
     planner_layers: int = 2
     planner_heads: int = 4
     planner_anchor_attention: bool = True

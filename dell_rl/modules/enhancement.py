@@ -146,10 +146,12 @@ class TFEM(nn.Module):
 
     ``forward(traj [B, 10, D], anchors [K_t, 20], mask [K_t]) -> (traj', gate, attn)``.
     Anchors become ``[K_t, 10, D]`` spatio-temporal features: a Fourier encoding of each
-    (normalised) waypoint, projected to ``D``, plus a learned embedding of its time step.
+    (normalised) waypoint, projected to ``D``, plus a learned embedding of its time step. With
+    ``identity_init`` the anchor attention's readout starts at zero, so ``traj' = traj`` until
+    training moves it (``model.tfem_identity_init``).
     """
 
-    def __init__(self, dim: int, heads: int, num_frequencies: int = 6) -> None:
+    def __init__(self, dim: int, heads: int, num_frequencies: int = 6, identity_init: bool = False) -> None:
         super().__init__()
         self.register_buffer(
             "frequencies", (2.0 ** torch.arange(num_frequencies)) * math.pi, persistent=False
@@ -158,6 +160,9 @@ class TFEM(nn.Module):
         self.point = nn.Sequential(nn.Linear(n_in, dim), nn.GELU(), nn.Linear(dim, dim))
         self.time = nn.Parameter(torch.randn(keys.NUM_WAYPOINTS, dim) * 0.02)
         self.enhance = FrontDoorEnhancement(dim, heads)
+        if identity_init:  # F_out = F_in + w * Attn(...): a zero readout makes it F_in
+            nn.init.zeros_(self.enhance.cross.out.weight)
+            nn.init.zeros_(self.enhance.cross.out.bias)
 
     def encode_anchors(self, anchors: torch.Tensor) -> torch.Tensor:
         """``[K, 20]`` waypoint anchors → ``[10, K, D]`` (time-major, one table per step)."""

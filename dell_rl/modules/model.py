@@ -272,7 +272,7 @@ class DeLLModel(BaselineModel):
             dpmm_kwargs={"merge_frozen": cfg.dpmm_merge_frozen},
         )
         self.ffem = FFEM(d, cfg.enhancement_heads) if cfg.ffem else None
-        self.tfem = TFEM(d, cfg.enhancement_heads) if cfg.tfem else None
+        self.tfem = TFEM(d, cfg.enhancement_heads, identity_init=cfg.tfem_identity_init) if cfg.tfem else None
         if cfg.evolutionary_decoder:
             self.trajectory_decoder = EvolutionaryTrajectoryDecoder(
                 d, cfg.planner_heads, cfg.planner_layers, temperature=cfg.temperature,

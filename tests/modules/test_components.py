@@ -86,6 +86,18 @@ def test_enhancement_masks_inactive_anchors(cls, n_tokens, anchor_dim):
     assert torch.isfinite(out0).all() and attn0.abs().max() == 0
 
 
+def test_tfem_identity_init_passes_the_tokens_through_and_still_learns():
+    torch.manual_seed(0)
+    x, anchors, mask = torch.randn(4, 10, 32), torch.randn(8, 20), torch.ones(8, dtype=torch.bool)
+    assert not torch.allclose(TFEM(dim=32, heads=2)(x, anchors, mask)[0], x, atol=1e-3)
+    mod = TFEM(dim=32, heads=2, identity_init=True)
+    out, _, attn = mod(x, anchors, mask)
+    torch.testing.assert_close(out, x)
+    assert attn.sum(-1).min() > 0  # it reads the anchors; only its readout starts at zero
+    out.square().sum().backward()
+    assert mod.enhance.cross.out.weight.grad.abs().sum() > 0
+
+
 def test_evolutionary_decoder_outputs_and_routing():
     torch.manual_seed(0)
     dec = EvolutionaryTrajectoryDecoder(32, 2, 1, temperature=0.5, top_k=1)
