@@ -19,13 +19,14 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# The main job on the default config: collect the five task storages (data/default/), then one
+# The main job on the demo config (configs/demo.yaml: the cpu config's model at 4 % of the paper's
+# frames, 6 epochs, two DAgger rounds): collect the five task storages (data/demo/), then one
 # lifelong run each of DeLL and the fine-tuning baseline (seed 0), the comparison table and the
 # report; it ends with the line saying where runs/demo/report.md and its plots (runs/demo/plots/)
 # are. Rerunning resumes: finished parts are read back.
 demo: $(STAMP)
-	$(VENV)/bin/dell collect --config default --no-progress
-	$(VENV)/bin/dell benchmark --config default --strategies finetune,dell --seeds 1 --out runs/demo
+	$(VENV)/bin/dell collect --config demo --no-progress
+	$(VENV)/bin/dell benchmark --config demo --strategies finetune,dell --seeds 1 --out runs/demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check dell_rl tests benchmarks tools collectors

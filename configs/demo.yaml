@@ -1,4 +1,6 @@
-# demo: the cpu model on a laptop budget (make demo)
+# demo: the cpu config's model, expert and training on a laptop budget (make demo).
+# Single-task DeLL, run seed 1, eval seed 1, 50 routes, commit 4d5f488 (README, "make demo"):
+# EmgBrake 86, TSign 80, Merge 88, Overtake 68, GiveWay 42 % (cpu config: 97 / 100 / 87 / 92 / 80)
 # model: dell_rl.modules.ModelConfig — 0.3M parameters: patchify stem, one fusion scale
 model:
   architecture: dell
@@ -19,7 +21,9 @@ model:
   # ... that follow the route's centreline (obs/ego, contract 7), offsets read out from them
   route_frame: true
   # near-range stop-line / leader distances and the decelerations that stop there, into the ego
-  # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with)
+  # token (TSign seed 1, eval seed 1, 50 routes: SR 48 % without, 98 % with); and how hard the
+  # side-lane followers' IDM would brake behind the ego (Merge seeds 1-3: 88 / 88 / 76 %, where
+  # closing² / 2·gap gave 76 on seed 1)
   ego_kinematics: true
   ffem: true
   tfem: true
@@ -31,17 +35,23 @@ model:
   planner_heads: 4
   size: default
 
-# data: 11 % of the paper's frames (EmgBrake 20.2K ... GiveWay 6.6K); aux raster 16x16
+# data: 4 % of the paper's frames, at least 3000 a task (EmgBrake 7.4K ... GiveWay 3.3K); aux raster 16x16
 data:
-  scale: 0.02
-  min_frames: 2000
+  scale: 0.04
+  min_frames: 3000
   workers: 2
   seed: 0
   env:
     observation:
       semantic_stride: 4
+    # the expert stands 3 m short of stop-sign / traffic-light lines (1 m by default), inside
+    # the 6 m zone where a stop counts: TSign run seeds 1-3, eval seed 1, 50 routes: 80 / 98 /
+    # 100 % without, 96 / 100 / 96 with (stop-sign failures 8 / 0 / 0 -> 1 / 0 / 0). Only TSign
+    # has such lines: the other abilities' labels are the same bit for bit
+    expert:
+      line_setback: 2.0
 
-# train: plan losses only (aux_coef 0), 10 epochs with DAgger rounds after 2, 4, 6, 8
+# train: plan losses only (aux_coef 0), 6 epochs
 train:
   batch_size: 64
   epochs_aux: 0
@@ -60,15 +70,21 @@ train:
   refit:
     max_points: 1500
 
+# two rounds of 4K learner-driven frames (expert-labelled) after epochs 2 and 4, 8K for GiveWay
+# (the cpu config's four rounds of 10K / 20K are what its table needs; GiveWay seed 1 with 8K
+# expert frames and two rounds of 12K: 54 %, at about three times the training time)
 dagger:
   enabled: true
   rounds: 2
-  frames: 2000
+  frames: 4000
+  ability_frames:
+    GiveWay: 8000
   beta: 0.0
   workers: 2
 
+# 5 routes per ability after every task: the demo's numbers are a picture, not a result
 eval:
-  routes_per_ability: 10
+  routes_per_ability: 5
   seed: 0
   workers: 2
 
