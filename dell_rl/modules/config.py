@@ -101,11 +101,10 @@ class ModelConfig:
         tfem_identity_init: TFEM starts as the identity (the output projection of its anchor
             attention zero-initialised, as residual branches are in ReZero or ControlNet), so
             before it has learned to read the trajectory anchors it passes the trajectory
-            tokens through unchanged. With the default random initialisation its output is a
-            random function of an anchor table that every refit of the trajectory space
-            changes; the anchor loss sends it almost no gradient to learn otherwise (issue 13:
-            GiveWay run seeds 1-3, eval seed 1, 50 routes: DeLL 82 / 86 / 72 %, without TFEM
-            88 / 94 / 82). Off by default (today's code).
+            tokens through unchanged, instead of a random function of an anchor table that
+            every refit of the trajectory space changes. Off by default: on GiveWay (cpu config,
+            run seeds 1-3, eval seed 1, 50 routes) it gave 82 / 94 / 72 % against DeLL's 82 /
+            86 / 72 and ``dell-no-tfem``'s 88 / 94 / 82, no gain that three seeds can see.
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
         executed_plan_loss: ``DeLLLoss`` also regresses the executed plan ``Ŷ_traj`` (paper eq.
             9 as written; issue 21's deviation 3). Off by default: ``L_best`` trains the
