@@ -1,6 +1,7 @@
 # demo: the cpu config's model, expert and training on a laptop budget (make demo).
 # Single-task DeLL, run seed 1, eval seed 1, 50 routes, commit 4d5f488 (README, "make demo"):
-# EmgBrake 86, TSign 80, Merge 88, Overtake 68, GiveWay 42 % (cpu config: 97 / 100 / 87 / 92 / 80)
+# EmgBrake 86, TSign 80, Merge 88, Overtake 68, GiveWay 42 % (cpu config, DeLL means: 97 / 100 / 87 / 92 / 80)
+# The comments on settings it shares with configs/cpu.yaml quote the cpu config's measurements.
 # model: dell_rl.modules.ModelConfig — 0.3M parameters: patchify stem, one fusion scale
 model:
   architecture: dell
@@ -72,7 +73,7 @@ train:
 
 # two rounds of 4K learner-driven frames (expert-labelled) after epochs 2 and 4, 8K for GiveWay
 # (the cpu config's four rounds of 10K / 20K are what its table needs; GiveWay seed 1 with 8K
-# expert frames and two rounds of 12K: 54 %, at about three times the training time)
+# expert frames and two rounds of 12K: 54 %, 627 s of training against 218 s on a shared machine)
 dagger:
   enabled: true
   rounds: 2
