@@ -105,6 +105,16 @@ class ModelConfig:
             every refit of the trajectory space changes. Off by default: on GiveWay (cpu config,
             run seeds 1-3, eval seed 1, 50 routes) it gave 82 / 94 / 72 % against DeLL's 82 /
             86 / 72 and ``dell-no-tfem``'s 88 / 94 / 82, no gain that three seeds can see.
+        waypoint_aux: a DeLL model with the evolutionary decoder keeps the baseline's waypoint
+            head (``waypoint_modes`` paths, ``route_frame`` anchors) on the scene decoder's
+            trajectory tokens (``model/fused[:10]``, before the FFEM) as an auxiliary task: its
+            loss joins ``loss_traj`` and trains the shared decoder, its paths
+            (``model/aux_waypoint_modes``) are never driven. The anchor loss alone sends that
+            decoder almost nothing: on GiveWay the trajectory knowledge space's anchors already
+            lie on the expert's route-frame paths, so the anchor loss starts at 0.01 and its
+            gradient into the decoder stays below 0.1 over the first 300 steps, where the
+            baseline's waypoint L1 sends about 2, as much as the speed loss. No effect without
+            the evolutionary decoder (the waypoint head plans then).
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
         executed_plan_loss: ``DeLLLoss`` also regresses the executed plan ``Ŷ_traj`` (paper eq.
             9 as written; issue 21's deviation 3). Off by default: ``L_best`` trains the
@@ -162,6 +172,7 @@ class ModelConfig:
     trajectory_anchors_max: int = 64
     enhancement_heads: int = 4
     tfem_identity_init: bool = False
+    waypoint_aux: bool = False
     planner_layers: int = 2
     planner_heads: int = 4
     planner_anchor_attention: bool = True

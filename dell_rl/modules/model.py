@@ -253,7 +253,9 @@ class DeLLModel(BaselineModel):
 
     Both spaces exist whatever the switches (so checkpoints of ablations share one layout).
     The evolutionary decoder needs at least one active trajectory anchor; the FFEM and TFEM
-    work with none (their enhancement is then the identity plus the gate's mix).
+    work with none (their enhancement is then the identity plus the gate's mix). With
+    ``cfg.waypoint_aux`` the baseline's waypoint head stays, on the scene decoder's trajectory
+    tokens, and writes ``model/aux_waypoint_modes`` (and its logits and anchors) for the loss.
     """
 
     def __init__(self, cfg: ModelConfig, spec: keys.ObservationSpec | None = None) -> None:
@@ -279,8 +281,9 @@ class DeLLModel(BaselineModel):
                 top_k=cfg.top_k, ffn_ratio=cfg.ffn_ratio, dropout=cfg.dropout,
                 anchor_attention=cfg.planner_anchor_attention,
             )
-            del self.waypoint_head
-            self.waypoint_head = None
+            if not cfg.waypoint_aux:  # kept as an auxiliary with waypoint_aux (built above either way)
+                del self.waypoint_head
+                self.waypoint_head = None
         else:
             self.trajectory_decoder = None
 
@@ -301,6 +304,12 @@ class DeLLModel(BaselineModel):
             out += [outputs.MODEL_FFEM_GATE, outputs.MODEL_FFEM_ATTENTION]
         if tfem:
             out += [outputs.MODEL_TFEM_GATE, outputs.MODEL_TFEM_ATTENTION]
+        if evo and self.cfg.waypoint_aux:
+            out.append(outputs.MODEL_AUX_WAYPOINT_MODES)
+            if self.cfg.waypoint_modes > 1:
+                out.append(outputs.MODEL_AUX_WAYPOINT_MODE_LOGITS)
+                if self.cfg.route_frame:
+                    out.append(outputs.MODEL_AUX_WAYPOINT_ANCHORS)
         if evo:
             out += [
                 keys.MODEL_ANCHOR_LOGITS, keys.MODEL_ANCHOR_OFFSETS, outputs.MODEL_ANCHOR_PROBS,
@@ -309,9 +318,22 @@ class DeLLModel(BaselineModel):
             ]
         return out
 
+    def _aux_waypoints(self, tokens: torch.Tensor, ego: torch.Tensor) -> dict:
+        """The auxiliary waypoint head's writes (``cfg.waypoint_aux``), under the aux keys."""
+        head = self._waypoints(tokens, ego)
+        modes = head.get(outputs.MODEL_WAYPOINT_MODES, head[keys.MODEL_WAYPOINTS].unsqueeze(1))
+        writes = {outputs.MODEL_AUX_WAYPOINT_MODES: modes}
+        if outputs.MODEL_WAYPOINT_MODE_LOGITS in head:
+            writes[outputs.MODEL_AUX_WAYPOINT_MODE_LOGITS] = head[outputs.MODEL_WAYPOINT_MODE_LOGITS]
+        if outputs.MODEL_WAYPOINT_ANCHORS in head:
+            writes[outputs.MODEL_AUX_WAYPOINT_ANCHORS] = head[outputs.MODEL_WAYPOINT_ANCHORS]
+        return writes
+
     def plan(self, fused: torch.Tensor, ego: torch.Tensor) -> dict:
         writes = {}
         n = fused.shape[0]
+        if self.trajectory_decoder is not None and self.waypoint_head is not None:
+            writes.update(self._aux_waypoints(fused[:, : keys.NUM_WAYPOINTS], ego))
         if self.ffem is not None:
             anchors, mask = self.feature_space.table()
             fused, gate, attn = self.ffem(fused, anchors, mask)

@@ -20,6 +20,9 @@ from dell_rl.data import keys
 __all__ = [
     "MODEL_ANCHOR_MASK",
     "MODEL_ANCHOR_PROBS",
+    "MODEL_AUX_WAYPOINT_ANCHORS",
+    "MODEL_AUX_WAYPOINT_MODE_LOGITS",
+    "MODEL_AUX_WAYPOINT_MODES",
     "MODEL_BEV_SEMANTIC_LOGITS",
     "MODEL_DET_HEATMAP",
     "MODEL_DET_OFFSET",
@@ -76,3 +79,10 @@ MODEL_WAYPOINT_MODE_LOGITS = ("model", "waypoint_mode_logits")
 #: float ``[M, 10, 2]``: the anchors those paths are offsets from, with ``model.route_frame``
 #: (:func:`~dell_rl.modules.heads.route_anchors`; fixed anchors are the head's buffer)
 MODEL_WAYPOINT_ANCHORS = ("model", "waypoint_anchors")
+#: float ``[M, 10, 2]``: the paths of DeLL's auxiliary waypoint head (``model.waypoint_aux``:
+#: the baseline's head on the scene decoder's trajectory tokens, trained, never driven)
+MODEL_AUX_WAYPOINT_MODES = ("model", "aux_waypoint_modes")
+#: float ``[M]``: their scores (``model.waypoint_modes > 1``)
+MODEL_AUX_WAYPOINT_MODE_LOGITS = ("model", "aux_waypoint_mode_logits")
+#: float ``[M, 10, 2]``: their route-frame anchors (``model.route_frame``, ``M > 1``)
+MODEL_AUX_WAYPOINT_ANCHORS = ("model", "aux_waypoint_anchors")

@@ -13,7 +13,9 @@ The output TensorDict holds the four terms ``loss_sem``, ``loss_det``, ``loss_tr
 trainers do, gives ``L``) and detached diagnostics that do *not* start with ``loss``, so they
 are never summed twice: ``det_heatmap``, ``det_offset``, ``det_size``, ``det_yaw``,
 ``traj_prob``, ``traj_best``, ``traj_weighted`` (DeLL), ``ade`` (waypoint ADE, m) and
-``speed_mae`` (mean absolute error of the probability-weighted target speed, m/s).
+``speed_mae`` (mean absolute error of the probability-weighted target speed, m/s). A DeLL model
+with ``model.waypoint_aux`` adds its auxiliary waypoint head's loss to ``loss_traj`` (the
+diagnostics ``traj_aux_best`` and ``traj_aux_select``, or ``traj_aux`` for a one-path head).
 
 The paper's first stage trains with the auxiliary losses only: set ``traj_coef`` and
 ``speed_coef`` to 0 (those terms are then not computed) or use ``aux_only=True``.
@@ -184,13 +186,24 @@ class _DrivingLoss(LossModule):
         return val
 
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        paths = td.get(outputs.MODEL_WAYPOINT_MODES, None)
-        if paths is None:
-            return F.l1_loss(td.get(keys.MODEL_WAYPOINTS), target), {}
-        anchors = td.get(outputs.MODEL_WAYPOINT_ANCHORS, None)
-        terms = multi_path_loss(paths, td.get(outputs.MODEL_WAYPOINT_MODE_LOGITS), target,
+        return self._waypoint_head_terms(td, target, outputs.MODEL_WAYPOINT_MODES,
+                                         outputs.MODEL_WAYPOINT_MODE_LOGITS,
+                                         outputs.MODEL_WAYPOINT_ANCHORS, "traj")
+
+    def _waypoint_head_terms(self, td: TensorDictBase, target: torch.Tensor, modes_key, logits_key,
+                             anchors_key, prefix: str) -> tuple[torch.Tensor, dict]:
+        """The waypoint head's loss: L1 of its one path, or :func:`multi_path_loss` of its paths
+        under ``modes_key`` (scores ``logits_key``, route-frame anchors ``anchors_key``)."""
+        paths = td.get(modes_key, None)
+        logits = td.get(logits_key, None)
+        if paths is None or logits is None:
+            path = td.get(keys.MODEL_WAYPOINTS) if paths is None else paths[:, 0]
+            loss = F.l1_loss(path, target)
+            return loss, ({} if paths is None else {prefix: loss})
+        anchors = td.get(anchors_key, None)
+        terms = multi_path_loss(paths, logits, target,
                                 self.model.waypoint_head.anchors if anchors is None else anchors)
-        return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
+        return sum(terms.values()), {f"{prefix}_{k}": v for k, v in terms.items()}
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -341,4 +354,11 @@ class DeLLLoss(_DrivingLoss):
             executed=td.get(keys.MODEL_WAYPOINTS) if self.executed_plan_loss else None,
             target_temperature=self.target_temperature,
         )
-        return sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
+        total, extra = sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
+        if outputs.MODEL_AUX_WAYPOINT_MODES in td.keys(include_nested=True):
+            aux, aux_terms = self._waypoint_head_terms(
+                td, target, outputs.MODEL_AUX_WAYPOINT_MODES, outputs.MODEL_AUX_WAYPOINT_MODE_LOGITS,
+                outputs.MODEL_AUX_WAYPOINT_ANCHORS, "traj_aux")
+            total = total + aux
+            extra.update(aux_terms)
+        return total, extra

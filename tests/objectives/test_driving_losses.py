@@ -141,3 +141,37 @@ def test_executed_plan_term_of_eq_9_when_asked():
     torch.testing.assert_close(out["traj_executed"], want)
     torch.testing.assert_close(out["loss_traj"], out["traj_prob"] + out["traj_best"] + out["traj_weighted"]
                                + out["traj_executed"])
+
+
+@pytest.mark.parametrize("modes", [1, 3])
+def test_waypoint_aux_trains_the_shared_decoder_and_leaves_the_plan_to_the_anchors(modes):
+    from dell_rl.modules import outputs
+    from dell_rl.objectives.trajectory import multi_path_loss
+
+    frames = FRAMES.clone()
+    plain, aux = dell_model(waypoint_modes=modes), dell_model(waypoint_modes=modes, waypoint_aux=True)
+    # the same draw builds both (the waypoint head is built either way), only the loss differs
+    torch.testing.assert_close(plain.scene_decoder.state_dict(), aux.scene_decoder.state_dict())
+    out = aux(frames.clone())
+    torch.testing.assert_close(out[keys.MODEL_WAYPOINTS], plain(frames.clone())[keys.MODEL_WAYPOINTS])
+    assert out[outputs.MODEL_AUX_WAYPOINT_MODES].shape == (8, modes, 10, 2)
+    loss = DeLLLoss(aux, sem_coef=0.0, det_coef=0.0)
+    loss.eval()
+    terms = loss(frames.clone())
+    anchor = terms["traj_prob"] + terms["traj_best"] + terms["traj_weighted"]
+    target = frames[keys.EXPERT_WAYPOINTS]
+    if modes == 1:
+        want = (out[outputs.MODEL_AUX_WAYPOINT_MODES][:, 0] - target).abs().mean()
+    else:
+        want = sum(multi_path_loss(out[outputs.MODEL_AUX_WAYPOINT_MODES],
+                                   out[outputs.MODEL_AUX_WAYPOINT_MODE_LOGITS], target,
+                                   aux.waypoint_head.anchors).values())
+    torch.testing.assert_close(terms["loss_traj"], anchor + want)
+    # the point of it: the trajectory loss reaches the shared scene decoder through the aux head
+    def decoder_grad(model):
+        model.zero_grad()
+        lo = DeLLLoss(model, sem_coef=0.0, det_coef=0.0, speed_coef=0.0)
+        lo(frames.clone())["loss_traj"].backward()
+        return torch.sqrt(sum(p.grad.square().sum() for p in model.scene_decoder.parameters()
+                              if p.grad is not None))
+    assert decoder_grad(aux) > 10 * decoder_grad(plain)
