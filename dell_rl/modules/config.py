@@ -114,7 +114,10 @@ class ModelConfig:
             lie on the expert's route-frame paths, so the anchor loss starts at 0.01 and its
             gradient into the decoder stays below 0.1 over the first 300 steps, where the
             baseline's waypoint L1 sends about 2, as much as the speed loss. No effect without
-            the evolutionary decoder (the waypoint head plans then).
+            the evolutionary decoder (the waypoint head plans then). Off by default: on GiveWay
+            (cpu config, run seeds 1-3, eval seed 1, 50 routes) it gave 72 / 90 / 68 % against
+            DeLL's 82 / 86 / 72, so the decoder's missing trajectory gradient is not what DeLL's
+            GiveWay gap is made of.
         planner_layers / planner_heads: the planning transformer of the evolutionary decoder.
         executed_plan_loss: ``DeLLLoss`` also regresses the executed plan ``Ŷ_traj`` (paper eq.
             9 as written; issue 21's deviation 3). Off by default: ``L_best`` trains the
