@@ -13,6 +13,7 @@ from dell_rl.objectives.aux import (
     speed_loss,
 )
 from dell_rl.objectives.driving import BaselineLoss, DeLLLoss, total_loss
+from dell_rl.objectives.gradients import term_gradient_norms
 from dell_rl.objectives.trajectory import (
     anchor_trajectory_loss,
     average_displacement_error,
@@ -31,5 +32,6 @@ __all__ = [
     "semantic_loss",
     "speed_loss",
     "multi_path_loss",
+    "term_gradient_norms",
     "total_loss",
 ]

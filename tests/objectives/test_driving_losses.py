@@ -175,3 +175,20 @@ def test_waypoint_aux_trains_the_shared_decoder_and_leaves_the_plan_to_the_ancho
         return torch.sqrt(sum(p.grad.square().sum() for p in model.scene_decoder.parameters()
                               if p.grad is not None))
     assert decoder_grad(aux) > 10 * decoder_grad(plain)
+
+
+def test_term_gradient_norms_say_which_term_reaches_which_part():
+    from dell_rl.objectives import term_gradient_norms
+
+    model = BaselineModel(TINY)
+    loss = BaselineLoss(model, sem_coef=0.0, det_coef=0.0)
+    model.compute_aux = False
+    out = loss(FRAMES.clone())
+    shared = list(model.scene_decoder.parameters())
+    norms = term_gradient_norms(out, shared)
+    assert set(norms) == {"loss_traj", "loss_speed"} and all(v > 0 for v in norms.values())
+    # the speed head's own weights get nothing from the waypoint loss, and the graph survives
+    assert term_gradient_norms(out, model.speed_head.parameters())["loss_traj"] == 0.0
+    total_loss(out).backward()
+    with pytest.raises(ValueError, match="no parameter requires a gradient"):
+        term_gradient_norms(out, [torch.nn.Parameter(torch.zeros(1), requires_grad=False)])
