@@ -1,6 +1,6 @@
 # demo: the cpu config's model, expert and training on a laptop budget (make demo).
 # Single-task DeLL, run seed 1, eval seed 1, 50 routes, commit 4d5f488 (README, "make demo"):
-# EmgBrake 86, TSign 80, Merge 88, Overtake 68, GiveWay 42 % (cpu config, DeLL means: 97 / 100 / 87 / 92 / 80)
+# EmgBrake 86, TSign 80, Merge 88, Overtake 68, GiveWay 42 % (cpu config, DeLL means over 3 seeds: 96.7 / 99.3 / 87.3 / 92.0 / 80.0)
 # The comments on settings it shares with configs/cpu.yaml quote the cpu config's measurements.
 # model: dell_rl.modules.ModelConfig — 0.3M parameters: patchify stem, one fusion scale
 model:
