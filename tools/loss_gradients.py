@@ -18,26 +18,22 @@ from dell_rl.lifelong import make_strategy
 from dell_rl.objectives import term_gradient_norms, total_loss
 from dell_rl.study.config import load_config
 from dell_rl.study.protocol import model_for, open_tasks
-from dell_rl.trainers import make_loss, make_optimizer, refit_feature_space, refit_trajectory_space
+from dell_rl.trainers import KnowledgeSpaceRefit, make_loss, make_optimizer
 
 
 def rows(cfg, data, strategy_name: str, steps: int, every: int, seed: int):
     strategy = make_strategy(strategy_name, cfg.strategy_config(strategy_name))
     model = model_for(cfg, strategy, seed)
-    if hasattr(model, "trajectory_space"):
-        refit_trajectory_space(model, data, torch.Generator().manual_seed(seed), cfg.train.refit.max_points)
-        refit_feature_space(model, data, torch.Generator().manual_seed(seed), cfg.train.refit.max_points)
+    r = cfg.train.refit
+    refit = KnowledgeSpaceRefit(model, r.max_points, r.every_epoch, r.n_laps, r.batch_size)
+    refit.before_task(0, data, torch.Generator().manual_seed(seed))  # as the trainer starts a task
+    refit.refit_features(0, data, torch.Generator().manual_seed(seed))
     model.train()
-    loss = make_loss(model)
-    loss.sem_coef *= cfg.train.aux_coef
-    loss.det_coef *= cfg.train.aux_coef
-    loss.brake_weight, loss.start_weight = cfg.train.brake_weight, cfg.train.start_weight
+    loss = make_loss(model, cfg.train)
     model.compute_aux = bool(loss.sem_coef or loss.det_coef)
     shared = list(model.backbone_parameters())
     heads = list(model.head_parameters())
     opt = make_optimizer([p for p in model.parameters() if p.requires_grad], cfg.train)
-    for group in opt.param_groups:
-        group["lr"] = cfg.train.lr
     order = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))
     bs = cfg.train.batch_size
     for step in range(steps):
@@ -50,7 +46,6 @@ def rows(cfg, data, strategy_name: str, steps: int, every: int, seed: int):
         opt.zero_grad()
         total_loss(out).backward()
         opt.step()
-
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -111,9 +111,10 @@ class ModelConfig:
             loss joins ``loss_traj`` and trains the shared decoder, its paths
             (``model/aux_waypoint_modes``) are never driven. The anchor loss alone sends that
             decoder almost nothing: on GiveWay the trajectory knowledge space's anchors already
-            lie on the expert's route-frame paths, so the anchor loss starts at 0.01 and its
-            gradient into the decoder stays below 0.1 over the first 300 steps, where the
-            baseline's waypoint L1 sends about 2, as much as the speed loss. No effect without
+            lie on the expert's route-frame paths, so the anchor loss starts at 0.005 and its
+            gradient into the shared perception stays at 0.000-0.007 over the first 300 steps,
+            where the baseline's waypoint L1 sends 1.1-4.0 after its first step, as much as the
+            speed loss (``tools/loss_gradients.py``, README). No effect without
             the evolutionary decoder (the waypoint head plans then). Off by default: on GiveWay
             (cpu config, run seeds 1-3, eval seed 1, 50 routes) it gave 72 / 90 / 68 % against
             DeLL's 82 / 86 / 72, so the decoder's missing trajectory gradient is not what DeLL's

@@ -344,6 +344,8 @@ class DeLLLoss(_DrivingLoss):
         self.evolutionary = model.trajectory_decoder is not None
         self.executed_plan_loss = bool(model.cfg.executed_plan_loss)
         self.target_temperature = model.cfg.target_temperature
+        #: the model also writes its auxiliary waypoint head's paths (``model.waypoint_aux``)
+        self.waypoint_aux = self.evolutionary and model.waypoint_head is not None
 
     def _traj_terms(self, td: TensorDictBase, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
         if not self.evolutionary:
@@ -355,7 +357,7 @@ class DeLLLoss(_DrivingLoss):
             target_temperature=self.target_temperature,
         )
         total, extra = sum(terms.values()), {f"traj_{k}": v for k, v in terms.items()}
-        if outputs.MODEL_AUX_WAYPOINT_MODES in td.keys(include_nested=True):
+        if self.waypoint_aux:
             aux, aux_terms = self._waypoint_head_terms(
                 td, target, outputs.MODEL_AUX_WAYPOINT_MODES, outputs.MODEL_AUX_WAYPOINT_MODE_LOGITS,
                 outputs.MODEL_AUX_WAYPOINT_ANCHORS, "traj_aux")

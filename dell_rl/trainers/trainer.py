@@ -118,9 +118,17 @@ def rank_batch_size(cfg: TrainConfig, world: World) -> int:
     return per_rank
 
 
-def make_loss(model: BaselineModel):
-    """:class:`DeLLLoss` for a DeLL model, :class:`BaselineLoss` otherwise."""
-    return DeLLLoss(model) if isinstance(model, DeLLModel) else BaselineLoss(model)
+def make_loss(model: BaselineModel, cfg: TrainConfig | None = None):
+    """:class:`DeLLLoss` for a DeLL model, :class:`BaselineLoss` otherwise; with ``cfg`` set up as
+    the trainer trains it (aux terms scaled by ``aux_coef``, the speed loss's ``brake_weight``
+    and ``start_weight``)."""
+    loss = DeLLLoss(model) if isinstance(model, DeLLModel) else BaselineLoss(model)
+    if cfg is not None:
+        loss.sem_coef *= cfg.aux_coef
+        loss.det_coef *= cfg.aux_coef
+        loss.brake_weight = cfg.brake_weight
+        loss.start_weight = cfg.start_weight
+    return loss
 
 
 def make_optimizer(params, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -203,11 +211,7 @@ class LifelongTrainer:
         self.model = model.to(self.device)
         self.strategy = strategy
         self.seed = int(seed)
-        self.loss = make_loss(self.model)
-        self.loss.sem_coef *= cfg.aux_coef
-        self.loss.det_coef *= cfg.aux_coef
-        self.loss.brake_weight = cfg.brake_weight
-        self.loss.start_weight = cfg.start_weight
+        self.loss = make_loss(self.model, cfg)
         self._coefs = {n: getattr(self.loss, n) for n in ("sem_coef", "det_coef", "traj_coef", "speed_coef")}
         r = cfg.refit
         self.refit = KnowledgeSpaceRefit(self.model, r.max_points, r.every_epoch, r.n_laps, r.batch_size,
