@@ -80,6 +80,9 @@ dagger:
     GiveWay: 20000
   beta: 0.0
   workers: 2
+  # every table of this config ran with the rounds that drop the episodes still running when a
+  # round has its frames (10-40 % of a GiveWay round's env steps; the learner's longest episodes)
+  keep_unfinished: false
 
 eval:
   routes_per_ability: 50

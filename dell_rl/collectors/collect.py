@@ -247,6 +247,25 @@ class _EpisodeAssembler:
                     finished.append(self._check(self.pending.pop(episode)))
         return finished
 
+    def pending_frames(self) -> int:
+        """Frames of the episodes begun and not finished yet."""
+        return sum(c.shape[0] for chunks in self.pending.values() for c in chunks)
+
+    def cut(self) -> list[list[TensorDictBase]]:
+        """Hand out every unfinished episode as it stands, truncated at its last frame.
+
+        That frame's ``next/truncated`` and ``next/done`` are set (``next/terminated`` stays as
+        the env left it, so false), as the env would at a time limit; the episodes are forgotten.
+        """
+        out = []
+        for episode in list(self.pending):
+            chunks = self._check(self.pending.pop(episode))
+            last = chunks[-1].clone()
+            last["next", "truncated"][-1] = True
+            last["next", "done"][-1] = True
+            out.append([*chunks[:-1], last])
+        return out
+
     @staticmethod
     def _check(chunks: list[TensorDictBase]) -> list[TensorDictBase]:
         steps = torch.cat([c[keys.STEP] for c in chunks])
@@ -391,7 +410,7 @@ def default_envs_per_worker(frames: int, workers: int) -> int:
 def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, workers: int,
                seed: int, env_config: dict, progress: bool, steps_per_batch: int,
                envs: int | None = None, backend: str = "local",
-               in_route_order: bool = True) -> TaskStorage:
+               in_route_order: bool = True, keep_unfinished: bool = False) -> TaskStorage:
     """One collection round into ``st`` until it holds ``frames`` frames.
 
     The policy writes ``action`` (and may write ``source``: 0 = the expert drove, 1 = the
@@ -401,8 +420,14 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
     frames over the whole wall time), ``startup_s`` (until the first batch: process spawn, env
     construction, the first ``steps_per_batch`` steps) and ``steady_env_steps_per_s`` (env
     steps after the first batch over the time after it). ``in_route_order`` commits the
-    episodes in route order (module docstring), else as they finish.
+    episodes in route order (module docstring), else as they finish. ``keep_unfinished`` (finish
+    order only) counts the frames of the episodes still running toward ``frames`` and, once the
+    round holds enough, commits those episodes cut at their last frame (``next/truncated``)
+    instead of discarding them; the record counts them as ``cut_episodes``, outside
+    ``episodes`` and ``success_rate``.
     """
+    if keep_unfinished and in_route_order:
+        raise ValueError("keep_unfinished needs in_route_order=False: a cut episode has no place in route order")
     envs = default_envs_per_worker(frames - len(st), workers) if envs is None else envs
     if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
         raise ValueError(f"envs_per_worker must be an integer >= 1, got {envs!r}")
@@ -412,7 +437,7 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                  for w in range(workers)]
     rounds = st.meta["rounds"] + [{
         "round": round_id, "source": source, "backend": backend, "workers": workers,
-        "envs_per_worker": envs, "in_route_order": in_route_order,
+        "envs_per_worker": envs, "in_route_order": in_route_order, "keep_unfinished": keep_unfinished,
         "seed": seed, "first_route": first_route, "frames_before": len(st), "started": time.time(),
         "finished": None,
     }]
@@ -422,18 +447,18 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
              one_torch_thread() if len(factories) == 1 else contextlib.nullcontext())
     with where:
         return _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend,
-                            progress, source, round_id, first_route, in_route_order)
+                            progress, source, round_id, first_route, in_route_order, keep_unfinished)
 
 
 def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, backend, progress,
-                 source, round_id, first_route, in_route_order) -> TaskStorage:
+                 source, round_id, first_route, in_route_order, keep_unfinished) -> TaskStorage:
     """The collector loop of :func:`_run_round`: ordered commits, then the round's record."""
     bar = tqdm(total=frames, initial=len(st), desc=f"collect {ability} ({source})", unit="frame",
                disable=not progress, dynamic_ncols=True)
     assembler = _EpisodeAssembler()
     t0, frames0, env_steps = time.perf_counter(), len(st), 0
     committed, capacity = len(st), st.meta["capacity"]  # frames handed to the committer
-    episodes, successes, learner_frames = 0, 0, 0
+    episodes, successes, learner_frames, cut_episodes = 0, 0, 0, 0
     first_batch = None  # (time, env steps) when the first batch arrived: the end of the startup
     ready: dict[int, list[TensorDictBase]] = {}  # finished episodes waiting for an earlier route
     next_episode = first_route  # the route the storage commits next
@@ -449,14 +474,20 @@ def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, 
             for parts in assembler.add(batch.select(*stored, _NEXT_OUTCOME, strict=True).clone()):
                 ready[int(parts[0][keys.EPISODE][0])] = parts
             chunks, eps = [], []
-            while committed < frames:
+            # enough frames in hand, finished or not: the running episodes end here
+            cut = (assembler.cut() if keep_unfinished and committed + _frames_of(ready.values())
+                   + assembler.pending_frames() >= frames else [])
+            while committed < frames or cut:
+                finished = True
                 if in_route_order:
                     while next_episode in assembler.dropped:
                         next_episode += 1
                     parts = ready.pop(next_episode, None)
                     next_episode += parts is not None
+                elif ready:
+                    parts = ready.pop(next(iter(ready)))
                 else:
-                    parts = ready.pop(next(iter(ready))) if ready else None
+                    parts, finished = (cut.pop(), False) if cut else (None, True)
                 if parts is None:
                     break
                 n = sum(p.shape[0] for p in parts)
@@ -475,7 +506,8 @@ def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, 
                     chunks.append(part)
                 eps.append((ep, train_seeds(ability, 1, start=ep)[0], n))
                 committed += n
-                episodes += 1
+                episodes += finished
+                cut_episodes += not finished
             if chunks:
                 committer.put(chunks, eps)
             if committed >= frames:
@@ -496,9 +528,13 @@ def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, 
                       startup_s=startup, steady_env_steps_per_s=steady,
                       episodes=episodes, successes=successes,
                       success_rate=100.0 * successes / episodes if episodes else None,
-                      learner_frames=learner_frames)
+                      learner_frames=learner_frames, cut_episodes=cut_episodes)
     st.update_meta(rounds=rounds, complete=len(st) >= frames)
     return st
+
+
+def _frames_of(episodes) -> int:
+    return sum(p.shape[0] for parts in episodes for p in parts)
 
 
 def _open_or_create(root: Path, ability: str, frames: int, headroom: int, env_config: dict,

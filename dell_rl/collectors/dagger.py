@@ -107,6 +107,7 @@ def collect_dagger(
     steps_per_batch: int = 200,
     envs_per_worker: int | None = None,
     backend: str = "local",
+    keep_unfinished: bool = False,
 ) -> TaskStorage:
     """Append one DAgger round of at least ``frames`` frames to ``<out_dir>/<ability>/``.
 
@@ -114,6 +115,10 @@ def collect_dagger(
     enough ``headroom`` for the rounds to come) and have been collected with ``env_config``.
     ``backend="ray"`` runs the ``workers`` collectors as Ray actors (:mod:`dell_rl.cluster`; Ray
     must be connected or startable here); episodes are committed as they finish either way.
+    ``keep_unfinished`` also commits the episodes still running when the round has its frames,
+    cut there (``next/truncated``), instead of discarding them: a learner stuck at a line or
+    behind a car drives the longest episodes, which a round that keeps only finished ones drops
+    first (they are the states it most needs labelled), and their steps are not thrown away.
     """
     root = Path(out_dir) / ability
     st = TaskStorage.open(root)
@@ -129,7 +134,7 @@ def collect_dagger(
     policy = BetaMixture(learner, beta, per=per, seed=seed, round_id=len(st.meta["rounds"]))
     st = _run_round(st, ability, target, policy, f"dagger beta={beta:g} per={per}", workers, seed,
                     env_config, progress, steps_per_batch, envs_per_worker, backend=check_backend(backend),
-                    in_route_order=False)
+                    in_route_order=False, keep_unfinished=keep_unfinished)
     rounds = st.meta["rounds"]
     rounds[-1]["beta"], rounds[-1]["per"] = beta, per
     st.update_meta(rounds=rounds)

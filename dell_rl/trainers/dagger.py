@@ -86,6 +86,10 @@ class DaggerConfig:
         steps_per_batch: env steps per worker between two commits.
         backend: ``local`` or ``ray`` (:mod:`dell_rl.cluster`): where the rounds' collectors
             run. The learner's weights travel to the Ray actors with the collector.
+        keep_unfinished: when a round has its frames, commit the episodes still running, cut
+            there, instead of discarding them (:func:`~dell_rl.collectors.collect_dagger`): the
+            learner's longest episodes (stuck behind a car, waiting at a line) are labelled too,
+            and no env step is thrown away. Off, the rounds of the ``cpu`` config's tables.
     """
 
     enabled: bool = False
@@ -98,6 +102,7 @@ class DaggerConfig:
     workers: int = 1
     steps_per_batch: int = 200
     backend: str = "local"
+    keep_unfinished: bool = True
 
     def __post_init__(self) -> None:
         check_backend(self.backend)
@@ -201,7 +206,7 @@ class DaggerRounds:
             st = collect_dagger(learner, ability, self.cfg.frames_for(ability), self.root, beta, per=self.cfg.per,
                                 workers=self.cfg.workers, seed=self.seed, env_config=self.env_config,
                                 progress=progress, steps_per_batch=self.cfg.steps_per_batch,
-                                backend=self.cfg.backend)
+                                backend=self.cfg.backend, keep_unfinished=self.cfg.keep_unfinished)
         finally:
             torch.set_num_threads(threads)
         info = st.meta["rounds"][-1]
@@ -209,12 +214,13 @@ class DaggerRounds:
             "ability": ability, "round": round_index, "beta": beta,
             "frames": int(info["frames"]), "learner_frames": int(info.get("learner_frames", 0)),
             "episodes": int(info.get("episodes", 0)), "success_rate": info.get("success_rate"),
+            "cut_episodes": int(info.get("cut_episodes", 0)),
             "wall_time_s": time.perf_counter() - t0,
         }
         self.records.append(record)
-        logger.info("DAgger %s round %d (beta %.3f): %d frames, learner drove %d, success %s",
+        logger.info("DAgger %s round %d (beta %.3f): %d frames, learner drove %d, success %s, %d cut",
                     ability, round_index, beta, record["frames"], record["learner_frames"],
-                    record["success_rate"])
+                    record["success_rate"], record["cut_episodes"])
         return record
 
     def rounds_done(self, ability: str) -> int:

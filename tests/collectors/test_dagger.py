@@ -66,3 +66,33 @@ def test_room_and_config_are_checked(storage):
         collect_dagger(learner(), "Merge", 10**6, storage, beta=0.5, env_config=SMALL, progress=False)
     with pytest.raises(StorageError, match="another env config"):
         collect_dagger(learner(), "Merge", 10, storage, beta=0.5, env_config={}, progress=False)
+
+
+def test_keep_unfinished_commits_the_running_episodes_cut_where_the_round_ends(storage):
+    """A learner that stands still never finishes an episode: a round that keeps only finished
+    episodes would drive until the time limit and store none of those states; with
+    ``keep_unfinished`` the round stops at its frames and stores every step it drove."""
+    n0 = len(TaskStorage.open(storage / "Merge"))
+    standing = TensorDictModule(ConstantAction([-5.0, 0.0]), in_keys=[keys.OBS_EGO], out_keys=[keys.ACTION])
+    st = collect_dagger(standing, "Merge", 150, storage, beta=0.0, env_config=SMALL, progress=False,
+                        envs_per_worker=2, steps_per_batch=100, keep_unfinished=True)
+    record = st.meta["rounds"][-1]
+    assert record["keep_unfinished"] and record["cut_episodes"] == 2 and record["episodes"] == 0
+    assert record["success_rate"] is None
+    assert len(st) - n0 == record["frames"] == record["env_steps"] == 200  # no step thrown away
+    new = st[n0:len(st)]
+    for ep in new[keys.EPISODE].unique():
+        rows = new[new[keys.EPISODE] == ep]
+        assert torch.equal(rows[keys.STEP], torch.arange(rows.shape[0]))
+        done, truncated = rows["next", "done"].flatten(), rows["next", "truncated"].flatten()
+        assert done[-1] and truncated[-1] and not done[:-1].any()  # cut at its last frame
+        assert not rows["next", "terminated"].any()
+    assert (new[keys.SOURCE] == 1).all()
+
+
+def test_keep_unfinished_needs_finish_order(storage):
+    from dell_rl.collectors.collect import _run_round
+
+    with pytest.raises(ValueError, match="keep_unfinished needs in_route_order=False"):
+        _run_round(TaskStorage.open(storage / "Merge"), "Merge", 10, learner(), "x", 1, 0, SMALL, False, 100,
+                   in_route_order=True, keep_unfinished=True)
