@@ -24,7 +24,11 @@ workers, sub-envs or machines. The price is the routes driven past the cut: 1.53
 stored frame against 1.15 in finish order (EmgBrake, 10K frames, 2 workers × 8 sub-envs; Merge
 1.92 against 1.26). DAgger rounds, which run inside every training run, commit in finish order
 (``in_route_order=False``): with several workers, which episodes a round keeps depends on
-timing. With one worker the round is a function of its inputs on either backend: a local
+timing. They may also keep their unfinished episodes (``keep_unfinished``): the round counts the
+frames of the episodes still running and, once it holds its frames, commits those cut at their
+last frame, so it ends at its frame target (to a batch) and throws no env step away; otherwise
+the running episodes are dropped, the learner's longest first (on the ``cpu`` config's GiveWay
+rounds of 20K frames, 2K-8K env steps a round). With one worker the round is a function of its inputs on either backend: a local
 worker drives in this process on one torch thread, as a Ray actor or spawned worker does, so
 a learner's float rounding does not depend on the trainer's ``train.threads``.
 
