@@ -27,10 +27,10 @@ stored frame against 1.15 in finish order (EmgBrake, 10K frames, 2 workers × 8 
 timing. They may also keep their unfinished episodes (``keep_unfinished``): the round counts the
 frames of the episodes still running and, once it holds its frames, commits those cut at their
 last frame, so it ends at its frame target (to a batch) and throws no env step away; otherwise
-the running episodes are dropped, the learner's longest first (on the ``cpu`` config's GiveWay
-rounds of 20K frames, 2K-8K env steps a round). With one worker the round is a function of its inputs on either backend: a local
-worker drives in this process on one torch thread, as a Ray actor or spawned worker does, so
-a learner's float rounding does not depend on the trainer's ``train.threads``.
+the running episodes are dropped, the learner's longest first (19-32 % of the env steps of the
+``cpu`` config's rounds). With one worker the round is a function of its inputs on either
+backend: a local worker drives in this process on one torch thread, as a Ray actor or spawned
+worker does, so a learner's float rounding does not depend on the trainer's ``train.threads``.
 
 Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
 scales them by one factor.

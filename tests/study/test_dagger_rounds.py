@@ -49,6 +49,10 @@ def test_a_round_labels_the_learners_states(tiny_config, tmp_path):
     expert_eps = set(TaskStorage.open(cfg.data_dir / "Merge").episode_ids)
     assert not expert_eps & set(st.episode_ids)
     assert rec["episodes"] >= 1 and rec["success_rate"] is not None
+    # the episodes still running when the round had its frames are kept, cut (keep_unfinished)
+    meta = st.meta["rounds"][-1]
+    assert meta["keep_unfinished"] and rec["cut_episodes"] == meta["cut_episodes"] >= 1
+    assert meta["env_steps"] == rec["frames"]
 
 
 def test_trainer_trains_on_the_aggregate(tiny_config, tmp_path):
