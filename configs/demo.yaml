@@ -1,6 +1,6 @@
 # demo: the cpu config's model, expert and training on a laptop budget (make demo).
-# Single-task DeLL, run seed 1, eval seed 1, 50 routes, commit 4d5f488 (README, "make demo"):
-# EmgBrake 86, TSign 80, Merge 88, Overtake 68, GiveWay 42 % (cpu config, DeLL means over 3 seeds: 96.7 / 99.3 / 87.3 / 92.0 / 80.0)
+# Single-task DeLL, run seed 1, eval seed 1, 50 routes, commit 9dcd3a1 (README, "make demo"):
+# EmgBrake 90, TSign 80, Merge 86, Overtake 72, GiveWay 52 % (cpu config, DeLL means over 3 seeds: 96.7 / 99.3 / 87.3 / 92.0 / 80.0)
 # The comments on settings it shares with configs/cpu.yaml quote the cpu config's measurements.
 # model: dell_rl.modules.ModelConfig — 0.3M parameters: patchify stem, one fusion scale
 model:
@@ -73,7 +73,9 @@ train:
 
 # two rounds of 4K learner-driven frames (expert-labelled) after epochs 2 and 4, 8K for GiveWay
 # (the cpu config's four rounds of 10K / 20K are what its table needs; GiveWay seed 1 with 8K
-# expert frames and two rounds of 12K: 54 %, 627 s of training against 218 s on a shared machine)
+# expert frames and two rounds of 12K: 54 %, 627 s of training against 218 s on a shared machine,
+# at 4d5f488); the rounds keep their unfinished episodes (keep_unfinished, the default): at 4d5f488,
+# with rounds that dropped them, the single-task DeLL runs above gave 86 / 80 / 88 / 68 / 42 %
 dagger:
   enabled: true
   rounds: 2
