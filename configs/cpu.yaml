@@ -80,8 +80,9 @@ dagger:
     GiveWay: 20000
   beta: 0.0
   workers: 2
-  # every table of this config ran with the rounds that drop the episodes still running when a
-  # round has its frames (10-40 % of a GiveWay round's env steps; the learner's longest episodes)
+  # the rounds drop the episodes still running when they have their frames (19-32 % of their env
+  # steps, the learner's longest episodes), as every table of this config ran; keeping them, cut,
+  # gave DeLL on GiveWay 80 / 80 / 54 % (seeds 1-3) against 82 / 86 / 72
   keep_unfinished: false
 
 eval:

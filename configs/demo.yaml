@@ -74,8 +74,9 @@ train:
 # two rounds of 4K learner-driven frames (expert-labelled) after epochs 2 and 4, 8K for GiveWay
 # (the cpu config's four rounds of 10K / 20K are what its table needs; GiveWay seed 1 with 8K
 # expert frames and two rounds of 12K: 54 %, 627 s of training against 218 s on a shared machine,
-# at 4d5f488); the rounds keep their unfinished episodes (keep_unfinished, the default): at 4d5f488,
-# with rounds that dropped them, the single-task DeLL runs above gave 86 / 80 / 88 / 68 / 42 %
+# at 4d5f488). The rounds keep their unfinished episodes, cut (keep_unfinished): at 4d5f488, with
+# rounds that dropped them, the single-task DeLL runs above gave 86 / 80 / 88 / 68 / 42 %, the
+# baseline's 90 / 36 / 76 / 24 / 74 against 94 / 58 / 78 / 76 / 62 (README, "make demo")
 dagger:
   enabled: true
   rounds: 2
@@ -84,6 +85,7 @@ dagger:
     GiveWay: 8000
   beta: 0.0
   workers: 2
+  keep_unfinished: true
 
 # 5 routes per ability after every task: the demo's numbers are a picture, not a result
 eval:

@@ -89,7 +89,11 @@ class DaggerConfig:
         keep_unfinished: when a round has its frames, commit the episodes still running, cut
             there, instead of discarding them (:func:`~dell_rl.collectors.collect_dagger`): the
             learner's longest episodes (stuck behind a car, waiting at a line) are labelled too,
-            and no env step is thrown away. Off, the rounds of the ``cpu`` config's tables.
+            and no env step is thrown away (the ``cpu`` config's rounds threw away 19-32 % of
+            theirs). Off by default, as every ``cpu`` table ran; the ``demo`` config turns it on.
+            Measured (eval seed 1, 50 routes): DeLL on the ``cpu`` config's GiveWay, seeds 1-3,
+            80 / 80 / 54 % with it against 82 / 86 / 72 without; the ``demo`` config's
+            single-task runs (seed 1) 74.8 % over its ten (ability, model) runs against 66.4.
     """
 
     enabled: bool = False
@@ -102,7 +106,7 @@ class DaggerConfig:
     workers: int = 1
     steps_per_batch: int = 200
     backend: str = "local"
-    keep_unfinished: bool = True
+    keep_unfinished: bool = False
 
     def __post_init__(self) -> None:
         check_backend(self.backend)

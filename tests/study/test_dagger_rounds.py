@@ -32,7 +32,8 @@ def test_a_round_labels_the_learners_states(tiny_config, tmp_path):
     cfg = load_config(tiny_config)
     torch.manual_seed(0)
     model = make_model(ModelConfig.from_size("tiny", architecture="baseline"), cfg.data.observation)
-    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=60, beta=0.3), tmp_path, cfg.data.env)
+    rounds = DaggerRounds(DaggerConfig(enabled=True, rounds=1, frames=60, beta=0.3, keep_unfinished=True),
+                          tmp_path, cfg.data.env)
     rec = rounds.run_round("Merge", 0, DrivingPolicy(model.eval()), progress=False)
     st = TaskStorage.open(tmp_path / "Merge")
     frames = st[:]
