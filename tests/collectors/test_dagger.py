@@ -69,9 +69,9 @@ def test_room_and_config_are_checked(storage):
 
 
 def test_keep_unfinished_commits_the_running_episodes_cut_where_the_round_ends(storage):
-    """A learner that stands still never finishes an episode: a round that keeps only finished
-    episodes would drive until the time limit and store none of those states; with
-    ``keep_unfinished`` the round stops at its frames and stores every step it drove."""
+    """A learner that stands still finishes no episode before the time limit: a round that keeps
+    only finished episodes drives on until some end and throws away the steps of the others;
+    with ``keep_unfinished`` the round stops at its frames and stores every step it drove."""
     n0 = len(TaskStorage.open(storage / "Merge"))
     standing = TensorDictModule(ConstantAction([-5.0, 0.0]), in_keys=[keys.OBS_EGO], out_keys=[keys.ACTION])
     st = collect_dagger(standing, "Merge", 150, storage, beta=0.0, env_config=SMALL, progress=False,
