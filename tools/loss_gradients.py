@@ -47,6 +47,7 @@ def rows(cfg, data, strategy_name: str, steps: int, every: int, seed: int):
         total_loss(out).backward()
         opt.step()
 
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="cpu")

@@ -92,8 +92,9 @@ class DaggerConfig:
             and no env step is thrown away (the ``cpu`` config's rounds threw away 19-32 % of
             theirs). Off by default, as every ``cpu`` table ran; the ``demo`` config turns it on.
             Measured (eval seed 1, 50 routes): DeLL on the ``cpu`` config's GiveWay, seeds 1-3,
-            80 / 80 / 54 % with it against 82 / 86 / 72 without; the ``demo`` config's
-            single-task runs (seed 1) 74.8 % over its ten (ability, model) runs against 66.4.
+            80 / 80 / 54 % with it against 82 / 86 / 72 without; on the ``demo`` config, one seed
+            per (ability, model), 74.8 % over its ten single-task runs against 66.4 (another
+            commit and machine load: a picture, not a result).
     """
 
     enabled: bool = False
