@@ -163,17 +163,23 @@ class BaselineModel(TensorDictModuleBase):
 
     @contextlib.contextmanager
     def planning(self) -> Iterator[BaselineModel]:
-        """Eval mode without the auxiliary heads for the ``with`` block, the previous mode and
-        :attr:`compute_aux` restored after it (driving, refits, probes)."""
+        """Eval mode without the auxiliary heads for the ``with`` block; every submodule's
+        previous mode and :attr:`compute_aux` restored after it (driving, refits, probes).
+
+        Each submodule gets its own mode back, not ``train()`` on the whole model: a later
+        task's frozen backbone is in eval mode inside a training model, and ``train()`` would
+        wake its batch norms, which then re-estimated their statistics on the new task's
+        frames for the epoch after every feature-space refit."""
         was_training, had_aux = self.training, self.compute_aux
+        modes = [(m, m.training) for m in self.modules()] if was_training else []
         if was_training:  # Module.train walks every submodule: 11 % of a lockstep evaluation
             self.eval()
         self.compute_aux = False
         try:
             yield self
         finally:
-            if was_training:
-                self.train()
+            for m, mode in modes:
+                m.training = mode
             self.compute_aux = had_aux
 
     def _driving_memo(self) -> dict:

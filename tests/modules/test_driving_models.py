@@ -142,6 +142,19 @@ def test_planning_is_eval_without_aux_and_leaves_an_eval_model_untouched(monkeyp
     assert walks == [] and not model.training and model.compute_aux
 
 
+def test_planning_gives_every_submodule_its_own_mode_back():
+    """A later task's frozen backbone is in eval mode inside a training model: it stays so."""
+    model = dell()
+    model.train()
+    for m in model.backbone_modules():
+        m.eval()
+    before = {name: m.training for name, m in model.named_modules()}
+    with model.planning():
+        assert not any(m.training for m in model.modules())
+    assert {name: m.training for name, m in model.named_modules()} == before
+    assert not model.backbone.training and model.speed_head.training
+
+
 def test_driving_copy_drives_the_same_whatever_the_training_froze():
     """A frozen backbone (requires_grad off) and the same weights loaded fresh (all on) give one
     driving copy: nothing in it requires gradients, and its plan is the same to the bit."""

@@ -70,8 +70,11 @@ class Recorder(Strategy):
         self.calls.append(("after_task", ctx.index))
 
 
-def test_task_one_two_stages_then_frozen_backbone_and_hook_order():
-    m = model()
+@pytest.mark.parametrize("arch", ["baseline", "dell"])
+def test_task_one_two_stages_then_frozen_backbone_and_hook_order(arch):
+    """Task 2 moves neither the backbone's weights nor its batch-norm statistics (DeLL's
+    feature-space refit at the stage's start once woke them for an epoch)."""
+    m = model(arch)
     rec = Recorder()
     trainer = LifelongTrainer(m, rec, CFG, progress=False)
     stats = trainer.train_task(0, "EmgBrake", frames(20, 0), [])
@@ -82,12 +85,12 @@ def test_task_one_two_stages_then_frozen_backbone_and_hook_order():
                    ("after_task", 0)]
     assert [c[1] for c in rec.calls if c[0] == "batch"] == list(range(9))  # 3 epochs x 3 batches
     backbone = snapshot(m.backbone_parameters())
-    bn = [b.clone() for n, b in m.backbone.named_buffers() if "running_mean" in n]
+    bn = [b.clone() for n, b in m.backbone.named_buffers() if "running" in n]
     head = snapshot(m.head_parameters())
     trainer.train_task(1, "TSign", frames(20, 1), ["EmgBrake"])
     assert all(torch.equal(a, b) for a, b in zip(backbone, m.backbone_parameters(), strict=True))
-    assert all(torch.equal(a, b) for a, b in zip(
-        bn, [b for n, b in m.backbone.named_buffers() if "running_mean" in n], strict=True))
+    assert bn and all(torch.equal(a, b) for a, b in zip(
+        bn, [b for n, b in m.backbone.named_buffers() if "running" in n], strict=True))
     assert not all(torch.equal(a, b) for a, b in zip(head, m.head_parameters(), strict=True))
 
 
