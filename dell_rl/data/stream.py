@@ -44,7 +44,7 @@ from torchrl.data import (
 from dell_rl.data.keys import ABILITIES, task_id
 from dell_rl.data.storage import META_FILE, StorageError, TaskStorage
 
-__all__ = ["ConcatFrames", "FramePrefix", "FrameRows", "FrameStorage", "TaskStream", "frames_buffer"]
+__all__ = ["ConcatFrames", "FramePrefix", "FrameRows", "FrameStorage", "FramesWith", "TaskStream", "frames_buffer"]
 
 
 class TaskStream:
@@ -203,6 +203,38 @@ class FrameRows:
 
     def __getitem__(self, index) -> TensorDictBase:
         return self.source[self.rows[torch.as_tensor(index, dtype=torch.int64).reshape(-1)]]
+
+
+class FramesWith:
+    """A frame source (``len`` + ``[index_tensor]``) with per-frame tensors of its own beside
+    the source's keys: index ``i`` reads ``source[i]`` and row ``i`` of each column (a frozen
+    perception's features, :class:`dell_rl.trainers.FrozenFeatures`).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> src = TensorDict({"x": torch.arange(4)}, [4])
+        >>> both = FramesWith(src, {"y": torch.arange(40, 44)})
+        >>> out = both[torch.tensor([3, 1])]
+        >>> len(both), out["x"].tolist(), out["y"].tolist()
+        (4, [3, 1], [43, 41])
+    """
+
+    def __init__(self, source, columns: dict) -> None:
+        for key, col in columns.items():
+            if len(col) != len(source):
+                raise ValueError(f"FramesWith: column {key!r} has {len(col)} rows for {len(source)} frames")
+        self.source, self.columns = source, dict(columns)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index) -> TensorDictBase:
+        index = torch.as_tensor(index, dtype=torch.int64).reshape(-1)
+        out = self.source[index]
+        for key, col in self.columns.items():
+            out.set(key, col[index])
+        return out
 
 
 class FrameStorage(Storage):

@@ -106,6 +106,7 @@ class BaselineModel(TensorDictModuleBase):
         self.speed_head = SpeedHead(cfg.dim, relative=cfg.speed_head == "relative", hold=cfg.speed_hold)
         #: compute the auxiliary heads (turn off for driving: the plan does not need them)
         self.compute_aux = True
+        self._fused_given = False
         self.out_keys = self._out_keys()
 
     def _out_keys(self) -> list:
@@ -182,6 +183,39 @@ class BaselineModel(TensorDictModuleBase):
                 m.training = mode
             self.compute_aux = had_aux
 
+    @contextlib.contextmanager
+    def reading_fused(self, enabled: bool = True) -> Iterator[BaselineModel]:
+        """For the ``with`` block, a tensordict that carries ``model/fused`` is planned from it
+        and the perception does not run (a frozen perception's features computed once,
+        :class:`~dell_rl.trainers.FrozenFeatures`); one without it is perceived as always.
+        The auxiliary heads read the perception's maps, so :attr:`compute_aux` must be off.
+
+        Example:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from dell_rl.data import keys
+            >>> from dell_rl.modules import BaselineModel, ModelConfig
+            >>> model = BaselineModel(ModelConfig.from_size("tiny")).eval()
+            >>> model.compute_aux = False
+            >>> td = TensorDict({keys.OBS_BEV: torch.rand(2, 7, 64, 64),
+            ...                  keys.OBS_OBJECTS: torch.zeros(2, 16, 10),
+            ...                  keys.OBS_EGO: torch.zeros(2, len(keys.EGO_FEATURES))}, batch_size=[2])
+            >>> fused = model(td.clone())[keys.MODEL_FUSED]
+            >>> with model.reading_fused():
+            ...     out = model(td.clone().set(keys.MODEL_FUSED, fused))
+            >>> torch.equal(out[keys.MODEL_WAYPOINTS], model(td.clone())[keys.MODEL_WAYPOINTS])
+            True
+        """
+        if enabled and self.compute_aux:
+            raise RuntimeError("reading_fused needs compute_aux off: the auxiliary heads read the "
+                               "perception's maps, which a given model/fused skips")
+        was = self._fused_given
+        self._fused_given = bool(enabled)
+        try:
+            yield self
+        finally:
+            self._fused_given = was
+
     def _driving_memo(self) -> dict:
         """``deepcopy`` memo of the state the copy leaves behind (None for everything here)."""
         return {}
@@ -240,8 +274,14 @@ class BaselineModel(TensorDictModuleBase):
         }
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        lead, fused, writes = self.perceive(tensordict)
         ego = tensordict.get(keys.OBS_EGO)
+        if self._fused_given and keys.MODEL_FUSED in tensordict.keys(include_nested=True):
+            lead = ego.shape[:-1]
+            fused = tensordict.get(keys.MODEL_FUSED)
+            fused = fused.reshape(-1, *fused.shape[-2:])
+            writes = {keys.MODEL_FUSED: fused}
+        else:
+            lead, fused, writes = self.perceive(tensordict)
         writes.update(self.plan(fused, ego.reshape(-1, ego.shape[-1])))
         for key, val in writes.items():
             tensordict.set(key, val.reshape(tuple(lead) + tuple(val.shape[1:])))

@@ -15,6 +15,7 @@ from dell_rl.trainers.checkpoint import (
 )
 from dell_rl.trainers.config import RefitConfig, TrainConfig
 from dell_rl.trainers.distributed import World, current_world
+from dell_rl.trainers.frozen_features import FrozenFeatures
 from dell_rl.trainers.refit import (
     KnowledgeSpaceRefit,
     fused_features,
@@ -34,6 +35,7 @@ from dell_rl.trainers.trainer import (
 __all__ = [
     "CHECKPOINT_FILE",
     "CheckpointError",
+    "FrozenFeatures",
     "KnowledgeSpaceRefit",
     "LifelongTrainer",
     "RefitConfig",

@@ -80,6 +80,10 @@ class TrainConfig:
             (:func:`~dell_rl.objectives.driving.speed_change_weights`; 0: unweighted).
         start_weight: extra weight of the start frames (standing ego, label moves it off) in
             the speed loss (the same function; 0: unweighted).
+        frozen_features: in stages with a frozen backbone (tasks 2..N), compute the fused
+            features of the task's frames once (:class:`~dell_rl.trainers.FrozenFeatures`)
+            instead of perceiving every batch; false perceives every batch (the two differ by
+            float rounding: the perception is not batch-invariant to the bit).
     """
 
     batch_size: int = 32
@@ -100,6 +104,7 @@ class TrainConfig:
     aux_coef: float = 1.0
     brake_weight: float = 0.0
     start_weight: float = 0.0
+    frozen_features: bool = True
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "epochs", "log_every"):

@@ -45,7 +45,9 @@ uninterrupted one (same machine, same thread count).
 
 Tasks 2..N: the backbone (perception, aux heads, scene decoder) is frozen, in eval mode, and
 the auxiliary losses are skipped (with the heads that compute them frozen they have no
-gradient to give).
+gradient to give). Its features do not change within such a stage, so they are computed once
+per stage (and for the frames each DAgger round adds) and the steps plan from them
+(:class:`~dell_rl.trainers.FrozenFeatures`, ``train.frozen_features``).
 
 Under ``torchrun`` (:mod:`dell_rl.trainers.distributed`) every rank runs this loop on its shard
 of each epoch's batches, with ``DistributedDataParallel`` around the loss (the strategy's
@@ -78,6 +80,7 @@ from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
 from dell_rl.trainers.checkpoint import CheckpointError
 from dell_rl.trainers.config import TrainConfig
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
+from dell_rl.trainers.frozen_features import FrozenFeatures
 from dell_rl.trainers.distributed import World, current_world, epoch_shard
 from dell_rl.trainers.refit import KnowledgeSpaceRefit
 
@@ -220,6 +223,8 @@ class LifelongTrainer:
         self.dagger = dagger
         self.progress = progress and self.world.main
         self.batches = ReplayBatches if batches is None else batches
+        #: the frozen perception's features of a frozen-backbone stage (``train.frozen_features``)
+        self.features = FrozenFeatures(self.model) if cfg.frozen_features else None
         self.logger = _make_logger(cfg.logger, log_dir if self.world.main else None)
         self.global_step = 0
         strategy.setup(self.model)
@@ -309,6 +314,8 @@ class LifelongTrainer:
         for s_idx in range(prog["stage"], len(stages)):
             stage = stages[s_idx]
             self._configure(stage)
+            if self.features is not None:
+                self.features.clear()
             trainable[stage.name] = trainable_parameters(self.model)
             params = [p for p in self.model.parameters() if p.requires_grad]
             opt = make_optimizer(params, self.cfg)
@@ -378,6 +385,8 @@ class LifelongTrainer:
             self.dagger.records.extend(records)
         ctx.data = self._aggregate(ctx.ability, expert)
         ctx.state["stream"][ctx.ability] = ctx.data
+        if self.features is not None and isinstance(expert, dict):
+            self.features.clear()  # a joint aggregate grows inside, not at its end
         self.refit.after_new_data(ctx.index, ctx.data, ctx.generator(100 + done))
         self._configure(stage)
 
@@ -402,8 +411,14 @@ class LifelongTrainer:
     def _epoch(self, ctx: TaskContext, stage: Stage, s_idx: int, epoch: int, opt, sched,
                step0: int) -> dict:
         wanted = list(dict.fromkeys([*self.loss.in_keys, keys.TASK]))
+        cached = self.features is not None and not stage.train_backbone
+        source = ctx.data
+        if cached:
+            with self._autocast():
+                source = self.features.frames(ctx.data)
+            wanted.append(keys.MODEL_FUSED)
         shard = {"world": self.world} if self.world.distributed else {}
-        batches = self.batches(ctx.data, self.cfg.batch_size, ctx.generator(s_idx, epoch), wanted, **shard)
+        batches = self.batches(source, self.cfg.batch_size, ctx.generator(s_idx, epoch), wanted, **shard)
         n_batches = len(batches)
         # stages that train the backbone leave parts of it without gradient (the aux stage: the
         # planning part; the last fusion layer's object branch feeds nothing); frozen ones do not
@@ -417,8 +432,12 @@ class LifelongTrainer:
         try:
             for b, batch in enumerate(batches):
                 batch = batch.to(self.device)
+                if cached:
+                    batch, fused = self.features.take(batch)
                 batch = self.strategy.process_batch(ctx, batch, step0 + steps)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16"):
+                with self._autocast(), self.model.reading_fused(cached):
+                    if cached:
+                        batch = self.features.attach(batch, fused)
                     losses = TensorDict(step(batch), batch_size=[])
                     total = total_loss(losses)
                 if not torch.isfinite(total):
@@ -454,6 +473,9 @@ class LifelongTrainer:
         wall = time.perf_counter() - t0
         return {"steps": steps, "frames": frames, "wall_time_s": wall,
                 "mean": {k: v / max(steps, 1) for k, v in sums.items()}}
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16")
 
     def _log_epoch(self, ctx: TaskContext, stage: Stage, epoch: int, stats: dict) -> None:
         mean = stats["mean"]
