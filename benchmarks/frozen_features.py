@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             st = TaskStorage.open(args.data)
             data = FramePrefix(st, min(args.frames, len(st)))
-        for path, table in PATHS.items():  # warm-up: first steps allocate, first reads fault pages in
+        for table in PATHS.values():  # warm-up: first steps allocate, first reads fault pages in
             frozen_stage(table, FramePrefix(data, min(len(data), 4 * args.batch_size)), cfg, args)
         for r in range(args.rounds):
             for path, table in PATHS.items():

@@ -80,8 +80,8 @@ from dell_rl.objectives import BaselineLoss, DeLLLoss, total_loss
 from dell_rl.trainers.checkpoint import CheckpointError
 from dell_rl.trainers.config import TrainConfig
 from dell_rl.trainers.dagger import DaggerRounds, round_epochs
-from dell_rl.trainers.frozen_features import FrozenFeatures
 from dell_rl.trainers.distributed import World, current_world, epoch_shard
+from dell_rl.trainers.frozen_features import FrozenFeatures
 from dell_rl.trainers.refit import KnowledgeSpaceRefit
 
 __all__ = ["CosineSchedule", "IndexBatches", "LifelongTrainer", "LossStep", "ReplayBatches", "make_loss",
