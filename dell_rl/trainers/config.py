@@ -83,7 +83,8 @@ class TrainConfig:
         frozen_features: in stages with a frozen backbone (tasks 2..N), compute the fused
             features of the task's frames once (:class:`~dell_rl.trainers.FrozenFeatures`)
             instead of perceiving every batch; false perceives every batch (the two differ by
-            float rounding: the perception is not batch-invariant to the bit).
+            float rounding: the perception is not batch-invariant to the bit). The table holds
+            ``11 · model.dim`` floats a frame in host memory (2.8 KB on the cpu config).
     """
 
     batch_size: int = 32
