@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from kill_helpers import dell_killed, dell_popen, kill_when, strip_timings
+from kill_helpers import dell_killed, strip_timings
 
 from dell_rl.data.safe_load import load_tensors
 from dell_rl.data.storage import StorageError
@@ -93,16 +93,11 @@ def test_dell_grows_knowledge_spaces(dell_run):
 def test_sigkill_during_task_2_then_resume_gives_the_same_results(tiny_config, finetune_run, tmp_path):
     _, reference = finetune_run
     out = tmp_path / "killed"
-    proc = dell_popen(*_lifelong_args(tiny_config, "finetune", out))
-
-    def mid_task_2():  # an epoch of task 2 done, more to come
-        try:
-            tp = load_tensors(out / "checkpoint.pt").get("task_progress")
-        except (OSError, ValueError):  # not there yet, or being replaced this instant
-            return None
-        return tp if tp and tp["index"] == 1 else None
-
-    kill_when(proc, mid_task_2, what="a checkpoint during task 2")
+    # on entering task 2's second epoch, its first epoch's checkpoint written (a self-kill: a
+    # frozen-backbone epoch of the tiny config is over before a poll from outside would see it)
+    dell_killed(("dell_rl.trainers.trainer:LifelongTrainer._epoch", 2), *_lifelong_args(tiny_config, "finetune", out),
+                after=("dell_rl.trainers.trainer:LifelongTrainer.train_task", 2))
+    assert load_tensors(out / "checkpoint.pt")["task_progress"]["index"] == 1
     assert not (out / "results.json").exists()
     with pytest.raises(CheckpointError, match="resume"):
         run_lifelong(tiny_config, "finetune", 0, out, progress=False)
