@@ -165,7 +165,11 @@ class Strategy:
         """Called before the first epoch of a stage (and again when a stage resumes)."""
 
     def process_batch(self, ctx: TaskContext, batch: TensorDictBase, step: int) -> TensorDictBase:
-        """The batch the loss sees; ``step`` counts optimizer steps within the task."""
+        """The batch the loss sees; ``step`` counts optimizer steps within the task.
+
+        It may append frames (experience replay) but keeps the sampled ones first and in order:
+        in a frozen-backbone stage the trainer puts their precomputed features back on those
+        rows (``train.frozen_features``) and perceives the appended ones."""
         return batch
 
     def penalty(self, ctx: TaskContext, batch: TensorDictBase, losses: TensorDictBase) -> dict[str, torch.Tensor]:
