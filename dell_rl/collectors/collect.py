@@ -23,8 +23,10 @@ deterministic function of (ability, frames, seed, env config), the same for any 
 workers, sub-envs or machines. The price is the routes driven past the cut: 1.53 env steps per
 stored frame against 1.15 in finish order (EmgBrake, 10K frames, 2 workers × 8 sub-envs; Merge
 1.92 against 1.26). DAgger rounds, which run inside every training run, commit in finish order
-(``in_route_order=False``): with several workers, which episodes a round keeps depends on
-timing. They may also keep their unfinished episodes (``keep_unfinished``): the round counts the
+(``in_route_order=False``); their workers step in lockstep (a synchronous collector: each batch
+holds every worker's steps, in worker order), so the order in which episodes finish, and the
+round, does not depend on which worker ran faster (on the ``ray`` backend it still does). They
+may also keep their unfinished episodes (``keep_unfinished``): the round counts the
 frames of the episodes still running and, once it holds its frames, commits those cut at their
 last frame, so it ends at its frame target (to a batch) and throws no env step away; otherwise
 the running episodes are dropped, the learner's longest first (19-32 % of the env steps of the
@@ -141,23 +143,26 @@ def expert_policy() -> TensorDictModule:
 
 
 def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int,
-                    backend: str = "local"):
-    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of spawn workers;
-    with ``backend="ray"``, a ``RayCollector`` of one remote ``Collector`` per factory (Ray must
-    be connected: :func:`dell_rl.cluster.ray_session`).
+                    backend: str = "local", lockstep: bool = False):
+    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of spawn workers
+    (``MultiSyncCollector`` with ``lockstep``); with ``backend="ray"``, a ``RayCollector`` of one
+    remote ``Collector`` per factory (Ray must be connected: :func:`dell_rl.cluster.ray_session`).
 
     Each worker steps its factory's ``envs`` sub-envs ``ceil(steps_per_worker / envs)`` times
     per batch and starts its next batch as soon as the main process has taken the last one (the
     synchronous ``MultiSyncCollector`` holds every worker until the slowest is done and the
     main process has stacked their batches: 849 against 928 env steps/s with 2 workers of 8
-    sub-envs on 2 cores, Merge, 12000 frames, in a one-off comparison script).
+    sub-envs on 2 cores, Merge, 12000 frames, in a one-off comparison script). ``lockstep``
+    takes that price for a batch that holds every worker's steps, rows in worker order
+    (``[workers · envs, T]``), so that the order in which episodes finish, and with it a round
+    that commits in finish order, does not depend on which worker ran faster.
     The single-process collector returns its own buffer (``return_same_td``): the caller copies
     what it keeps before asking for the next batch.
 
     Returns ``(collector, schemes)``: the weight-sync schemes handed to a multi-process
     collector (none for one worker). Stop both with :func:`_shutdown_collector`.
     """
-    from torchrl.collectors import Collector, MultiAsyncCollector
+    from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     envs = factories[0].envs
@@ -183,10 +188,16 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
     else:
         schemes.append(SharedMemWeightSyncScheme(atomic=True))
         with _single_threaded_children():
-            collector = MultiAsyncCollector(
-                list(factories), policy, frames_per_batch=frames, num_sub_threads=1,
-                weight_sync_schemes={"policy": schemes[0]}, **common,
-            )
+            if lockstep:
+                collector = MultiSyncCollector(
+                    list(factories), policy, frames_per_batch=frames * len(factories), cat_results=0,
+                    num_sub_threads=1, weight_sync_schemes={"policy": schemes[0]}, **common,
+                )
+            else:
+                collector = MultiAsyncCollector(
+                    list(factories), policy, frames_per_batch=frames, num_sub_threads=1,
+                    weight_sync_schemes={"policy": schemes[0]}, **common,
+                )
     # no collector.set_seed: the route schedule of each env fixes every reset seed
     torch.manual_seed(seed)
     return collector, schemes
@@ -466,7 +477,8 @@ def _drive_round(st, ability, frames, policy, factories, steps_per_batch, seed, 
     first_batch = None  # (time, env steps) when the first batch arrived: the end of the startup
     ready: dict[int, list[TensorDictBase]] = {}  # finished episodes waiting for an earlier route
     next_episode = first_route  # the route the storage commits next
-    collector, schemes = _make_collector(factories, policy, steps_per_batch, seed, backend)
+    collector, schemes = _make_collector(factories, policy, steps_per_batch, seed, backend,
+                                         lockstep=not in_route_order)
     committer = _Committer(st, bar)
     failed = True
     try:

@@ -96,3 +96,41 @@ def test_keep_unfinished_needs_finish_order(storage):
     with pytest.raises(ValueError, match="keep_unfinished needs in_route_order=False"):
         _run_round(TaskStorage.open(storage / "Merge"), "Merge", 10, learner(), "x", 1, 0, SMALL, False, 100,
                    in_route_order=True, keep_unfinished=True)
+
+
+class SlowOnSomeRoutes(torch.nn.Module):
+    """The learner's action, ``delay`` seconds late on a step where a sub-env drives one of the
+    routes ``≡ slow (mod every)``: with two workers of two sub-envs, worker 1's routes."""
+
+    def __init__(self, delay: float, every: int = 4, slow=(2, 3)):
+        super().__init__()
+        self.delay, self.every, self.slow = delay, every, tuple(slow)
+
+    def forward(self, episode, ego):
+        import time
+
+        if self.delay and any(int(e) % self.every in self.slow for e in episode.reshape(-1)):
+            time.sleep(self.delay)
+        return torch.tensor(LEARNER_ACTION).expand(ego.shape[0], 2)
+
+
+def test_a_finish_order_round_with_two_workers_does_not_depend_on_their_speed(tmp_path):
+    """The workers step in lockstep: a round whose worker 1 is slowed down commits the frames a
+    round at full speed commits, cut episodes included (free-running workers would let worker 0's
+    episodes finish first and fill the round)."""
+    import shutil
+
+    collect_task("Merge", 60, tmp_path / "fast", progress=False, env_config=SMALL, headroom=2000)
+    shutil.copytree(tmp_path / "fast", tmp_path / "slow")
+    rounds = {}
+    for name, delay in (("fast", 0.0), ("slow", 0.02)):
+        n0 = len(TaskStorage.open(tmp_path / name / "Merge"))
+        policy = TensorDictModule(SlowOnSomeRoutes(delay), in_keys=[keys.EPISODE, keys.OBS_EGO],
+                                  out_keys=[keys.ACTION])
+        st = collect_dagger(policy, "Merge", 240, tmp_path / name, beta=0.0, env_config=SMALL, progress=False,
+                            workers=2, envs_per_worker=2, steps_per_batch=40, keep_unfinished=True)
+        rounds[name] = st[n0:len(st)]
+    fast, slow = rounds["fast"], rounds["slow"]
+    assert fast.shape == slow.shape and fast.shape[0] >= 240
+    for key in (keys.EPISODE, keys.STEP, keys.ACTION, keys.EXPERT_ACTION, ("next", "truncated")):
+        assert torch.equal(fast[key], slow[key]), key
