@@ -76,6 +76,15 @@ def synthetic_storage(root: Path, frames: int, spec: keys.ObservationSpec) -> Ta
     return TaskStorage.open(root)
 
 
+def task_data(data: Path | None, frames: int, spec: keys.ObservationSpec, tmp: Path):
+    """The benchmark's task: the first ``frames`` frames of the storage ``data``, or a
+    :func:`synthetic_storage` of ``frames`` frames under ``tmp`` when ``data`` is None."""
+    if data is None:
+        return synthetic_storage(tmp / "EmgBrake", frames, spec)
+    st = TaskStorage.open(data)
+    return FramePrefix(st, min(frames, len(st)))
+
+
 class Clock:
     """Wall and process-CPU seconds since it was (re)started."""
 
@@ -157,11 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="bench_batches_"))
     try:
-        if args.data is None:
-            data = synthetic_storage(tmp / "EmgBrake", args.frames, cfg.data.observation)
-        else:
-            st = TaskStorage.open(args.data)
-            data = FramePrefix(st, min(args.frames, len(st)))
+        data = task_data(args.data, args.frames, cfg.data.observation, tmp)
         wanted = list(dict.fromkeys([*make_loss(make_model(cfg.model.replace(architecture="baseline"),
                                                           cfg.data.observation)).in_keys, keys.TASK]))
         train = {k: [] for k in PATHS}

@@ -36,10 +36,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from batches import Clock, synthetic_storage  # noqa: E402  (the sibling benchmark's helpers)
+from batches import Clock, task_data  # noqa: E402  (the sibling benchmark's helpers)
 
 from dell_rl.data.atomic import write_json_atomic  # noqa: E402
-from dell_rl.data.storage import TaskStorage  # noqa: E402
 from dell_rl.data.stream import FramePrefix  # noqa: E402
 from dell_rl.lifelong import Stage, Strategy  # noqa: E402
 from dell_rl.modules import make_model  # noqa: E402
@@ -102,11 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = {k: [] for k in PATHS}
     weights = {}
     try:
-        if args.data is None:
-            data = synthetic_storage(tmp / "EmgBrake", args.frames, cfg.data.observation)
-        else:
-            st = TaskStorage.open(args.data)
-            data = FramePrefix(st, min(args.frames, len(st)))
+        data = task_data(args.data, args.frames, cfg.data.observation, tmp)
         for table in PATHS.values():  # warm-up: first steps allocate, first reads fault pages in
             frozen_stage(table, FramePrefix(data, min(len(data), 4 * args.batch_size)), cfg, args)
         for r in range(args.rounds):
