@@ -4,22 +4,26 @@ In one run, with the same policy on the same evaluation routes and the same work
 
 1. **reference** (the evaluation before lockstep batching): every worker drives one route at a
    time with one batch-1 model forward per step, in envs that compute the expert's labels at
-   every step (``envs_per_worker=1``, ``expert_labels: true``);
-2. **lockstep**: every worker drives ``--envs-per-worker`` routes at once with one batched
-   forward per step, in envs without the expert (what ``dell_rl.evaluation.evaluate`` does for
-   a learned policy now).
+   every step (``envs_per_worker=1``, ``expert_labels: true``), in spawned worker processes;
+2. **lockstep-spawn**: every worker drives ``--envs-per-worker`` routes at once with one
+   batched forward per step, in envs without the expert, in spawned workers;
+3. **lockstep**: the same in workers forked from the evaluation's forkserver (what
+   ``dell_rl.evaluation.evaluate`` does for a learned policy now).
 
 Each is timed as a whole ``evaluate`` call (pool start included) and reported as env steps/s
-(the routes' steps over the wall time); the ratio lockstep / reference is printed.
+(the routes' steps over the wall time); the ratio lockstep / reference is printed. The
+forkserver is started by one untimed evaluation of one route per worker before the timed
+ones (a process's first evaluation starts it, ~3 s on the 2-core machine; a study's later
+evaluations find it running).
 
-3. **split** (``--split``): the lockstep routes once more, in this process on one thread, with
+4. **split** (``--split``): the lockstep routes once more, in this process on one thread, with
    the time in the policy step (observation batching, the batched forward, the controller)
    apart from the rest (the env steps and resets). From it, the rate lockstep could reach if
    the policy step cost nothing, ``workers × steps / env seconds``, over the reference: an
    upper bound of the ratio for this model and env (it assumes perfect scaling over workers). The routes
 are the same; their step counts may differ a little, since the batched forward rounds
 differently and a marginal route can end another way, so the ratio is of rates, not of times.
-The two modes alternate ``--repeats`` times so that a change of load hits both.
+The three modes alternate ``--repeats`` times so that a change of load hits them all.
 
 The policy is the model a ``dell task`` / ``dell lifelong`` run trained (``--run RUN_DIR``) or,
 without one, an untrained model of ``--config`` (it leaves the road within seconds, so its
@@ -59,12 +63,12 @@ def _policy(args):
     return strategy.eval_policy(model), cfg, f"untrained {args.strategy} model of config {args.config}"
 
 
-def measure(policy, abilities, routes, seed, workers, envs, env_config) -> dict:
+def measure(policy, abilities, routes, seed, workers, envs, env_config, start_method=None) -> dict:
     from dell_rl.evaluation import evaluate
 
     t0 = time.perf_counter()
     result = evaluate(policy, abilities, routes, seed=seed, workers=workers, env_config=env_config,
-                      progress=False, envs_per_worker=envs)
+                      progress=False, envs_per_worker=envs, start_method=start_method)
     wall = time.perf_counter() - t0
     steps = sum(r.steps for r in result.records)
     return {"env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
@@ -102,6 +106,8 @@ def split(policy, abilities, routes, seed, envs, env_config) -> dict:
 
 
 def main() -> None:
+    from dell_rl.data.keys import ABILITIES
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", default=None, help="a run directory whose trained model drives")
     p.add_argument("--config", default="default", help="config of the untrained model (without --run)")
@@ -124,12 +130,17 @@ def main() -> None:
             ability = json.load(open(results)).get("ability")
             abilities = [ability] if ability else None
     env = dict(cfg.data.env)
-    runs = {"reference": [], "lockstep": []}
+    lockstep_env = {**env, "expert_labels": False}
+    warm_routes = -(-args.workers // len(abilities or ABILITIES))  # a route per worker
+    measure(policy, abilities, warm_routes, args.seed, args.workers, 1, lockstep_env)  # starts the forkserver
+    runs = {"reference": [], "lockstep-spawn": [], "lockstep": []}
     for _ in range(args.repeats):
         runs["reference"].append(measure(policy, abilities, args.routes, args.seed, args.workers, 1,
-                                         {**env, "expert_labels": True}))
+                                         {**env, "expert_labels": True}, "spawn"))
+        runs["lockstep-spawn"].append(measure(policy, abilities, args.routes, args.seed, args.workers,
+                                              args.envs_per_worker, lockstep_env, "spawn"))
         runs["lockstep"].append(measure(policy, abilities, args.routes, args.seed, args.workers,
-                                        args.envs_per_worker, {**env, "expert_labels": False}))
+                                        args.envs_per_worker, lockstep_env))
     rate = {k: sum(r["env_steps_per_s"] for r in v) / len(v) for k, v in runs.items()}
     out = {
         "policy": what, "abilities": abilities or "all", "routes_per_ability": args.routes,
@@ -139,7 +150,7 @@ def main() -> None:
     }
     print(f"policy: {what}; {args.routes} routes per ability, {args.workers} workers")
     for k, v in runs.items():
-        print(f"{k:10s} " + "  ".join(f"{r['env_steps_per_s']:7.1f} steps/s ({r['env_steps']} steps, "
+        print(f"{k:14s} " + "  ".join(f"{r['env_steps_per_s']:7.1f} steps/s ({r['env_steps']} steps, "
                                         f"{r['wall_s']:.1f} s, SR {r['success_rate']:.0f} %)" for r in v))
     print(f"lockstep / reference: {out['ratio']:.2f}x")
     if args.split:

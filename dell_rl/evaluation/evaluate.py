@@ -1,9 +1,12 @@
 """Closed-loop evaluation of a policy on fixed, seeded evaluation routes, in worker processes.
 
 Routes come from :func:`dell_rl.envs.seeds.eval_seeds`, disjoint from every training seed by
-construction. ``workers > 1`` runs the routes in a ``spawn`` process pool: the policy (and the
-env factory) are pickled to each worker once, worker ``w`` drives routes ``w, w + workers, ...``
-and sends every record back as its route ends (the progress bar). Each worker drives
+construction. ``workers > 1`` runs the routes in a process pool: the policy (and the env
+factory) are pickled to each worker once, worker ``w`` drives routes ``w, w + workers, ...``
+and sends every record back as its route ends (the progress bar). The workers are forked from
+a ``forkserver`` that imported torch and this package once (the first evaluation of the process
+starts it), so later calls do not pay a fresh interpreter's imports and exit per worker
+(``start_method``). Each worker drives
 ``envs_per_worker`` routes in lockstep with one policy call per step for all of them
 (:class:`~dell_rl.evaluation.rollout.LockstepRoutes`; 8 for a ``batched`` policy, such as every
 model policy of this package). Every route seeds the global RNGs with its route seed and the
@@ -116,17 +119,20 @@ def route_jobs(abilities: Sequence[str], routes_per_ability: int, seed: int) -> 
 
 #: routes a worker drives in lockstep for a ``batched`` policy when ``envs_per_worker`` is None
 DEFAULT_ENVS_PER_WORKER = 8
-#: thread-pool sizes of the numeric libraries, read when a spawned worker imports them
+#: thread-pool sizes of the numeric libraries, read when a worker (or the forkserver) imports them
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @contextlib.contextmanager
 def _single_threaded_children():
-    """Spawned children start with one BLAS / OpenMP thread each.
+    """Worker processes (and the forkserver they fork from) start with one BLAS / OpenMP
+    thread each.
 
     Two workers with a default-sized OpenBLAS pool each oversubscribe the cores and ran the
     routes 2-3x slower than one process; the variables must be set before the child imports
-    numpy, so they are set here around the pool's start and restored afterwards.
+    numpy, so they are set here around the pool's (or the server's) start and restored
+    afterwards. A forkserver that other code of this process started before the first
+    evaluation keeps that code's environment and preloads.
     """
     saved = {k: os.environ.get(k) for k in _THREAD_ENV}
     os.environ.update({k: "1" for k in _THREAD_ENV})
@@ -138,6 +144,32 @@ def _single_threaded_children():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+#: what a worker imports before it drives: the forkserver imports it once for all workers
+_WORKER_IMPORTS = ["dell_rl", "dell_rl.modules.policy", "dell_rl.evaluation.evaluate"]
+
+
+def _worker_context(start_method: str | None = None):
+    """The multiprocessing context of the evaluation workers: ``start_method``, or by default
+    ``forkserver`` with :data:`_WORKER_IMPORTS` preloaded (``spawn`` where the platform has no
+    forkserver).
+
+    A spawned worker starts a fresh interpreter, imports torch, tensordict and highway-env
+    (about 3 s on the 2-core machine) and tears them all down at its exit (about 1.4 s more),
+    once per worker and evaluation; a worker forked from the forkserver has them imported
+    already and leaves with ``os._exit``. The server is a single-threaded process that runs no
+    torch op, so forking it is safe (forking this process, with its threads, would not be).
+    """
+    if start_method is None:
+        start_method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    if start_method not in ("forkserver", "spawn"):
+        raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {start_method!r} (a "
+                         "forked copy of this process would inherit its threads)")
+    ctx = mp.get_context(start_method)
+    if start_method == "forkserver":
+        ctx.set_forkserver_preload(_WORKER_IMPORTS)
+    return ctx
 
 
 _WORKER: dict = {}
@@ -182,6 +214,7 @@ def evaluate(
     envs_per_worker: int | None = None,
     backend: str = "local",
     device: str | torch.device = "cpu",
+    start_method: str | None = None,
 ) -> EvaluationResult:
     """Run ``policy`` closed-loop on ``routes_per_ability`` evaluation routes of each ability.
 
@@ -206,6 +239,10 @@ def evaluate(
         device: where a model policy runs its batched forward in every worker (``"cuda"``:
             each worker process drives its lockstep batch on the GPU; observations and the
             controller stay on the CPU).
+        start_method: how the local worker processes start: ``"forkserver"`` (the default
+            where the platform has it: forked from a server that imported this package once
+            per process) or ``"spawn"`` (a fresh interpreter per worker and call, the default
+            elsewhere). The records are the same either way.
 
     Returns:
         :class:`EvaluationResult` with the per-route records, the summary (percent values,
@@ -214,10 +251,11 @@ def evaluate(
     Raises:
         ValueError: unknown ability or policy name, routes_per_ability < 1, workers < 1, a seed
             outside [0, 64), an unpicklable policy with workers > 1 (or on Ray), an unknown
-            backend.
+            backend or start method.
         ImportError: ``backend="ray"`` without Ray installed.
     """
     backend = check_backend(backend)
+    context = _worker_context(start_method)
     device = str(torch.device(device))
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"evaluation device {device!r}, but no CUDA device is visible; use 'cpu'")
@@ -277,7 +315,8 @@ def evaluate(
             _evaluate_in_process(LockstepRoutes(policy, make_env, run_config, envs_per_worker), jobs, done,
                                  device)
         else:
-            _evaluate_in_workers(policy, run_config, make_env, envs_per_worker, device, workers, jobs, done)
+            _evaluate_in_workers(policy, run_config, make_env, envs_per_worker, device, workers, jobs, done,
+                                 context)
     finally:
         bar.close()
     config["wall_time"] = time.perf_counter() - start
@@ -376,17 +415,17 @@ def _evaluate_on_ray(policy, env_config, make_env, envs, device, workers, jobs, 
                 done(*ray.get(item))
 
 
-def _evaluate_in_workers(policy, env_config, make_env, envs, device, workers, jobs, done) -> None:
-    """The workers' :func:`_shares` in ``spawn`` processes; each sends every record as its
-    route ends."""
+def _evaluate_in_workers(policy, env_config, make_env, envs, device, workers, jobs, done, ctx) -> None:
+    """The workers' :func:`_shares` in processes of :func:`_worker_context`; each sends every
+    record as its route ends."""
     payload = _payload(policy, env_config, make_env, envs, device, f"workers={workers}")
-    ctx = mp.get_context("spawn")
     results = ctx.Queue()
     shares = _shares(jobs, workers)
     # an executor, not a Pool: a worker that dies (killed, out of memory, a script without the
     # ``if __name__ == "__main__":`` guard re-running itself in the spawned child) breaks the
     # executor and raises here; a Pool respawned it and the evaluation waited forever
-    with _single_threaded_children():  # spawn happens at submit: inside, so the children see it
+    # workers (and a forkserver not started yet) start at submit: inside, so they see it
+    with _single_threaded_children():
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(payload, results))
         futures = [pool.submit(_run_jobs, share) for share in shares]
     with pool:

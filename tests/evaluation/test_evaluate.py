@@ -1,5 +1,9 @@
 """evaluate(): bad input, determinism across workers, and the expert on the real envs."""
 
+import json
+import multiprocessing as mp
+import os
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -23,6 +27,7 @@ class TestBadInput:
             ({"seed": 64}, r"seed must be in \[0, 64\)"),
             ({"seed": -1}, r"seed must be in \[0, 64\)"),
             ({"env_config": [("a", 1)]}, "env_config must be a dict"),
+            ({"start_method": "fork"}, "start_method must be 'forkserver' or 'spawn', got 'fork'"),
         ],
     )
     def test_value_errors(self, kwargs, match):
@@ -105,6 +110,32 @@ def test_workers_give_identical_records(expert_in_process):
     assert [r.without_timing() for r in two.records] == [
         r.without_timing() for r in expert_in_process.records]
     assert two.summary == expert_in_process.summary
+
+
+def test_workers_give_identical_records_whatever_their_start_method(expert_in_process):
+    spawned = evaluate("expert", ["Merge", "GiveWay"], ROUTES, seed=0, workers=2, progress=False,
+                       start_method="spawn")
+    wanted = [r for r in expert_in_process.records if r.ability in ("Merge", "GiveWay")]
+    assert [r.without_timing() for r in spawned.records] == [r.without_timing() for r in wanted]
+
+
+@pytest.mark.skipif("forkserver" not in mp.get_all_start_methods(), reason="no forkserver here")
+def test_workers_fork_from_a_server_that_imported_the_package_on_one_thread(tmp_path):
+    """Two evaluations: their workers (new ones each time) are children of one server, not of
+    this process, find the model modules imported before anything needed them, and run one
+    torch and one OpenMP thread."""
+    from tiny_env import make_probing_env
+
+    probes = []
+    for call in range(2):
+        (tmp_path / str(call)).mkdir()
+        evaluate("expert", ["Merge"], 2, seed=0, workers=2, progress=False, make_env=make_probing_env,
+                 env_config={"probe_dir": str(tmp_path / str(call))})
+        probes.append([json.loads(p.read_text()) for p in (tmp_path / str(call)).glob("*.json")])
+    assert all(probes) and not {p["pid"] for p in probes[0]} & {p["pid"] for p in probes[1]}
+    parents = {p["parent"] for p in probes[0] + probes[1]}
+    assert len(parents) == 1 and parents != {os.getpid()}
+    assert all(p["preloaded"] and p["torch_threads"] == 1 and p["omp"] == "1" for p in probes[0] + probes[1])
 
 
 def test_expert_plan_drives_a_real_env():

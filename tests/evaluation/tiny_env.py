@@ -54,3 +54,20 @@ def make_dying_env(ability, env_config=None):
     import os
 
     os._exit(3)
+
+
+def make_probing_env(ability, env_config=None):
+    """:func:`make_tiny_env` that first writes, to ``env_config["probe_dir"]``, what the worker
+    process it runs in looks like (its pid and parent, its threads, whether the model modules
+    were imported before this factory ran; the ``"expert"`` policy needs none of them)."""
+    import json
+    import os
+    import sys
+
+    import torch
+
+    probe = {"pid": os.getpid(), "parent": os.getppid(), "torch_threads": torch.get_num_threads(),
+             "omp": os.environ.get("OMP_NUM_THREADS"), "preloaded": "dell_rl.modules.policy" in sys.modules}
+    with open(os.path.join(env_config["probe_dir"], f"{os.getpid()}.json"), "w") as f:
+        json.dump(probe, f)
+    return TinyEnv()
