@@ -4,9 +4,9 @@ Routes come from :func:`dell_rl.envs.seeds.eval_seeds`, disjoint from every trai
 construction. ``workers > 1`` runs the routes in a process pool: the policy (and the env
 factory) are pickled to each worker once, worker ``w`` drives routes ``w, w + workers, ...``
 and sends every record back as its route ends (the progress bar). The workers are forked from
-a ``forkserver`` that imported torch and this package once (the first evaluation of the process
-starts it), so later calls do not pay a fresh interpreter's imports and exit per worker
-(``start_method``). Each worker drives
+a ``forkserver`` that imported torch and this package once
+(:mod:`dell_rl.evaluation.workers`; the first evaluation or collection of the process starts
+it), so later calls do not pay a fresh interpreter's imports and exit per worker. Each worker drives
 ``envs_per_worker`` routes in lockstep with one policy call per step for all of them
 (:class:`~dell_rl.evaluation.rollout.LockstepRoutes`; 8 for a ``batched`` policy, such as every
 model policy of this package). Every route seeds the global RNGs with its route seed and the
@@ -27,9 +27,6 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
-import multiprocessing as mp
-import os
 import pickle
 import queue
 import time
@@ -47,6 +44,7 @@ from dell_rl.envs.seeds import eval_seeds
 from dell_rl.evaluation.policies import Policy, make_policy
 from dell_rl.evaluation.records import RouteRecord, format_table, summarize
 from dell_rl.evaluation.rollout import EnvFactory, LockstepRoutes, make_eval_env
+from dell_rl.evaluation.workers import one_torch_thread, single_threaded_children, worker_context
 
 __all__ = ["evaluate", "EvaluationResult", "route_jobs"]
 
@@ -119,59 +117,6 @@ def route_jobs(abilities: Sequence[str], routes_per_ability: int, seed: int) -> 
 
 #: routes a worker drives in lockstep for a ``batched`` policy when ``envs_per_worker`` is None
 DEFAULT_ENVS_PER_WORKER = 8
-#: thread-pool sizes of the numeric libraries, read when a worker (or the forkserver) imports them
-_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-@contextlib.contextmanager
-def _single_threaded_children():
-    """Worker processes (and the forkserver they fork from) start with one BLAS / OpenMP
-    thread each.
-
-    Two workers with a default-sized OpenBLAS pool each oversubscribe the cores and ran the
-    routes 2-3x slower than one process; the variables must be set before the child imports
-    numpy, so they are set here around the pool's (or the server's) start and restored
-    afterwards. A forkserver that other code of this process started before the first
-    evaluation keeps that code's environment and preloads.
-    """
-    saved = {k: os.environ.get(k) for k in _THREAD_ENV}
-    os.environ.update({k: "1" for k in _THREAD_ENV})
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
-#: what a worker imports before it drives: the forkserver imports it once for all workers
-_WORKER_IMPORTS = ["dell_rl", "dell_rl.modules.policy", "dell_rl.evaluation.evaluate"]
-
-
-def _worker_context(start_method: str | None = None):
-    """The multiprocessing context of the evaluation workers: ``start_method``, or by default
-    ``forkserver`` with :data:`_WORKER_IMPORTS` preloaded (``spawn`` where the platform has no
-    forkserver).
-
-    A spawned worker starts a fresh interpreter, imports torch, tensordict and highway-env
-    (about 3 s on the 2-core machine) and tears them all down at its exit (about 1.4 s more),
-    once per worker and evaluation; a worker forked from the forkserver has them imported
-    already and leaves with ``os._exit``. The server is a single-threaded process that runs no
-    torch op, so forking it is safe (forking this process, with its threads, would not be).
-    """
-    if start_method is None:
-        start_method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    if start_method not in ("forkserver", "spawn"):
-        raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {start_method!r} (a "
-                         "forked copy of this process would inherit its threads)")
-    ctx = mp.get_context(start_method)
-    if start_method == "forkserver":
-        ctx.set_forkserver_preload(_WORKER_IMPORTS)
-    return ctx
-
-
 _WORKER: dict = {}
 
 
@@ -255,7 +200,7 @@ def evaluate(
         ImportError: ``backend="ray"`` without Ray installed.
     """
     backend = check_backend(backend)
-    context = _worker_context(start_method)
+    context = worker_context(start_method)
     device = str(torch.device(device))
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"evaluation device {device!r}, but no CUDA device is visible; use 'cpu'")
@@ -321,18 +266,6 @@ def evaluate(
         bar.close()
     config["wall_time"] = time.perf_counter() - start
     return EvaluationResult(records=list(records), summary=summarize(records), config=config)
-
-
-@contextlib.contextmanager
-def one_torch_thread():
-    """torch on one thread for the block, as in every worker process: a policy's float
-    rounding (and so the route it drives) does not depend on where it runs."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _evaluate_in_process(runner: LockstepRoutes, jobs, done, device: str) -> None:
@@ -416,8 +349,8 @@ def _evaluate_on_ray(policy, env_config, make_env, envs, device, workers, jobs, 
 
 
 def _evaluate_in_workers(policy, env_config, make_env, envs, device, workers, jobs, done, ctx) -> None:
-    """The workers' :func:`_shares` in processes of :func:`_worker_context`; each sends every
-    record as its route ends."""
+    """The workers' :func:`_shares` in processes of ``ctx``; each sends every record as its
+    route ends."""
     payload = _payload(policy, env_config, make_env, envs, device, f"workers={workers}")
     results = ctx.Queue()
     shares = _shares(jobs, workers)
@@ -425,7 +358,7 @@ def _evaluate_in_workers(policy, env_config, make_env, envs, device, workers, jo
     # ``if __name__ == "__main__":`` guard re-running itself in the spawned child) breaks the
     # executor and raises here; a Pool respawned it and the evaluation waited forever
     # workers (and a forkserver not started yet) start at submit: inside, so they see it
-    with _single_threaded_children():
+    with single_threaded_children():
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(payload, results))
         futures = [pool.submit(_run_jobs, share) for share in shares]
     with pool:
