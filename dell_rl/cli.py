@@ -76,9 +76,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dell`` console script; returns the exit code."""
-    from dell_rl.evaluation.workers import prefer_forkserver
-
-    prefer_forkserver()  # before torchrl's import: its collectors' workers fork from the server
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)

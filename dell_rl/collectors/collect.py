@@ -9,9 +9,8 @@ no earlier round used, so a killed collection is completed without a duplicated 
 How it runs: each worker steps ``envs_per_worker`` sub-envs in lockstep, one batched TorchRL
 step for all of them (:class:`~dell_rl.collectors.env_factory.EnvFactory`); one worker is a
 ``torchrl.collectors.Collector`` in this process, several are a ``MultiAsyncCollector`` of
-worker processes with one BLAS/OpenMP thread each, started with the global start method
-(forked from the package's forkserver where :func:`~dell_rl.evaluation.workers.prefer_forkserver`
-ran before torchrl's import, as the ``dell`` command does; torchrl's ``spawn`` otherwise). The main process cuts each batch into
+``spawn`` workers with one BLAS/OpenMP thread each (not forked from the evaluation's
+forkserver: :mod:`dell_rl.evaluation.workers` says why). The main process cuts each batch into
 episodes and hands the finished ones to a writer thread, which appends them to the storage
 while the collector keeps stepping (the memmap writes release the GIL).
 
@@ -33,8 +32,8 @@ frames of the episodes still running and, once it holds its frames, commits thos
 last frame, so it ends at its frame target (to a batch) and throws no env step away; otherwise
 the running episodes are dropped, the learner's longest first (19-32 % of the env steps of the
 ``cpu`` config's rounds). With one worker the round is a function of its inputs on either
-backend: a local worker drives in this process on one torch thread, as a Ray actor or worker
-process does, so a learner's float rounding does not depend on the trainer's ``train.threads``.
+backend: a local worker drives in this process on one torch thread, as a Ray actor or spawned
+worker does, so a learner's float rounding does not depend on the trainer's ``train.threads``.
 
 Sizes: :data:`PAPER_FRAMES` are the paper's per-task frame counts (§4.1); :func:`task_frames`
 scales them by one factor.
@@ -52,7 +51,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing as mp
 import queue
 import threading
 import time
@@ -71,7 +69,7 @@ from dell_rl.data import keys
 from dell_rl.data.keys import ABILITIES
 from dell_rl.data.storage import StorageError, TaskStorage, read_meta
 from dell_rl.envs.seeds import train_seeds
-from dell_rl.evaluation.workers import one_torch_thread, prefer_forkserver, single_threaded_children
+from dell_rl.evaluation.workers import one_torch_thread, single_threaded_children
 
 __all__ = [
     "ExpertPolicy",
@@ -147,8 +145,7 @@ def expert_policy() -> TensorDictModule:
 
 def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: int, seed: int,
                     backend: str = "local", lockstep: bool = False):
-    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of worker processes
-    (:func:`~dell_rl.evaluation.workers.prefer_forkserver`)
+    """A ``Collector`` (one worker, this process) or a ``MultiAsyncCollector`` of spawn workers
     (``MultiSyncCollector`` with ``lockstep``); with ``backend="ray"``, a ``RayCollector`` of one
     remote ``Collector`` per factory (Ray must be connected: :func:`dell_rl.cluster.ray_session`).
 
@@ -191,7 +188,6 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
         collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
         schemes.append(SharedMemWeightSyncScheme(atomic=True))
-        prefer_forkserver()  # the forkserver's preloads, if torchrl was imported after the choice
         with single_threaded_children():
             if lockstep:
                 collector = MultiSyncCollector(
@@ -457,7 +453,6 @@ def _run_round(st: TaskStorage, ability: str, frames: int, policy, source: str, 
                  for w in range(workers)]
     rounds = st.meta["rounds"] + [{
         "round": round_id, "source": source, "backend": backend, "workers": workers,
-        "start_method": mp.get_start_method() if backend == "local" and workers > 1 else None,
         "envs_per_worker": envs, "in_route_order": in_route_order, "keep_unfinished": keep_unfinished,
         "seed": seed, "first_route": first_route, "frames_before": len(st), "started": time.time(),
         "finished": None,

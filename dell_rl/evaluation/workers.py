@@ -1,16 +1,21 @@
-"""How this package starts worker processes: forked from a forkserver, one thread each.
+"""How this package starts worker processes: the evaluation's fork from a forkserver; one thread each.
 
-The evaluation's workers (:func:`dell_rl.evaluation.evaluate`) start from :func:`worker_context`,
-and the multi-process collectors' (:mod:`dell_rl.collectors.collect`, through torchrl) from the
-global start method, which :func:`prefer_forkserver` makes the same where it can: a
-``forkserver`` that imported torch, torchrl's collectors and this package once per process
-(:data:`WORKER_IMPORTS`), where the platform has one, else ``spawn``. A spawned worker starts a
-fresh interpreter, imports all of them (about 3 s on the 2-core machine) and tears them down at
-its exit (about 1.4 s more), once per worker and per evaluation or DAgger round; a worker forked
-from the server has them imported already and leaves with ``os._exit``. The server is a
-single-threaded process that runs no torch op, so forking it is safe (forking this process,
-with its threads, would not be). It starts with the first worker and keeps the environment it
-started with, which :func:`single_threaded_children` makes one BLAS / OpenMP thread.
+The evaluation's workers (:func:`dell_rl.evaluation.evaluate`) start from :func:`worker_context`:
+a ``forkserver`` that imported torch and this package once per process (:data:`WORKER_IMPORTS`),
+where the platform has one, else ``spawn``. A spawned worker starts a fresh interpreter, imports
+them all (about 3 s on the 2-core machine) and tears them down at its exit (about 1.4 s more),
+once per worker and evaluation; a worker forked from the server has them imported already and
+leaves with ``os._exit``. The server is a single-threaded process that runs no torch op, so
+forking it is safe (forking this process, with its threads, would not be). It starts with the
+first evaluation and keeps the environment it started with, which
+:func:`single_threaded_children` makes one BLAS / OpenMP thread.
+
+The evaluation hands its workers the policy as pickled bytes. torchrl's multi-process
+collectors (:mod:`dell_rl.collectors.collect`) hand theirs the policy object, whose tensors
+travel as shared-memory file descriptors, and a forkserver passes all of a worker's
+descriptors in one message, which Linux caps at 253 (``SCM_MAX_FD``): a DeLL policy has 307
+tensor storages, and its DAgger round's workers died at start. The collectors keep torchrl's
+``spawn`` (which passes descriptors another way) and use only the thread helpers here.
 
 Example:
     >>> from dell_rl.evaluation.workers import worker_context
@@ -27,11 +32,11 @@ from collections.abc import Iterator
 
 import torch
 
-__all__ = ["WORKER_IMPORTS", "default_start_method", "one_torch_thread", "prefer_forkserver",
-           "single_threaded_children", "worker_context"]
+__all__ = ["WORKER_IMPORTS", "default_start_method", "one_torch_thread", "single_threaded_children",
+           "worker_context"]
 
 #: what a worker imports before it works: the forkserver imports them once for all workers
-WORKER_IMPORTS = ("dell_rl", "dell_rl.modules.policy", "dell_rl.evaluation.evaluate", "torchrl.collectors")
+WORKER_IMPORTS = ("dell_rl", "dell_rl.modules.policy", "dell_rl.evaluation.evaluate")
 #: thread-pool sizes of the numeric libraries, read when a worker (or the server) imports them
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _METHODS = ("forkserver", "spawn")
@@ -57,29 +62,6 @@ def worker_context(start_method: str | None = None):
     if start_method == "forkserver":
         ctx.set_forkserver_preload(list(WORKER_IMPORTS))
     return ctx
-
-
-def prefer_forkserver() -> str:
-    """Make ``forkserver`` (with :data:`WORKER_IMPORTS` preloaded) this process's global start
-    method unless one is set already, and return the one in effect.
-
-    torchrl 0.15's multi-process collectors start their workers with the global start method,
-    and importing torchrl sets it to ``spawn`` when none is set, so this takes effect only
-    before torchrl is imported: the ``dell`` command calls it first; a script that collects
-    with several workers calls it before its imports. A method already set is kept (the
-    evaluation uses :func:`worker_context` whatever it is).
-
-    Example:
-        >>> from dell_rl.evaluation.workers import prefer_forkserver
-        >>> prefer_forkserver() in ("forkserver", "spawn", "fork")
-        True
-    """
-    if mp.get_start_method(allow_none=True) is None:
-        mp.set_start_method(default_start_method())
-    method = mp.get_start_method()
-    if method == "forkserver":
-        worker_context(method)  # its preloads, before the server starts
-    return method
 
 
 @contextlib.contextmanager

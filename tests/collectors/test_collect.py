@@ -193,13 +193,6 @@ def test_two_worker_collection_exits(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     st = _assert_consistent(tmp_path / "Merge")
     assert len(st) >= 300 and st.meta["complete"] and st.meta["rounds"][0]["workers"] == 2
-    # the command's workers fork from the package's forkserver (this test process imported
-    # torchrl first, so its own collectors spawn theirs): the same storage either way
-    assert st.meta["rounds"][0]["start_method"] == "forkserver"
-    spawned = collect_task("Merge", 300, tmp_path / "spawned", workers=2, progress=False,
-                           env_config=SMALL, steps_per_batch=64)
-    assert spawned.meta["rounds"][0]["start_method"] == "spawn"
-    assert spawned.meta["episode_ids"] == st.meta["episode_ids"] and (spawned[:] == st[:]).all()
 
 
 class TestCli:

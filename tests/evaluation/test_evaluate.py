@@ -138,6 +138,17 @@ def test_workers_fork_from_a_server_that_imported_the_package_on_one_thread(tmp_
     assert all(p["preloaded"] and p["torch_threads"] == 1 and p["omp"] == "1" for p in probes[0] + probes[1])
 
 
+def test_a_policy_with_more_tensors_than_a_forkserver_passes_descriptors_reaches_the_workers():
+    """The policy travels to the workers as pickled bytes, not as torch's shared-memory file
+    descriptors (a forkserver refuses more than 253 at once: "too many fds")."""
+    from tiny_env import ManyTensorsExpert
+
+    policy = ManyTensorsExpert(300)
+    one, two = (evaluate(policy, ["Merge"], 2, seed=0, workers=w, progress=False, make_env=make_tiny_env)
+                for w in (1, 2))
+    assert [r.without_timing() for r in two.records] == [r.without_timing() for r in one.records]
+
+
 def test_expert_plan_drives_a_real_env():
     result = evaluate(ExpertPlanPolicy(), ["Merge"], 1, seed=0, workers=1, progress=False)
     (r,) = result.records

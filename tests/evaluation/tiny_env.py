@@ -71,3 +71,21 @@ def make_probing_env(ability, env_config=None):
     with open(os.path.join(env_config["probe_dir"], f"{os.getpid()}.json"), "w") as f:
         json.dump(probe, f)
     return TinyEnv()
+
+
+class ManyTensorsExpert:
+    """The expert policy carrying ``n`` tensors (a DeLL policy of the cpu config has 307 tensor
+    storages): more than the 253 file descriptors a forkserver passes to a worker at once."""
+
+    privileged = True
+    batched = True
+
+    def __init__(self, n: int):
+        import torch
+
+        self.tensors = [torch.full((2,), float(i)) for i in range(n)]
+
+    def __call__(self, td):
+        from dell_rl.evaluation import ExpertPolicy
+
+        return ExpertPolicy()(td)
