@@ -4,10 +4,10 @@ Routes come from :func:`dell_rl.envs.seeds.eval_seeds`, disjoint from every trai
 construction. ``workers > 1`` runs the routes in a process pool: the policy (and the env
 factory) are pickled to each worker once, worker ``w`` drives routes ``w, w + workers, ...``
 and sends every record back as its route ends (the progress bar). The workers are forked from
-a ``forkserver`` that imported torch and this package once
-(:mod:`dell_rl.evaluation.workers`; the first evaluation or collection of the process starts
-it), so later calls do not pay a fresh interpreter's imports and exit per worker. Each worker drives
-``envs_per_worker`` routes in lockstep with one policy call per step for all of them
+a ``forkserver`` that imported torch and this package once (:mod:`dell_rl.evaluation.workers`;
+the first evaluation of the process starts it), so later calls do not pay a fresh
+interpreter's imports and exit per worker. Each worker drives ``envs_per_worker`` routes in
+lockstep with one policy call per step for all of them
 (:class:`~dell_rl.evaluation.rollout.LockstepRoutes`; 8 for a ``batched`` policy, such as every
 model policy of this package). Every route seeds the global RNGs with its route seed and the
 workers run torch on one thread (the in-process run too, for its duration), so the records are
