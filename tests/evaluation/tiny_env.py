@@ -74,7 +74,7 @@ def make_probing_env(ability, env_config=None):
 
 
 class ManyTensorsExpert:
-    """The expert policy carrying ``n`` tensors (a DeLL policy of the cpu config has 307 tensor
+    """The expert policy carrying ``n`` tensors (a DeLL policy of the demo config has 307 tensor
     storages): more than the 253 file descriptors a forkserver passes to a worker at once."""
 
     privileged = True
