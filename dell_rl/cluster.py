@@ -1,6 +1,7 @@
 """Execution backends of collection and evaluation: this machine's processes, or a Ray cluster.
 
-``local`` (the default) runs workers as ``spawn`` processes of this machine. ``ray`` runs them
+``local`` (the default) runs workers as processes of this machine (the collectors' spawned, the
+evaluation's forked from a forkserver: :mod:`dell_rl.evaluation.workers`). ``ray`` runs them
 as Ray actors / tasks on the cluster that :func:`ray_session` connects to: the one
 ``RAY_ADDRESS`` names (``ray start --head`` prints it; ``--ray-address`` on the commands sets
 it), else a Ray instance started on this machine for the duration of the call. Ray is an
