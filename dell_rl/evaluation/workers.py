@@ -8,7 +8,9 @@ once per worker and evaluation; a worker forked from the server has them importe
 leaves with ``os._exit``. The server is a single-threaded process that runs no torch op, so
 forking it is safe (forking this process, with its threads, would not be). It starts with the
 first evaluation and keeps the environment it started with, which
-:func:`single_threaded_children` makes one BLAS / OpenMP thread.
+:func:`single_threaded_children` makes one BLAS / OpenMP thread, and the modules it imported:
+code edited after a process's first evaluation (a notebook's ``autoreload``) reaches its
+workers only in a new process or with ``start_method="spawn"``.
 
 The evaluation hands its workers the policy as pickled bytes. torchrl's multi-process
 collectors (:mod:`dell_rl.collectors.collect`) hand theirs the policy object, whose tensors
