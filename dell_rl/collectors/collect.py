@@ -188,17 +188,12 @@ def _make_collector(factories: Sequence[EnvFactory], policy, steps_per_worker: i
         collector = Collector(factories[0], policy, frames_per_batch=frames, return_same_td=True, **common)
     else:
         schemes.append(SharedMemWeightSyncScheme(atomic=True))
+        # the synchronous collector's batch holds every worker's steps: [workers · envs, T]
+        kind, batch, extra = ((MultiSyncCollector, frames * len(factories), {"cat_results": 0}) if lockstep
+                              else (MultiAsyncCollector, frames, {}))
         with single_threaded_children():
-            if lockstep:
-                collector = MultiSyncCollector(
-                    list(factories), policy, frames_per_batch=frames * len(factories), cat_results=0,
-                    num_sub_threads=1, weight_sync_schemes={"policy": schemes[0]}, **common,
-                )
-            else:
-                collector = MultiAsyncCollector(
-                    list(factories), policy, frames_per_batch=frames, num_sub_threads=1,
-                    weight_sync_schemes={"policy": schemes[0]}, **common,
-                )
+            collector = kind(list(factories), policy, frames_per_batch=batch, num_sub_threads=1,
+                             weight_sync_schemes={"policy": schemes[0]}, **extra, **common)
     # no collector.set_seed: the route schedule of each env fixes every reset seed
     torch.manual_seed(seed)
     return collector, schemes

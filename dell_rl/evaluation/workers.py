@@ -34,8 +34,7 @@ from collections.abc import Iterator
 
 import torch
 
-__all__ = ["WORKER_IMPORTS", "default_start_method", "one_torch_thread", "single_threaded_children",
-           "worker_context"]
+__all__ = ["WORKER_IMPORTS", "one_torch_thread", "single_threaded_children", "worker_context"]
 
 #: what a worker imports before it works: the forkserver imports them once for all workers
 WORKER_IMPORTS = ("dell_rl", "dell_rl.modules.policy", "dell_rl.evaluation.evaluate")
@@ -44,19 +43,15 @@ _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 _METHODS = ("forkserver", "spawn")
 
 
-def default_start_method() -> str:
-    """``"forkserver"`` where the platform has it, else ``"spawn"``."""
-    return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-
-
 def worker_context(start_method: str | None = None):
-    """The multiprocessing context of ``start_method`` (default :func:`default_start_method`),
-    with :data:`WORKER_IMPORTS` as the forkserver's preloads.
+    """The multiprocessing context of ``start_method`` (default ``"forkserver"`` where the
+    platform has it, else ``"spawn"``), with :data:`WORKER_IMPORTS` as the forkserver's preloads.
 
     Raises:
         ValueError: a start method other than ``"forkserver"`` or ``"spawn"``.
     """
-    start_method = default_start_method() if start_method is None else start_method
+    if start_method is None:
+        start_method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     if start_method not in _METHODS:
         raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {start_method!r} (a "
                          "forked copy of this process would inherit its threads)")
