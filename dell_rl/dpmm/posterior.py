@@ -64,8 +64,19 @@ def global_step(stats: Stats, prior: NormalGammaPrior, gamma0: float) -> Posteri
     beta = prior.beta + stats.Sxx + prior.kappa * prior.mean**2 - kappa[:, None] * mean**2
     # mathematically beta >= beta0 (it adds a weighted scatter); the clamp removes cancellation
     beta = torch.maximum(beta, prior.beta.expand_as(beta))
-    tail = n.flip(0).cumsum(0).flip(0) - n
-    return Posterior(kappa, nu, mean, beta, 1.0 + n, gamma0 + tail)
+    return Posterior(kappa, nu, mean, beta, *stick_posterior(n, gamma0))
+
+
+def stick_posterior(n: Tensor, gamma0: float) -> tuple[Tensor, Tensor]:
+    """``Beta(a_k, b_k)`` of the stick ``v_k`` for counts ``n [..., K]`` in model order:
+    ``a_k = 1 + n_k``, ``b_k = gamma0 + sum_{j>k} n_j``.
+
+    >>> import torch
+    >>> a, b = stick_posterior(torch.tensor([3.0, 1.0, 0.0]), 2.0)
+    >>> a.tolist(), b.tolist()
+    ([4.0, 2.0, 1.0], [3.0, 2.0, 2.0])
+    """
+    return 1.0 + n, gamma0 + (n.flip(-1).cumsum(-1).flip(-1) - n)
 
 
 def expected_log_pi(a: Tensor, b: Tensor) -> Tensor:
@@ -110,8 +121,7 @@ def local_logits(x: Tensor, x2: Tensor, terms: LocalTerms) -> Tensor:
 def alloc_elbo(n: Tensor, gamma0: float) -> Tensor:
     """Stick-breaking part of the ELBO at its optimum, for counts ``n [..., K]`` in model order."""
     n = n.clamp_min(0.0)
-    a = 1.0 + n
-    b = gamma0 + (n.flip(-1).cumsum(-1).flip(-1) - n)
+    a, b = stick_posterior(n, gamma0)
     lg = torch.special.gammaln
     return n.shape[-1] * math.log(gamma0) - (lg(a + b) - lg(a) - lg(b)).sum(-1)
 
