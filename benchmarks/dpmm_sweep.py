@@ -35,6 +35,7 @@ GRID = (
     + [{"fresh_task": False}, {"fresh_task": False, "split_valley": None}]
     + [{"gamma0": g} for g in (1.0, 20.0)]
     + [{"nu0": n} for n in (10.0, 100.0)]
+    + [{"axis_ties": t} for t in (0.0, 2.0, 3.0)]
     + [{"split_valley": None, "fresh_task": False, "prior_scale": 1.0}]  # the previous defaults
 )
 

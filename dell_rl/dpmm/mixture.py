@@ -101,6 +101,12 @@ class DPMM:
         decorrelate: rotate the standardised space onto its principal axes (a lossless PCA
             fitted on the first data) so diagonal components fit correlated features better;
             ``None`` means "when ``dim <= 256`` and there is no projection".
+        axis_ties: principal axes whose eigenvalues lie within this many sampling standard
+            errors of each other are tied, and turned toward the coordinate axes instead of the
+            eigensolver's arbitrary rotation (:func:`~dell_rl.dpmm.standardize.principal_axes`);
+            0 takes the solver's axes. Chosen on the lifelong suite's tuning cases
+            (``benchmarks/dpmm_sweep.py``): 0 and 1 pass all ten, 2 and 3 keep 8 of
+            ``unequal`` seed 0's 10 families.
         standardize: per-dimension standardisation fitted on the first data (and refitted at
             each later task with ``refit_features``).
         refit_features: at the first :meth:`fit` of every later task, refit the
@@ -151,6 +157,7 @@ class DPMM:
         min_birth_size: int = 16,
         projection_dim: int | None = None,
         decorrelate: bool | None = None,
+        axis_ties: float = 1.0,
         standardize: bool = True,
         refit_features: bool | None = None,
         batch_size: int = 2048,
@@ -193,6 +200,9 @@ class DPMM:
         if decorrelate is None:
             decorrelate = self.dim <= 256 and self.projection_dim is None
         self.decorrelate = bool(decorrelate)
+        if not (isinstance(axis_ties, (int, float)) and math.isfinite(axis_ties) and axis_ties >= 0):
+            raise ValueError(f"axis_ties must be a finite number >= 0, got {axis_ties!r}")
+        self.axis_ties = float(axis_ties)
         self.standardize = bool(standardize)
         if refit_features is None:
             refit_features = self.decorrelate and self.dim <= 64
@@ -285,7 +295,7 @@ class DPMM:
         pdim = self.projection_dim
         if pdim is None and self.decorrelate:
             pdim = self.dim
-        self._fmap = FeatureMap.fit(x, pdim, self._gen, standardize=self.standardize)
+        self._fmap = FeatureMap.fit(x, pdim, self._gen, standardize=self.standardize, ties=self.axis_ties)
         z = self._fmap.transform(x)
         d = self._fmap.out_dim
         if self.prior_variance is None:
@@ -317,7 +327,7 @@ class DPMM:
         if n < 2:
             return
         fmap, a, b = self._fmap.refit(n, fr.Sx.sum(0) + z.sum(0), fr.F.sum(0) + z.T @ z,
-                                      standardize=self.standardize)
+                                      standardize=self.standardize, ties=self.axis_ties)
         new = fr.affine(a, b)
         if new.has_nan() or not bool(torch.isfinite(a).all() & torch.isfinite(b).all()):
             return
@@ -588,7 +598,7 @@ class DPMM:
             births=self.births, merges=self.merges, deletes=self.deletes,
             merge_frozen=self.merge_frozen, birth_children=self.birth_children, births_per_lap=self.births_per_lap,
             min_birth_size=self.min_birth_size, projection_dim=self.projection_dim,
-            decorrelate=self.decorrelate,
+            decorrelate=self.decorrelate, axis_ties=self.axis_ties,
             standardize=self.standardize, refit_features=self.refit_features,
             batch_size=self.batch_size, tol=self.tol,
             device=str(self.device), seed=self.seed, split_valley=self.split_valley,

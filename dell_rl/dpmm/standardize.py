@@ -8,10 +8,48 @@ second moments). Without full moments the map stays as the first data fixed it.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-__all__ = ["FeatureMap"]
+__all__ = ["FeatureMap", "principal_axes"]
+
+def principal_axes(evals: Tensor, evecs: Tensor, n: float, ties: float = 1.0) -> Tensor:
+    """The principal axes ``evecs [D, K]`` (columns, ``evals`` largest first) with ties settled.
+
+    Eigenvalues of ``n`` rows closer than ``ties`` sampling standard errors (``sqrt(2 / n)``,
+    relative) are tied: the data cannot tell their axes apart. Within a run of tied eigenvalues
+    (each tied to the next) any rotation of the axes diagonalises the covariance equally well, and the one
+    an eigensolver returns mixes coordinates at random: three blobs in a row along x,
+    standardised, have unit variance on x and y, and a 45 degree turn makes them diagonal
+    stripes that no diagonal component fits. Inside such a run the axes are turned to lie as
+    close to the coordinate axes as the run's span allows (they diagonalise ``diag(D, ..., 1)``
+    there, the earliest coordinates first); each axis' largest entry is made positive.
+
+    >>> import torch
+    >>> turn = torch.tensor([[1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64) / 2**0.5
+    >>> principal_axes(torch.tensor([1.02, 1.0], dtype=torch.float64), turn, n=900).round(decimals=3).tolist()
+    [[1.0, 0.0], [0.0, 1.0]]
+    >>> principal_axes(torch.tensor([2.0, 1.0], dtype=torch.float64), turn, n=900).round(decimals=3).tolist()
+    [[0.707, 0.707], [-0.707, 0.707]]
+    """
+    axes = evecs.clone()
+    k = evals.shape[0]
+    tol = float(ties) * math.sqrt(2.0 / max(float(n), 2.0))
+    weight = torch.arange(axes.shape[0], 0, -1, dtype=axes.dtype, device=axes.device)
+    start = 0
+    for i in range(1, k + 1):
+        if i < k and float(evals[i - 1] - evals[i]) <= tol * float(evals[i - 1].abs().clamp_min(1e-300)):
+            continue
+        if i - start > 1:
+            v = axes[:, start:i]
+            _, turn = torch.linalg.eigh(v.T @ (weight[:, None] * v))
+            axes[:, start:i] = v @ turn.flip(1)
+        start = i
+    big = axes.abs().argmax(0)
+    sign = torch.sign(axes[big, torch.arange(k, device=axes.device)])
+    return (axes * torch.where(sign == 0, torch.ones_like(sign), sign)).contiguous()
 
 
 class FeatureMap:
@@ -32,7 +70,7 @@ class FeatureMap:
     @classmethod
     def fit(
         cls, x: Tensor, projection_dim: int | None, generator: torch.Generator,
-        standardize: bool = True, max_pca_points: int = 5000,
+        standardize: bool = True, max_pca_points: int = 5000, ties: float = 1.0,
     ) -> FeatureMap:
         d = x.shape[1]
         if standardize:
@@ -50,8 +88,8 @@ class FeatureMap:
             if z.shape[0] > max_pca_points:
                 z = z[torch.randperm(z.shape[0], generator=generator)[:max_pca_points].to(z.device)]
             z = z - z.mean(0)
-            _, _, vh = torch.linalg.svd(z, full_matrices=False)
-            proj = vh[:projection_dim].T.contiguous()
+            _, sv, vh = torch.linalg.svd(z, full_matrices=False)
+            proj = principal_axes(sv**2 / z.shape[0], vh.T, z.shape[0], ties)[:, :projection_dim]
             if proj.shape[1] < projection_dim:  # fewer rows than requested: random complement
                 extra = torch.randn(d, projection_dim - proj.shape[1], generator=generator,
                                     dtype=x.dtype).to(x.device)
@@ -60,7 +98,7 @@ class FeatureMap:
                 proj = torch.cat([proj, q], 1)
         return cls(shift, scale, proj)
 
-    def refit(self, n: float, s1: Tensor, s2: Tensor, standardize: bool = True,
+    def refit(self, n: float, s1: Tensor, s2: Tensor, standardize: bool = True, ties: float = 1.0,
               ) -> tuple[FeatureMap, Tensor, Tensor]:
         """Refit on data known only by its model-space moments; returns ``(map, a, b)``.
 
@@ -97,11 +135,7 @@ class FeatureMap:
         if self.projection is not None:
             cov_u = cov_x / torch.outer(scale, scale)
             evals, evecs = torch.linalg.eigh(0.5 * (cov_u + cov_u.T))
-            proj = evecs.flip(1)
-            # a deterministic sign: each axis' largest entry positive
-            big = proj.abs().argmax(0)
-            sign = torch.sign(proj[big, torch.arange(d, device=proj.device)])
-            proj = (proj * torch.where(sign == 0, torch.ones_like(sign), sign)).contiguous()
+            proj = principal_axes(evals.flip(0), evecs.flip(1), n, ties)
         p_new = eye if proj is None else proj
         a = (p.T * (self.scale / scale)) @ p_new
         b = ((self.shift - shift) / scale) @ p_new

@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -139,6 +140,10 @@ class ModelConfig:
         dpmm_merge_frozen: the knowledge spaces' DPMMs may merge components that hold a
             finished task's statistics (today's default). False: never (issue 21's deviation 5:
             a merge pulls an old task's anchor toward the new data).
+        dpmm_axis_ties: the knowledge spaces' DPMMs turn principal axes tied within this many
+            sampling errors toward the coordinate axes (:class:`dell_rl.dpmm.DPMM`'s
+            ``axis_ties``, issue 18); 0 takes the eigensolver's axes, as every DeLL table in
+            the README up to this switch ran.
         dpmm_feature_projection_dim: PCA dimension the feature space's DPMM clusters in
             (``None``: the full ``11·D`` space, where a diagonal DPMM tends to collapse to one
             cluster; see ``notes/dpmm.md``).
@@ -189,6 +194,7 @@ class ModelConfig:
     dpmm_gamma0: float = 5.0
     dpmm_n_laps: int = 10
     dpmm_merge_frozen: bool = True
+    dpmm_axis_ties: float = 1.0
     dpmm_feature_projection_dim: int | None = 32
     dpmm_feature_restart_first_task: bool = False
     size: str = "default"
@@ -228,6 +234,8 @@ class ModelConfig:
                 f"model.top_k={self.top_k} exceeds model.trajectory_anchors_max="
                 f"{self.trajectory_anchors_max}"
             )
+        if not (math.isfinite(float(self.dpmm_axis_ties)) and self.dpmm_axis_ties >= 0):
+            raise ValueError(f"model.dpmm_axis_ties must be a finite number >= 0, got {self.dpmm_axis_ties!r}")
         if not self.temperature > 0:
             raise ValueError(f"model.temperature must be > 0, got {self.temperature!r}")
         if not self.smooth_l1_beta >= 0:

@@ -312,12 +312,12 @@ class DeLLModel(BaselineModel):
             cfg.fused_dim, cfg.feature_anchors_max, gamma0=cfg.dpmm_gamma0,
             n_laps=cfg.dpmm_n_laps,
             dpmm_kwargs={"projection_dim": cfg.dpmm_feature_projection_dim,
-                         "merge_frozen": cfg.dpmm_merge_frozen},
+                         "merge_frozen": cfg.dpmm_merge_frozen, "axis_ties": cfg.dpmm_axis_ties},
             restart_first_task=cfg.dpmm_feature_restart_first_task,
         )
         self.trajectory_space = TrajectoryKnowledgeSpace(
             cfg.trajectory_anchors_max, gamma0=cfg.dpmm_gamma0, n_laps=cfg.dpmm_n_laps,
-            dpmm_kwargs={"merge_frozen": cfg.dpmm_merge_frozen},
+            dpmm_kwargs={"merge_frozen": cfg.dpmm_merge_frozen, "axis_ties": cfg.dpmm_axis_ties},
         )
         self.ffem = FFEM(d, cfg.enhancement_heads) if cfg.ffem else None
         self.tfem = TFEM(d, cfg.enhancement_heads, identity_init=cfg.tfem_identity_init) if cfg.tfem else None

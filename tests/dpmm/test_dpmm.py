@@ -14,6 +14,7 @@ from crafted_files import WritesAFile
 from sklearn.metrics import adjusted_rand_score
 
 from dell_rl.dpmm import DPMM, Components, FeatureMap, Move, Stats
+from dell_rl.dpmm.standardize import principal_axes
 from dell_rl.dpmm.stats import entropy_correction
 from dell_rl.dpmm.synthetic import (
     TASK_FAMILIES,
@@ -435,17 +436,32 @@ def test_restart_sets_the_map_up_again_from_the_next_fit_within_the_first_task()
         restarted.restart()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18: the decorrelating rotation is arbitrary where the "
-                   "standardised data's eigenvalues coincide, and mixes the cluster axis into the noise axis")
 def test_colinear_blobs_survive_the_decorrelating_rotation():
     """Three blobs 20 sigma apart along x. Standardised, x and y are uncorrelated with unit
-    variance, so the principal axes of the lossless PCA (``decorrelate``, the default for
-    ``dim <= 256``) are any rotation: the one the SVD returns turns the blobs into parallel
-    diagonal stripes that no diagonal component fits, and the fit keeps one component
-    (measured: K = 1 at separations 6, 8, 12 and 20; ``decorrelate=False``: K = 3 from 8 on).
-    Real route-frame waypoints meet the same degeneracy: EmgBrake's x and y blocks have
-    principal eigenvalues 9.99 and 9.94 (``data/cpu``, 1500 frames)."""
+    variance (eigenvalues 0.987 and 1.013, within one sampling error of each other), so any
+    rotation is a principal-axes rotation of the lossless PCA (``decorrelate``, the default for
+    ``dim <= 256``). The solver's own (``axis_ties=0``) turns the blobs into parallel diagonal
+    stripes that no diagonal component fits, and the fit keeps one component (measured: K = 1
+    at separations 6, 8, 12 and 20); tied axes turned toward the coordinate axes (the default)
+    keep the three. Real route-frame waypoints meet the same degeneracy: EmgBrake's x and y
+    blocks have principal eigenvalues 9.99 and 9.94 (``data/cpu``, 1500 frames)."""
     g = torch.Generator().manual_seed(0)
     x = torch.cat([torch.randn(300, 2, generator=g) + torch.tensor([20.0 * i, 0.0]) for i in range(3)])
     assert DPMM(dim=2, seed=0, decorrelate=False).fit(x).n_components == 3
-    assert DPMM(dim=2, seed=0).fit(x).n_components == 3
+    assert DPMM(dim=2, seed=0, axis_ties=0.0).fit(x).n_components == 1
+    tied = DPMM(dim=2, seed=0).fit(x)
+    assert tied.n_components == 3
+    assert torch.allclose(tied._fmap.projection, torch.eye(2, dtype=torch.float64), atol=1e-12)
+
+
+def test_tied_axes_turn_toward_the_coordinates_and_distinct_ones_stay():
+    """:func:`principal_axes`: a tied pair inside a 3-d space comes out on its coordinates,
+    an axis with its own eigenvalue keeps the solver's direction; ``axis_ties`` is checked."""
+    c, s = 0.6, 0.8
+    evecs = torch.tensor([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    tied = principal_axes(torch.tensor([1.01, 1.0, 0.2], dtype=torch.float64), evecs, n=1000)
+    assert torch.allclose(tied, torch.eye(3, dtype=torch.float64), atol=1e-12)
+    apart = principal_axes(torch.tensor([3.0, 1.0, 0.2], dtype=torch.float64), evecs, n=1000)
+    assert torch.allclose(apart, evecs, atol=1e-12)
+    with pytest.raises(ValueError, match="axis_ties must be a finite number >= 0"):
+        DPMM(dim=2, axis_ties=-1.0)

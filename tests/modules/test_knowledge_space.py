@@ -115,3 +115,17 @@ def test_the_model_config_switch_reaches_the_feature_space_only():
     off = DeLLModel(ModelConfig.from_size("tiny"))
     assert on.feature_space.restart_first_task and not on.trajectory_space.restart_first_task
     assert not off.feature_space.restart_first_task
+
+
+def test_axis_ties_reach_both_spaces_dpmms():
+    from dell_rl.modules import DeLLModel, ModelConfig
+
+    model = DeLLModel(ModelConfig.from_size("tiny", dpmm_axis_ties=0.0))
+    torch.manual_seed(0)
+    for space, x in ((model.trajectory_space, torch.randn(200, 20)),
+                     (model.feature_space, torch.randn(200, model.cfg.fused_dim))):
+        space.refit(x, n_laps=2)
+        assert space.dpmm.axis_ties == 0.0
+    assert DeLLModel(ModelConfig.from_size("tiny")).trajectory_space.dpmm_kwargs["axis_ties"] == 1.0
+    with pytest.raises(ValueError, match="model.dpmm_axis_ties must be a finite number >= 0"):
+        ModelConfig.from_size("tiny", dpmm_axis_ties=-1.0)
