@@ -1,0 +1,68 @@
+"""How the trajectory knowledge space grows over a config's tasks: the TKS of the config's DeLL
+model refit on each task's expert waypoints as the trainer refits it (``--refits`` times a task,
+``train.refit.max_points`` frames each), frozen at the task's end, in the protocol's order::
+
+    python tools/trajectory_space_growth.py --config cpu
+    python tools/trajectory_space_growth.py --config cpu --set model.dpmm_axis_ties=0
+
+Prints, after each task, the anchors after each refit (``K_t``) and how many components the
+fresh frames of every ability seen so far select (1,000 frames an ability, drawn apart from the
+refits). The TKS clusters expert waypoints, not the network's features, so no training runs.
+Needs the config's task storages (``dell collect``).
+"""
+
+import argparse
+
+import torch
+
+from dell_rl.data import keys
+from dell_rl.modules import make_model
+from dell_rl.modules.model import route_frame_base
+from dell_rl.study.config import load_config
+from dell_rl.study.protocol import open_tasks
+from dell_rl.trainers.refit import read_key, refit_trajectory_space, sample_rows
+
+
+def route_frame_waypoints(model, data, rows: torch.Tensor) -> torch.Tensor:
+    """``[len(rows), 20]``: the expert waypoints the TKS clusters (relative to the route with
+    ``model.route_frame``)."""
+    w = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
+    if model.cfg.route_frame:
+        w = w - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
+    return w.reshape(len(rows), -1)
+
+
+def growth(cfg, refits: int, seed: int):
+    """Yield ``(ability, [K_t after each refit], {ability seen: components its frames select})``."""
+    torch.manual_seed(seed)
+    model = make_model(cfg.model)
+    generator = torch.Generator().manual_seed(seed)
+    tasks = open_tasks(cfg)
+    probes = {}
+    for ability, data in tasks.items():
+        ks = [refit_trajectory_space(model, data, generator, cfg.train.refit.max_points,
+                                     cfg.train.refit.n_laps) for _ in range(refits)]
+        model.trajectory_space.end_task()
+        probes[ability] = route_frame_waypoints(
+            model, data, sample_rows(len(data), 1000, torch.Generator().manual_seed(seed + 1)))
+        dpmm = model.trajectory_space.dpmm
+        yield ability, ks, {a: len(set(dpmm.predict(w.double()).tolist())) for a, w in probes.items()}
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="cpu")
+    parser.add_argument("--refits", type=int, default=3, help="TKS refits per task")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    args = parser.parse_args()
+    if args.refits < 1:
+        parser.error("--refits must be >= 1")
+    torch.set_num_threads(args.threads)
+    cfg = load_config(args.config).override(args.set)
+    print(f"| after task | K_t after each refit (cap {cfg.model.trajectory_anchors_max}) | components selected per ability |")
+    print("|---|---|---|")
+    for ability, ks, used in growth(cfg, args.refits, args.seed):
+        print(f"| {ability} | {', '.join(map(str, ks))} | "
+              f"{', '.join(f'{a} {n}' for a, n in used.items())} |", flush=True)
