@@ -105,8 +105,9 @@ class DPMM:
             errors of each other are tied, and turned toward the coordinate axes instead of the
             eigensolver's arbitrary rotation (:func:`~dell_rl.dpmm.standardize.principal_axes`);
             0 takes the solver's axes. Chosen on the lifelong suite's tuning cases
-            (``benchmarks/dpmm_sweep.py``): 0 and 1 pass all ten, 2 and 3 keep 8 of
-            ``unequal`` seed 0's 10 families.
+            (``benchmarks/dpmm_sweep.py``): 0, 1 and 3 pass all ten, 2 keeps 8 of
+            ``unequal`` seed 0's 10 families. Not monotone, so the default is 1, the smallest
+            swept value that settles three blobs in a row (``tests/dpmm/test_dpmm.py``).
         standardize: per-dimension standardisation fitted on the first data (and refitted at
             each later task with ``refit_features``).
         refit_features: at the first :meth:`fit` of every later task, refit the

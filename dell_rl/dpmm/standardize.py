@@ -15,15 +15,16 @@ from torch import Tensor
 
 __all__ = ["FeatureMap", "principal_axes"]
 
+
 def principal_axes(evals: Tensor, evecs: Tensor, n: float, ties: float = 1.0) -> Tensor:
     """The principal axes ``evecs [D, K]`` (columns, ``evals`` largest first) with ties settled.
 
     Eigenvalues of ``n`` rows closer than ``ties`` sampling standard errors (``sqrt(2 / n)``,
     relative) are tied: the data cannot tell their axes apart. Within a run of tied eigenvalues
-    (each tied to the next) any rotation of the axes diagonalises the covariance equally well, and the one
-    an eigensolver returns mixes coordinates at random: three blobs in a row along x,
-    standardised, have unit variance on x and y, and a 45 degree turn makes them diagonal
-    stripes that no diagonal component fits. Inside such a run the axes are turned to lie as
+    (all within that of the run's largest) any rotation of the axes diagonalises the covariance
+    about as well, and the one an eigensolver returns mixes coordinates at random: three blobs
+    in a row along x, standardised, have unit variance on x and y, and a 45 degree turn makes
+    them diagonal stripes that no diagonal component fits. Inside such a run the axes are turned to lie as
     close to the coordinate axes as the run's span allows (they diagonalise ``diag(D, ..., 1)``
     there, the earliest coordinates first); each axis' largest entry is made positive.
 
@@ -40,7 +41,7 @@ def principal_axes(evals: Tensor, evecs: Tensor, n: float, ties: float = 1.0) ->
     weight = torch.arange(axes.shape[0], 0, -1, dtype=axes.dtype, device=axes.device)
     start = 0
     for i in range(1, k + 1):
-        if i < k and float(evals[i - 1] - evals[i]) <= tol * float(evals[i - 1].abs().clamp_min(1e-300)):
+        if i < k and float(evals[start] - evals[i]) <= tol * float(evals[start].abs().clamp_min(1e-300)):
             continue
         if i - start > 1:
             v = axes[:, start:i]
