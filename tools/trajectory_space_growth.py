@@ -15,21 +15,10 @@ import argparse
 
 import torch
 
-from dell_rl.data import keys
 from dell_rl.modules import make_model
-from dell_rl.modules.model import route_frame_base
 from dell_rl.study.config import load_config
 from dell_rl.study.protocol import open_tasks
-from dell_rl.trainers.refit import read_key, refit_trajectory_space, sample_rows
-
-
-def route_frame_waypoints(model, data, rows: torch.Tensor) -> torch.Tensor:
-    """``[len(rows), 20]``: the expert waypoints the TKS clusters (relative to the route with
-    ``model.route_frame``)."""
-    w = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
-    if model.cfg.route_frame:
-        w = w - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
-    return w.reshape(len(rows), -1)
+from dell_rl.trainers.refit import refit_trajectory_space, sample_rows, trajectory_space_points
 
 
 def growth(cfg, refits: int, seed: int):
@@ -43,10 +32,11 @@ def growth(cfg, refits: int, seed: int):
         ks = [refit_trajectory_space(model, data, generator, cfg.train.refit.max_points,
                                      cfg.train.refit.n_laps) for _ in range(refits)]
         model.trajectory_space.end_task()
-        probes[ability] = route_frame_waypoints(
+        probes[ability] = trajectory_space_points(
             model, data, sample_rows(len(data), 1000, torch.Generator().manual_seed(seed + 1)))
         dpmm = model.trajectory_space.dpmm
-        yield ability, ks, {a: len(set(dpmm.predict(w.double()).tolist())) for a, w in probes.items()}
+        yield ability, ks, {a: len(set(dpmm.predict(w.reshape(len(w), -1).double()).tolist()))
+                            for a, w in probes.items()}
 
 
 if __name__ == "__main__":

@@ -48,7 +48,7 @@ from dell_rl.modules.model import route_frame_base
 from dell_rl.trainers.distributed import ONE_PROCESS, World
 
 __all__ = ["KnowledgeSpaceRefit", "fused_features", "refit_feature_space", "refit_trajectory_space",
-           "read_key", "sample_rows"]
+           "read_key", "sample_rows", "trajectory_space_points"]
 
 logger = logging.getLogger(__name__)
 _CHUNK = 256
@@ -78,6 +78,15 @@ def fused_features(model: BaselineModel, data, rows: torch.Tensor, batch_size: i
     return torch.cat(out)
 
 
+def trajectory_space_points(model: DeLLModel, data, rows: torch.Tensor) -> torch.Tensor:
+    """``[len(rows), 10, 2]``: the expert waypoints of ``data``'s frames ``rows`` as the TKS
+    clusters them (relative to the route with ``model.cfg.route_frame``)."""
+    waypoints = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
+    if model.cfg.route_frame:
+        waypoints = waypoints - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
+    return waypoints
+
+
 def refit_trajectory_space(model: DeLLModel, data, generator: torch.Generator,
                            max_points: int = 4000, n_laps: int | None = None, world: World = ONE_PROCESS) -> int:
     """Refit the TKS on expert waypoints of ``data`` (with ``model.route_frame``: relative to
@@ -85,10 +94,7 @@ def refit_trajectory_space(model: DeLLModel, data, generator: torch.Generator,
     Under torchrun rank 0 fits and every rank receives its space."""
     space = model.trajectory_space
     if world.main:
-        rows = sample_rows(len(data), max_points, generator)
-        waypoints = read_key(data, rows, keys.EXPERT_WAYPOINTS).float()
-        if model.cfg.route_frame:
-            waypoints = waypoints - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
+        waypoints = trajectory_space_points(model, data, sample_rows(len(data), max_points, generator))
         space.refit(waypoints.to(space.means.device), n_laps=n_laps)
     world.broadcast_module(space)
     return space.num_active
