@@ -24,9 +24,10 @@ def principal_axes(evals: Tensor, evecs: Tensor, n: float, ties: float = 1.0) ->
     (all within that of the run's largest) any rotation of the axes diagonalises the covariance
     about as well, and the one an eigensolver returns mixes coordinates at random: three blobs
     in a row along x, standardised, have unit variance on x and y, and a 45 degree turn makes
-    them diagonal stripes that no diagonal component fits. Inside such a run the axes are turned to lie as
-    close to the coordinate axes as the run's span allows (they diagonalise ``diag(D, ..., 1)``
-    there, the earliest coordinates first); each axis' largest entry is made positive.
+    them diagonal stripes that no diagonal component fits. Inside such a run the axes are
+    turned to lie as close to the coordinate axes as the run's span allows (they diagonalise
+    ``diag(D, ..., 1)`` there, the earliest coordinates first); each axis' largest entry is
+    made positive.
 
     >>> import torch
     >>> turn = torch.tensor([[1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64) / 2**0.5

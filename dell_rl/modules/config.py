@@ -234,7 +234,8 @@ class ModelConfig:
                 f"model.top_k={self.top_k} exceeds model.trajectory_anchors_max="
                 f"{self.trajectory_anchors_max}"
             )
-        if not (math.isfinite(float(self.dpmm_axis_ties)) and self.dpmm_axis_ties >= 0):
+        ties = self.dpmm_axis_ties
+        if isinstance(ties, bool) or not isinstance(ties, (int, float)) or not (math.isfinite(ties) and ties >= 0):
             raise ValueError(f"model.dpmm_axis_ties must be a finite number >= 0, got {self.dpmm_axis_ties!r}")
         if not self.temperature > 0:
             raise ValueError(f"model.temperature must be > 0, got {self.temperature!r}")
