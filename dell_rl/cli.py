@@ -13,6 +13,7 @@ Commands:
     dell benchmark strategies × seeds, resumable, one report with 95 % CIs
     dell task      one ability learned as a first task, evaluated closed loop
     dell dagger-study  DAgger vs plain imitation at equal expert-labelled frames, per ability
+    dell shift-study   trained runs driven clean and under sensor confounders, on the same routes
     dell report    report.md and plots from run directories
 
 Under ``torchrun --nproc_per_node N -m dell_rl.cli lifelong ...`` (or ``dell task``) every
@@ -724,6 +725,59 @@ def _dagger_study_command(p: argparse.ArgumentParser) -> Runner:
             raise _CommandError(str(err)) from None
         print(markdown_table(summary))
         print(f"wrote {out / 'dagger_study.json'}")
+        return 0
+
+    return run
+
+
+def _labelled_run(text: str) -> tuple[str | None, Path]:
+    label, sep, path = text.partition("=")
+    if not sep:
+        return None, Path(text)
+    if not label or not path:
+        raise argparse.ArgumentTypeError(f"expected RUN_DIR or LABEL=RUN_DIR, got {text!r}")
+    return label, Path(path)
+
+
+def _strengths(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers such as 1,2; got {text!r}") from None
+    if not values or any(not v > 0 or v != v or v == float("inf") for v in values):
+        raise argparse.ArgumentTypeError(f"strengths must be finite numbers > 0 (e.g. 1,2); got {text!r}")
+    return values
+
+
+@command("shift-study", "Robustness to sensor confounders: trained runs driven clean and shifted on the same routes.")
+def _shift_study_command(p: argparse.ArgumentParser) -> Runner:
+    p.add_argument("runs", type=_labelled_run, nargs="+", metavar="[LABEL=]RUN_DIR",
+                   help="run directories of `dell task` / `dell lifelong` runs trained without confounders; "
+                        "runs with one label are one model's seeds (default label: the run's strategy)")
+    p.add_argument("--strengths", type=_strengths, default=[1.0, 2.0], metavar="S1,S2",
+                   help="confounder strengths, multiples of dell_rl.study.shift_study.SHIFT_UNIT (default 1,2)")
+    p.add_argument("--routes-per-ability", type=_positive_int, default=50, metavar="N",
+                   help="evaluation routes per ability, the same at every strength (default 50)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="evaluation seed in [0, 64) (default 0)")
+    p.add_argument("--abilities", default=None, metavar="A,B",
+                   help="comma-separated abilities every run drives (default: the ones each run learned)")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="W", help="worker processes (default 1)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="study directory: shift_study.json, shift_study.md, runs/ (read back on a rerun)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+    def run(args: argparse.Namespace) -> int:
+        from dell_rl.study.shift_study import REPORT_FILE, markdown_table, run_shift_study
+
+        abilities = args.abilities.split(",") if args.abilities else None
+        try:
+            study = run_shift_study(args.runs, args.out, strengths=args.strengths,
+                                    routes_per_ability=args.routes_per_ability, seed=args.seed,
+                                    workers=args.workers, abilities=abilities, progress=not args.no_progress)
+        except (*_study_errors(), ValueError) as err:
+            raise _CommandError(str(err)) from None
+        print(markdown_table(study))
+        print(f"wrote {args.out / REPORT_FILE}")
         return 0
 
     return run

@@ -1,8 +1,11 @@
-"""Means over seeds with Student-t confidence intervals.
+"""Means over seeds with Student-t confidence intervals, and a bootstrap over seeds and routes.
 
 A study runs each strategy with a few seeds; the report gives every number as
 ``mean ± half_width`` where ``half_width = t_{(1+c)/2, n-1} · s / √n`` (``s`` the sample
-standard deviation, ``n`` the number of seeds, ``c`` the confidence).
+standard deviation, ``n`` the number of seeds, ``c`` the confidence). With three seeds the
+t-interval knows nothing of how many routes each seed's number rests on;
+:func:`seed_route_bootstrap` resamples both (seeds, then routes within each seed), so one
+seed's 50 routes still give an interval.
 
 Example:
     >>> from dell_rl.study.statistics import mean_ci, format_mean_ci
@@ -13,6 +16,9 @@ Example:
     '2.00 ± 2.48'
     >>> format_mean_ci([44.5]), format_mean_ci([None])
     ('44.50', '—')
+    >>> mean, lo, hi = seed_route_bootstrap([[1, 1, 0, 1], [1, 0, 0, 1]])
+    >>> mean, lo <= mean <= hi
+    (0.625, True)
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from collections.abc import Iterable
 import numpy as np
 from scipy import stats
 
-__all__ = ["mean_ci", "format_mean_ci", "MISSING"]
+__all__ = ["mean_ci", "format_mean_ci", "seed_route_bootstrap", "MISSING"]
 
 #: how a value that does not exist (no seeds, metric undefined) is printed
 MISSING = "—"
@@ -91,3 +97,46 @@ def format_mean_ci(values: Iterable[float | None], digits: int = 2, prefix: str 
     if not math.isnan(half):
         text += f" ± {half:.{digits}f}{suffix}"
     return text
+
+
+def seed_route_bootstrap(groups, confidence: float = 0.95, n_boot: int = 4000,
+                         seed: int = 0) -> tuple[float, float, float]:
+    """Mean of the per-seed means of ``groups`` and its two-stage percentile bootstrap interval.
+
+    Args:
+        groups: one sequence of per-route values per seed (e.g. 0/1 successes, or the paired
+            differences of two evaluations of the same routes).
+        confidence: two-sided level in (0, 1).
+        n_boot: bootstrap replicates.
+        seed: seeds the resampling (the interval is a function of the data and this seed).
+
+    Each replicate draws as many seeds as there are, with replacement, and for every draw as
+    many of that seed's routes, with replacement; the statistic is the mean over the drawn
+    seeds of their resampled route means. Returns ``(mean, low, high)``. With one seed the
+    interval covers the routes only.
+
+    Example:
+        >>> from dell_rl.study.statistics import seed_route_bootstrap
+        >>> seed_route_bootstrap([[1.0, 1.0], [1.0, 1.0, 1.0]])
+        (1.0, 1.0, 1.0)
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {confidence}")
+    if isinstance(n_boot, bool) or not isinstance(n_boot, int) or n_boot < 1:
+        raise ValueError(f"n_boot must be an integer >= 1, got {n_boot!r}")
+    arrays = [_present(g) for g in groups]
+    if not arrays or any(a.size == 0 for a in arrays):
+        raise ValueError("seed_route_bootstrap needs at least one seed, each with at least one value")
+    rng = np.random.default_rng(seed)
+    n_seeds = len(arrays)
+    picks = rng.integers(0, n_seeds, size=(n_boot, n_seeds))
+    drawn = np.empty((n_boot, n_seeds))
+    for j in range(n_seeds):
+        for g, a in enumerate(arrays):
+            rows = np.flatnonzero(picks[:, j] == g)
+            if rows.size:
+                drawn[rows, j] = a[rng.integers(0, a.size, size=(rows.size, a.size))].mean(1)
+    stats_ = drawn.mean(1)
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(stats_, [tail, 1.0 - tail])
+    return float(np.mean([a.mean() for a in arrays])), float(low), float(high)
