@@ -32,6 +32,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -67,7 +68,11 @@ def confounders_at(strength: float, unit: Mapping[str, float] = SHIFT_UNIT) -> d
     if isinstance(strength, bool) or not isinstance(strength, (int, float)) or not math.isfinite(strength) \
             or strength < 0:
         raise ValueError(f"a shift strength must be a finite number >= 0, got {strength!r}")
-    Confounders(**unit)  # unknown names and negative values fail here, named
+    known = [f.name for f in dataclasses.fields(Confounders)]
+    unknown = sorted(set(unit) - set(known))
+    if unknown:
+        raise ValueError(f"unknown confounders {unknown} in the shift unit; known: {', '.join(known)}")
+    Confounders(**unit)  # negative values fail here, named
     out = {k: float(v) * float(strength) for k, v in unit.items()}
     if "object_dropout" in out:
         out["object_dropout"] = min(out["object_dropout"], 1.0)
