@@ -12,7 +12,9 @@ shifted), not a difference of two independent samples.
 Runs are grouped into models by a label (``LABEL=RUN_DIR``, or the strategy the run records):
 the runs of one model are its seeds. Per model and level: the success rate (mean over runs of
 the run's SR) and the drop from clean, each with a 95 % interval from
-:func:`~dell_rl.study.statistics.seed_route_bootstrap` (seeds, then routes within each seed).
+:func:`~dell_rl.study.statistics.seed_route_replicates` (seeds, then routes within each seed);
+from the second model on, its drop minus the first model's, with the interval of the difference
+of two independent bootstraps: the comparison the paper's claim is about.
 
 Directory ``OUT``::
 
@@ -40,13 +42,15 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from dell_rl.data.atomic import atomic_write, write_json_atomic
 from dell_rl.data.keys import ABILITIES
 from dell_rl.data.provenance import versions
 from dell_rl.envs.config import Confounders
 from dell_rl.evaluation import evaluate
 from dell_rl.study.run_policy import load_run
-from dell_rl.study.statistics import MISSING, seed_route_bootstrap
+from dell_rl.study.statistics import MISSING, percentile_interval, seed_route_replicates
 
 __all__ = ["DEFAULT_STRENGTHS", "REPORT_FILE", "SHIFT_UNIT", "SUMMARY_FILE", "confounders_at",
            "markdown_table", "run_shift_study", "summarize_shifts", "trained_abilities"]
@@ -178,34 +182,50 @@ def run_shift_study(
     return study
 
 
-def summarize_shifts(rows: Sequence[dict], confidence: float = 0.95) -> list[dict]:
+def summarize_shifts(rows: Sequence[dict], confidence: float = 0.95, n_boot: int = 4000) -> list[dict]:
     """Per label (in first-seen order): runs, SR per level and drop from clean, each as
-    ``{"mean", "low", "high"}`` in percent (:func:`seed_route_bootstrap`)."""
+    ``{"mean", "low", "high"}`` in percent (:func:`~dell_rl.study.statistics.seed_route_replicates`); from the second label
+    on also ``drop_vs_reference``: its drop minus the first label's, with the interval of the
+    difference of two independent bootstraps."""
     labels: dict[str, list[dict]] = {}
     for r in rows:
         labels.setdefault(r["label"], []).append(r)
     out = []
-    for label, runs in labels.items():
+    reference: list[np.ndarray] | None = None
+    for index, (label, runs) in enumerate(labels.items()):
         keys_ = [[(x["ability"], x["seed"]) for x in r["levels"][0]["routes"]] for r in runs]
         if any(k != keys_[0] for k in keys_):
             raise ValueError(f"the runs labelled {label!r} drove different routes (abilities, routes per "
                              "ability or evaluation seed differ); label them apart")
-        n_levels = len(runs[0]["levels"])
-        levels = []
-        clean = [[100.0 * x["success"] for x in r["levels"][0]["routes"]] for r in runs]
-        for i in range(n_levels):
-            succ = [[100.0 * x["success"] for x in r["levels"][i]["routes"]] for r in runs]
-            sr = dict(zip(("mean", "low", "high"), seed_route_bootstrap(succ, confidence), strict=True))
-            level = {"strength": runs[0]["levels"][i]["strength"], "success_rate": sr,
+        success = [[[100.0 * x["success"] for x in r["levels"][i]["routes"]] for r in runs]
+                   for i in range(len(runs[0]["levels"]))]
+        levels, drops = [], []
+        for i, succ in enumerate(success):
+            level = {"strength": runs[0]["levels"][i]["strength"],
+                     "success_rate": _interval(succ, seed_route_replicates(succ, n_boot, index), confidence),
                      "per_run": [r["levels"][i]["success_rate"] for r in runs]}
             if i:
-                diffs = [[c - s for c, s in zip(cr, sr_, strict=True)] for cr, sr_ in zip(clean, succ, strict=True)]
-                level["drop"] = dict(zip(("mean", "low", "high"), seed_route_bootstrap(diffs, confidence),
-                                         strict=True))
+                diffs = [[c - x for c, x in zip(cr, sr, strict=True)] for cr, sr in zip(success[0], succ, strict=True)]
+                reps = seed_route_replicates(diffs, n_boot, index)
+                drops.append(reps)
+                level["drop"] = _interval(diffs, reps, confidence)
+                if reference is not None and len(reference) >= i:
+                    mean = level["drop"]["mean"] - out[0]["levels"][i]["drop"]["mean"]
+                    low, high = percentile_interval(reps - reference[i - 1], confidence)
+                    level["drop_vs_reference"] = {"mean": mean, "low": low, "high": high,
+                                                  "reference": out[0]["label"]}
             levels.append(level)
+        if reference is None:
+            reference = drops
         out.append({"label": label, "runs": len(runs), "seeds": [r["seed"] for r in runs],
                     "routes_per_run": len(keys_[0]), "abilities": runs[0]["abilities"], "levels": levels})
     return out
+
+
+def _interval(groups, replicates, confidence: float) -> dict:
+    mean = float(np.mean([np.mean(g) for g in groups]))
+    low, high = percentile_interval(replicates, confidence)
+    return {"mean": mean, "low": low, "high": high}
 
 
 def _fmt(v: dict | None) -> str:
@@ -219,17 +239,20 @@ def markdown_table(study: dict) -> str:
     models = study["models"]
     strengths = study["settings"]["strengths"]
     head = ["model", "runs (seeds)", "routes a run", "SR clean"]
+    ref = models[0]["label"] if models else ""
     for s in strengths:
-        head += [f"SR at {s:g}", f"drop at {s:g}"]
+        head += [f"SR at {s:g}", f"drop at {s:g}"] + ([f"drop − {ref}'s at {s:g}"] if len(models) > 1 else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in models:
         cells = [m["label"], f"{m['runs']} ({', '.join(str(s) for s in m['seeds'])})",
                  str(m["routes_per_run"]), _fmt(m["levels"][0]["success_rate"])]
         for lv in m["levels"][1:]:
             cells += [_fmt(lv["success_rate"]), _fmt(lv.get("drop"))]
+            if len(models) > 1:
+                cells.append(_fmt(lv.get("drop_vs_reference")))
         lines.append("| " + " | ".join(cells) + " |")
     unit = ", ".join(f"{k} {v:g}" for k, v in study["settings"]["unit"].items())
     lines += ["", f"Success rates and drops in percent, mean over runs with a 95 % interval from a "
-              f"bootstrap over seeds and routes; strength 1 = {unit} (`SHIFT_UNIT`), evaluation seed "
+              f"bootstrap over seeds and routes (a difference of drops: two independent bootstraps); strength 1 = {unit} (`SHIFT_UNIT`), evaluation seed "
               f"{study['settings']['seed']}, {study['settings']['routes_per_ability']} routes per ability.", ""]
     return "\n".join(lines)

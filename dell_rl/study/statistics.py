@@ -29,7 +29,8 @@ from collections.abc import Iterable
 import numpy as np
 from scipy import stats
 
-__all__ = ["mean_ci", "format_mean_ci", "seed_route_bootstrap", "MISSING"]
+__all__ = ["mean_ci", "format_mean_ci", "percentile_interval", "seed_route_bootstrap", "seed_route_replicates",
+           "MISSING"]
 
 #: how a value that does not exist (no seeds, metric undefined) is printed
 MISSING = "—"
@@ -99,34 +100,24 @@ def format_mean_ci(values: Iterable[float | None], digits: int = 2, prefix: str 
     return text
 
 
-def seed_route_bootstrap(groups, confidence: float = 0.95, n_boot: int = 4000,
-                         seed: int = 0) -> tuple[float, float, float]:
-    """Mean of the per-seed means of ``groups`` and its two-stage percentile bootstrap interval.
-
-    Args:
-        groups: one sequence of per-route values per seed (e.g. 0/1 successes, or the paired
-            differences of two evaluations of the same routes).
-        confidence: two-sided level in (0, 1).
-        n_boot: bootstrap replicates.
-        seed: seeds the resampling (the interval is a function of the data and this seed).
+def seed_route_replicates(groups, n_boot: int = 4000, seed: int = 0) -> np.ndarray:
+    """``n_boot`` two-stage bootstrap replicates of the mean of per-seed means of ``groups``.
 
     Each replicate draws as many seeds as there are, with replacement, and for every draw as
-    many of that seed's routes, with replacement; the statistic is the mean over the drawn
-    seeds of their resampled route means. Returns ``(mean, low, high)``. With one seed the
-    interval covers the routes only.
+    many of that seed's values (routes), with replacement; its statistic is the mean over the
+    drawn seeds of their resampled means. Two models' replicates drawn apart give the interval
+    of a difference (``np.quantile(a - b, ...)``).
 
     Example:
-        >>> from dell_rl.study.statistics import seed_route_bootstrap
-        >>> seed_route_bootstrap([[1.0, 1.0], [1.0, 1.0, 1.0]])
-        (1.0, 1.0, 1.0)
+        >>> from dell_rl.study.statistics import seed_route_replicates
+        >>> seed_route_replicates([[2.0, 2.0], [2.0]], n_boot=3).tolist()
+        [2.0, 2.0, 2.0]
     """
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {confidence}")
     if isinstance(n_boot, bool) or not isinstance(n_boot, int) or n_boot < 1:
         raise ValueError(f"n_boot must be an integer >= 1, got {n_boot!r}")
     arrays = [_present(g) for g in groups]
     if not arrays or any(a.size == 0 for a in arrays):
-        raise ValueError("seed_route_bootstrap needs at least one seed, each with at least one value")
+        raise ValueError("a seed-and-route bootstrap needs at least one seed, each with at least one value")
     rng = np.random.default_rng(seed)
     n_seeds = len(arrays)
     picks = rng.integers(0, n_seeds, size=(n_boot, n_seeds))
@@ -136,7 +127,32 @@ def seed_route_bootstrap(groups, confidence: float = 0.95, n_boot: int = 4000,
             rows = np.flatnonzero(picks[:, j] == g)
             if rows.size:
                 drawn[rows, j] = a[rng.integers(0, a.size, size=(rows.size, a.size))].mean(1)
-    stats_ = drawn.mean(1)
+    return drawn.mean(1)
+
+
+def percentile_interval(replicates, confidence: float = 0.95) -> tuple[float, float]:
+    """The two-sided percentile interval of bootstrap ``replicates`` at ``confidence``."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {confidence}")
     tail = (1.0 - confidence) / 2.0
-    low, high = np.quantile(stats_, [tail, 1.0 - tail])
-    return float(np.mean([a.mean() for a in arrays])), float(low), float(high)
+    low, high = np.quantile(np.asarray(replicates, dtype=np.float64), [tail, 1.0 - tail])
+    return float(low), float(high)
+
+
+def seed_route_bootstrap(groups, confidence: float = 0.95, n_boot: int = 4000,
+                         seed: int = 0) -> tuple[float, float, float]:
+    """Mean of the per-seed means of ``groups`` and its two-stage percentile bootstrap interval
+    (:func:`seed_route_replicates`); ``groups`` holds one sequence of per-route values per seed
+    (0/1 successes, or paired differences of two evaluations of the same routes). Returns
+    ``(mean, low, high)``; with one seed the interval covers the routes only.
+
+    Example:
+        >>> from dell_rl.study.statistics import seed_route_bootstrap
+        >>> seed_route_bootstrap([[1.0, 1.0], [1.0, 1.0, 1.0]])
+        (1.0, 1.0, 1.0)
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), e.g. 0.95; got {confidence}")
+    replicates = seed_route_replicates(groups, n_boot, seed)
+    mean = float(np.mean([_present(g).mean() for g in groups]))
+    return (mean, *percentile_interval(replicates, confidence))

@@ -116,6 +116,11 @@ def test_summary_pairs_the_routes_and_refuses_runs_of_one_label_on_other_routes(
     assert m["levels"][1]["success_rate"]["mean"] == pytest.approx(62.5)
     drop = m["levels"][1]["drop"]
     assert drop["mean"] == pytest.approx(25.0) and drop["low"] <= 25.0 <= drop["high"]
+    assert "drop_vs_reference" not in m["levels"][1]
+    robust = _row("r", 1, [[1, 1, 0, 1], [1, 1, 0, 1]])
+    _, r = summarize_shifts([*rows, robust])
+    vs = r["levels"][1]["drop_vs_reference"]
+    assert vs["reference"] == "m" and vs["mean"] == pytest.approx(-25.0) and vs["low"] <= -25.0 <= vs["high"]
     other = _row("m", 3, [[1, 1, 1], [1, 1, 1]])
     with pytest.raises(ValueError, match="drove different routes"):
         summarize_shifts([*rows, other])
