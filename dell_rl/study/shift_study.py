@@ -19,8 +19,8 @@ of two independent bootstraps: the comparison the paper's claim is about.
 Directory ``OUT``::
 
     runs/<hash>.json           one run's evaluations at every level (every route's success), by
-                               the run directory's path; read back when the routes and levels are
-                               the same
+                               the run directory's path; read back when the routes, the levels and
+                               the checkpoint (its sha256) are the same
     shift_study.json           settings, every run's levels, the per-model summary
     shift_study.md             the table
 
@@ -51,6 +51,7 @@ from dell_rl.envs.config import Confounders
 from dell_rl.evaluation import evaluate
 from dell_rl.study.run_policy import load_run
 from dell_rl.study.statistics import MISSING, percentile_interval, seed_route_replicates
+from dell_rl.trainers import CHECKPOINT_FILE
 
 __all__ = ["DEFAULT_STRENGTHS", "REPORT_FILE", "SHIFT_UNIT", "SUMMARY_FILE", "confounders_at",
            "markdown_table", "run_shift_study", "summarize_shifts", "trained_abilities"]
@@ -99,6 +100,18 @@ def trained_abilities(run_dir: str | Path) -> list[str]:
         raise ValueError(f"{path} names no abilities (neither 'ability' nor 'abilities'); "
                          "name the abilities to drive")
     return list(found)
+
+
+def _checkpoint_digest(run_dir: Path) -> str | None:
+    """sha256 of the run's checkpoint (a run that trained on since is evaluated again)."""
+    path = run_dir / CHECKPOINT_FILE
+    if not path.is_file():
+        return None
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _cache_file(out: Path, run_dir: Path) -> Path:
@@ -164,16 +177,17 @@ def run_shift_study(
     for label, run_dir in runs:
         run_dir = Path(run_dir)
         cache = _cache_file(out, run_dir)
+        weights = _checkpoint_digest(run_dir)
         row = None
         if cache.exists():
             try:
                 row = json.loads(cache.read_text())
             except ValueError:  # a file this study did not write whole: evaluate again
                 row = None
-            if not isinstance(row, dict) or row.get("settings") != settings:
+            if not isinstance(row, dict) or row.get("settings") != settings or row.get("checkpoint") != weights:
                 row = None
         if row is None:
-            row = _evaluate_run(label, run_dir, settings, workers, progress)
+            row = {**_evaluate_run(label, run_dir, settings, workers, progress), "checkpoint": weights}
             write_json_atomic(cache, row)
         rows.append({**row, "label": label or row["strategy"]})
     study = {"settings": settings, "runs": rows, "models": summarize_shifts(rows), "versions": versions()}

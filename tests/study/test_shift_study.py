@@ -65,6 +65,24 @@ def test_each_level_hands_its_confounders_to_the_env_and_a_rerun_reads_back(fine
     assert len(calls) == 6
 
 
+def test_a_run_that_trained_on_is_evaluated_again(finetune_run, tmp_path, monkeypatch):
+    import shutil
+
+    import torch
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(finetune_run[0], run_dir)
+    calls = _counting_evaluate(monkeypatch)
+    kw = {"strengths": [1.0], "routes_per_ability": 1, "abilities": ["EmgBrake"], "progress": False}
+    run_shift_study([(None, run_dir)], tmp_path / "out", **kw)
+    run_shift_study([(None, run_dir)], tmp_path / "out", **kw)
+    assert len(calls) == 2
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    torch.save({**ckpt, "progress_note": 1}, run_dir / "checkpoint.pt")  # other bytes, same weights
+    run_shift_study([(None, run_dir)], tmp_path / "out", **kw)
+    assert len(calls) == 4
+
+
 def test_a_run_trained_with_confounders_is_refused(finetune_run, tiny_config, tmp_path, monkeypatch):
     run_dir, _ = finetune_run
     noisy = load_config(tiny_config).override(["data.env.confounders={bev_noise: 0.05}"])
