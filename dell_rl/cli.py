@@ -739,6 +739,17 @@ def _labelled_run(text: str) -> tuple[str | None, Path]:
     return label, Path(path)
 
 
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({err}): {text!r}") from None
+    if not isinstance(value, dict) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                              for v in value.values()):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of numbers, got {text!r}")
+    return value
+
+
 def _strengths(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
@@ -756,6 +767,9 @@ def _shift_study_command(p: argparse.ArgumentParser) -> Runner:
                         "runs with one label are one model's seeds (default label: the run's strategy)")
     p.add_argument("--strengths", type=_strengths, default=[1.0, 2.0], metavar="S1,S2",
                    help="confounder strengths, multiples of dell_rl.study.shift_study.SHIFT_UNIT (default 1,2)")
+    p.add_argument("--unit", type=_json_object, default=None, metavar="JSON",
+                   help='the confounders at strength 1, e.g. \'{"bev_noise": 0.1}\' for BEV noise alone '
+                        "(default SHIFT_UNIT: all four)")
     p.add_argument("--routes-per-ability", type=_positive_int, default=50, metavar="N",
                    help="evaluation routes per ability, the same at every strength (default 50)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="evaluation seed in [0, 64) (default 0)")
@@ -767,11 +781,16 @@ def _shift_study_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
     def run(args: argparse.Namespace) -> int:
-        from dell_rl.study.shift_study import REPORT_FILE, markdown_table, run_shift_study
+        from dell_rl.study.shift_study import (
+            REPORT_FILE,
+            SHIFT_UNIT,
+            markdown_table,
+            run_shift_study,
+        )
 
         abilities = args.abilities.split(",") if args.abilities else None
         try:
-            study = run_shift_study(args.runs, args.out, strengths=args.strengths,
+            study = run_shift_study(args.runs, args.out, strengths=args.strengths, unit=args.unit or SHIFT_UNIT,
                                     routes_per_ability=args.routes_per_ability, seed=args.seed,
                                     workers=args.workers, abilities=abilities, progress=not args.no_progress)
         except (*_study_errors(), ValueError) as err:

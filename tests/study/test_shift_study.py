@@ -83,6 +83,17 @@ def test_a_run_that_trained_on_is_evaluated_again(finetune_run, tmp_path, monkey
     assert len(calls) == 4
 
 
+def test_the_command_with_one_confounder(finetune_run, tmp_path, capsys):
+    out = tmp_path / "study"
+    argv = ["shift-study", f"base={finetune_run[0]}", "--unit", '{"bev_noise": 0.2}', "--strengths", "1",
+            "--routes-per-ability", "1", "--abilities", "EmgBrake", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    assert "| base | 1 (0) | 1 |" in capsys.readouterr().out
+    study = json.loads((out / shift_study.SUMMARY_FILE).read_text())
+    assert study["settings"]["unit"] == {"bev_noise": 0.2}
+    assert study["runs"][0]["levels"][1]["confounders"] == {"bev_noise": 0.2}
+
+
 def test_a_run_trained_with_confounders_is_refused(finetune_run, tiny_config, tmp_path, monkeypatch):
     run_dir, _ = finetune_run
     noisy = load_config(tiny_config).override(["data.env.confounders={bev_noise: 0.05}"])
@@ -112,7 +123,8 @@ def test_bad_input_is_named(tmp_path, capsys):
         shift_study.trained_abilities(tmp_path)
     assert main(["shift-study", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
     assert "checkpoint.pt does not exist" in capsys.readouterr().err
-    for argv in (["=x"], ["x", "--strengths", "a,b"], ["x", "--strengths", "0"]):
+    for argv in (["=x"], ["x", "--strengths", "a,b"], ["x", "--strengths", "0"], ["x", "--unit", "[1]"],
+                 ["x", "--unit", '{"bev_noise": "high"}']):
         with pytest.raises(SystemExit):
             main(["shift-study", *argv, "--out", str(tmp_path / "o")])
     assert SHIFT_UNIT == {"bev_noise": 0.1, "object_noise": 0.5, "object_dropout": 0.1, "position_jitter": 0.5}
