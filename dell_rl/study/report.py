@@ -50,7 +50,8 @@ from dell_rl.study.plots import (
     plot_tsne,
 )
 from dell_rl.study.results import RunGroup, collect_results, group_runs
-from dell_rl.study.statistics import format_mean_ci
+from dell_rl.study.route_bootstrap import replicate_metrics, run_routes
+from dell_rl.study.statistics import format_mean_ci, percentile_interval
 
 __all__ = [
     "ABLATION_ORDER",
@@ -328,6 +329,37 @@ def _table2(groups: Sequence[RunGroup]) -> str:
                       "DS ↑", "SR ↑", "Multi-Ability ↑", "Seeds"], rows)
 
 
+def seed_route_table(groups: Sequence[RunGroup], n_boot: int = 1000) -> tuple[str, list[str]]:
+    """Table 2's lifelong metrics with 95 % intervals over seeds *and* routes
+    (:mod:`dell_rl.study.route_bootstrap`), and a note per strategy left out.
+
+    A cell is ``mean [low, high]``: the mean over seeds as Table 2 prints it and the percentile
+    interval of the replicates; "—" where Table 2 withholds the value (an FR / PFR over too few
+    successful routes) or a seed's per-route records are missing.
+    """
+    rows, left_out = [], []
+    for g in groups:
+        if g.is_joint:
+            continue
+        routes = [run_routes(r) for r in g.runs]
+        why = next((w for w in routes if isinstance(w, str)), None)
+        if why is not None:
+            left_out.append(f"{g.label}: {why}")
+            continue
+        reps = replicate_metrics(routes, n_boot=n_boot)
+        cells = []
+        for key, _ in METRIC_COLUMNS:
+            shown = _shown(g, key)
+            if any(v is None for v in shown) or np.isnan(reps[key]).any():
+                cells.append("—")
+                continue
+            low, high = percentile_interval(reps[key])
+            cells.append(f"{np.mean(shown):.2f} [{low:.2f}, {high:.2f}]".replace("-", "−"))
+        rows.append([g.label, *cells, str(len(g.runs))])
+    table = md_table(["Method", *(title for _, title in METRIC_COLUMNS), "Seeds"], rows) if rows else ""
+    return table, left_out
+
+
 def _ablation_table(groups: Sequence[RunGroup]) -> str | None:
     """Table 3 (DeLL ablations present, after the finetune baseline), or None without ablations."""
     if not any(g.strategy in ABLATION_ORDER[1:] for g in groups):
@@ -449,6 +481,14 @@ def write_report(run_dirs_or_results, out_dir: str | os.PathLike, title: str = "
           "## Strategies compared (Table 2 layout)", "", "Data: frames trained on / frames finetune sees; Time: train wall time / finetune's "
           "(same seed).", "", _table2(groups), "",
           "\n".join(f"- {n}" for n in notes([r for g in groups for r in g.runs])), ""]
+    boot, left_out = seed_route_table(groups)
+    md += ["## Intervals over seeds and routes", "",
+           "Table 2's lifelong metrics with 95 % percentile intervals from a bootstrap that draws a "
+           "strategy's seeds, then each drawn seed's evaluation routes of every ability (the same "
+           "draw at every stage), and recomputes the metrics (1000 replicates); Table 2's ± is a "
+           "Student-t interval over seeds alone. With one seed the interval covers the routes only.", ""]
+    md += [boot if boot else "No lifelong run with its per-route records (`eval/stage_<i>.json`).", ""]
+    md += [f"- left out: {w}" for w in left_out] + ([""] if left_out else [])
     ablation = _ablation_table(groups)
     md += ["## Ablations (Table 3 layout)", ""]
     md += [ablation if ablation else "No ablation runs (dell-no-ffem / dell-no-tfem / dell-no-etd).", ""]
