@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -755,7 +756,7 @@ def _strengths(text: str) -> list[float]:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers such as 1,2; got {text!r}") from None
-    if not values or any(not v > 0 or v != v or v == float("inf") for v in values):
+    if not values or any(not (math.isfinite(v) and v > 0) for v in values):
         raise argparse.ArgumentTypeError(f"strengths must be finite numbers > 0 (e.g. 1,2); got {text!r}")
     return values
 
