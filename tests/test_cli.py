@@ -110,7 +110,7 @@ def test_console_entry_with_workers(tmp_path):
 
 
 #: every ``dell`` subcommand; the entry points must register them all
-COMMANDS = ("eval", "collect", "data", "lifelong", "benchmark", "task", "dagger-study", "report")
+COMMANDS = ("eval", "collect", "data", "lifelong", "benchmark", "task", "dagger-study", "shift-study", "report")
 ROOT = Path(__file__).resolve().parents[1]
 
 
