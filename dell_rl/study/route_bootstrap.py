@@ -64,9 +64,9 @@ def run_routes(results: Mapping) -> tuple[np.ndarray, np.ndarray, np.ndarray] | 
             return f"{path} holds other routes than stage 0"
         success.append(ok)
         ds.append(score)
-    unknown = sorted({a for a, _ in keys} - set(abilities))
-    if unknown or {a for a, _ in keys} != set(abilities):
-        return f"stage routes cover {sorted({a for a, _ in keys})}, the run learned {abilities}"
+    covered = {a for a, _ in keys}
+    if covered != set(abilities):
+        return f"stage routes cover {sorted(covered)}, the run learned {abilities}"
     ability = np.array([abilities.index(a) for a, _ in keys])
     return np.array(success, dtype=bool), np.array(ds, dtype=np.float64), ability
 

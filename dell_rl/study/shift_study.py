@@ -50,7 +50,12 @@ from dell_rl.data.provenance import versions
 from dell_rl.envs.config import Confounders
 from dell_rl.evaluation import evaluate
 from dell_rl.study.run_policy import load_run
-from dell_rl.study.statistics import MISSING, percentile_interval, seed_route_replicates
+from dell_rl.study.statistics import (
+    MISSING,
+    percentile_interval,
+    seed_route_bootstrap,
+    seed_route_replicates,
+)
 from dell_rl.trainers import CHECKPOINT_FILE
 
 __all__ = ["DEFAULT_STRENGTHS", "REPORT_FILE", "SHIFT_UNIT", "SUMMARY_FILE", "confounders_at",
@@ -198,7 +203,7 @@ def run_shift_study(
 
 def summarize_shifts(rows: Sequence[dict], confidence: float = 0.95, n_boot: int = 4000) -> list[dict]:
     """Per label (in first-seen order): runs, SR per level and drop from clean, each as
-    ``{"mean", "low", "high"}`` in percent (:func:`~dell_rl.study.statistics.seed_route_replicates`); from the second label
+    ``{"mean", "low", "high"}`` in percent (:func:`~dell_rl.study.statistics.seed_route_bootstrap`); from the second label
     on also ``drop_vs_reference``: its drop minus the first label's, with the interval of the
     difference of two independent bootstraps."""
     labels: dict[str, list[dict]] = {}
@@ -215,14 +220,15 @@ def summarize_shifts(rows: Sequence[dict], confidence: float = 0.95, n_boot: int
                    for i in range(len(runs[0]["levels"]))]
         levels, drops = [], []
         for i, succ in enumerate(success):
-            level = {"strength": runs[0]["levels"][i]["strength"],
-                     "success_rate": _interval(succ, seed_route_replicates(succ, n_boot, index), confidence),
+            sr = dict(zip(("mean", "low", "high"), seed_route_bootstrap(succ, confidence, n_boot, index), strict=True))
+            level = {"strength": runs[0]["levels"][i]["strength"], "success_rate": sr,
                      "per_run": [r["levels"][i]["success_rate"] for r in runs]}
-            if i:
-                diffs = [[c - x for c, x in zip(cr, sr, strict=True)] for cr, sr in zip(success[0], succ, strict=True)]
+            if i:  # the routes are paired: the mean drop is the difference of the means
+                diffs = [[c - x for c, x in zip(cr, xr, strict=True)] for cr, xr in zip(success[0], succ, strict=True)]
                 reps = seed_route_replicates(diffs, n_boot, index)
                 drops.append(reps)
-                level["drop"] = _interval(diffs, reps, confidence)
+                low, high = percentile_interval(reps, confidence)
+                level["drop"] = {"mean": levels[0]["success_rate"]["mean"] - sr["mean"], "low": low, "high": high}
                 if reference is not None and len(reference) >= i:
                     mean = level["drop"]["mean"] - out[0]["levels"][i]["drop"]["mean"]
                     low, high = percentile_interval(reps - reference[i - 1], confidence)
@@ -234,12 +240,6 @@ def summarize_shifts(rows: Sequence[dict], confidence: float = 0.95, n_boot: int
         out.append({"label": label, "runs": len(runs), "seeds": [r["seed"] for r in runs],
                     "routes_per_run": len(keys_[0]), "abilities": runs[0]["abilities"], "levels": levels})
     return out
-
-
-def _interval(groups, replicates, confidence: float) -> dict:
-    mean = float(np.mean([np.mean(g) for g in groups]))
-    low, high = percentile_interval(replicates, confidence)
-    return {"mean": mean, "low": low, "high": high}
 
 
 def _fmt(v: dict | None) -> str:
