@@ -13,7 +13,7 @@ Commands:
     dell benchmark strategies × seeds, resumable, one report with 95 % CIs
     dell task      one ability learned as a first task, evaluated closed loop
     dell dagger-study  DAgger vs plain imitation at equal expert-labelled frames, per ability
-    dell shift-study   trained runs driven clean and under sensor confounders, on the same routes
+    dell shift-study   trained runs driven clean and under sensor confounders (or a spurious brake cue), on the same routes
     dell report    report.md and plots from run directories
 
 Under ``torchrun --nproc_per_node N -m dell_rl.cli lifelong ...`` (or ``dell task``) every
@@ -761,18 +761,22 @@ def _strengths(text: str) -> list[float]:
     return values
 
 
-@command("shift-study", "Robustness to sensor confounders: trained runs driven clean and shifted on the same routes.")
+@command("shift-study", "Robustness to sensor confounders (or a spurious brake cue): trained runs driven clean and shifted on the same routes.")
 def _shift_study_command(p: argparse.ArgumentParser) -> Runner:
     p.add_argument("runs", type=_labelled_run, nargs="+", metavar="[LABEL=]RUN_DIR",
                    help="run directories of `dell task` / `dell lifelong` runs trained without confounders; "
                         "runs with one label are one model's seeds (default label: the run's strategy)")
-    p.add_argument("--strengths", type=_strengths, default=[1.0, 2.0], metavar="S1,S2",
+    p.add_argument("--strengths", type=_strengths, default=None, metavar="S1,S2",
                    help="confounder strengths, multiples of dell_rl.study.shift_study.SHIFT_UNIT (default 1,2)")
     p.add_argument("--unit", type=_json_object, default=None, metavar="JSON",
                    help='the confounders at strength 1, e.g. \'{"bev_noise": 0.1}\' for BEV noise alone '
                         "(default SHIFT_UNIT: all four)")
+    p.add_argument("--cue", action="store_true",
+                   help="the spurious brake cue instead: runs trained with data.env.confounders.brake_cue "
+                        "(and controls without it) driven with the cue following the expert, at random, and "
+                        "without it (not with --strengths / --unit)")
     p.add_argument("--routes-per-ability", type=_positive_int, default=50, metavar="N",
-                   help="evaluation routes per ability, the same at every strength (default 50)")
+                   help="evaluation routes per ability, the same at every level (default 50)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="evaluation seed in [0, 64) (default 0)")
     p.add_argument("--abilities", default=None, metavar="A,B",
                    help="comma-separated abilities every run drives (default: the ones each run learned)")
@@ -783,6 +787,7 @@ def _shift_study_command(p: argparse.ArgumentParser) -> Runner:
 
     def run(args: argparse.Namespace) -> int:
         from dell_rl.study.shift_study import (
+            DEFAULT_STRENGTHS,
             REPORT_FILE,
             SHIFT_UNIT,
             markdown_table,
@@ -790,8 +795,11 @@ def _shift_study_command(p: argparse.ArgumentParser) -> Runner:
         )
 
         abilities = args.abilities.split(",") if args.abilities else None
+        if args.cue and (args.strengths or args.unit):
+            raise _CommandError("--cue drives the brake cue's three levels; it takes no --strengths or --unit")
         try:
-            study = run_shift_study(args.runs, args.out, strengths=args.strengths, unit=args.unit or SHIFT_UNIT,
+            study = run_shift_study(args.runs, args.out, strengths=args.strengths or DEFAULT_STRENGTHS,
+                                    unit=args.unit or SHIFT_UNIT, cue=args.cue,
                                     routes_per_ability=args.routes_per_ability, seed=args.seed,
                                     workers=args.workers, abilities=abilities, progress=not args.no_progress)
         except (*_study_errors(), ValueError) as err:

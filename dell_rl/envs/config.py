@@ -23,6 +23,9 @@ from typing import Any
 
 from dell_rl.data.keys import ObservationSpec
 
+#: the confounders that perturb what the sensors report (the shift study scales these)
+SENSOR_NOISE: tuple[str, ...] = ("bev_noise", "object_noise", "object_dropout", "position_jitter")
+
 
 @dataclass(frozen=True)
 class Confounders:
@@ -35,22 +38,49 @@ class Confounders:
         object_noise: std (m, m/s) of Gaussian noise on object positions and velocities.
         object_dropout: probability that an object is missing from the list in a frame.
         position_jitter: std (m) of a per-episode offset of the whole BEV / object frame.
+        brake_cue: a spurious cue: a :data:`~dell_rl.envs.confounders.BRAKE_CUE_PIXELS`-pixel square lit in the top-left
+            corner of the BEV ``stop`` channel. Where the env labels its frames with the expert
+            (collection, DAgger rounds) the cue is lit exactly when the expert decelerates harder
+            than ``brake_cue_threshold``, so it predicts the label perfectly; where it does not
+            (closed-loop evaluation) it is lit at random, on ``brake_cue_rate`` of the steps (0.15: at
+            the default threshold the expert brakes on 15 % of the cpu config's EmgBrake frames). A
+            policy that learned the cue instead of the cause brakes at random there. The square
+            shows the cue alone (dark when it is not lit, whatever the raster held there).
+        brake_cue_threshold: deceleration (m/s², > 0) of the expert's action that lights the cue.
+        brake_cue_rate: chance per step that the cue is lit without expert labels (in [0, 1]).
     """
 
     bev_noise: float = 0.0
     object_noise: float = 0.0
     object_dropout: float = 0.0
     position_jitter: float = 0.0
+    brake_cue: bool = False
+    brake_cue_threshold: float = 1.0
+    brake_cue_rate: float = 0.15
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if not 0.0 <= v or (f.name == "object_dropout" and v > 1.0):
-                raise ValueError(f"confounders.{f.name} must be >= 0 (dropout <= 1); got {v}")
+        for name in SENSOR_NOISE:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                raise ValueError(f"confounders.{name} must be a number; got {v!r}")
+            if not 0.0 <= v or (name == "object_dropout" and v > 1.0):
+                raise ValueError(f"confounders.{name} must be >= 0 (dropout <= 1); got {v}")
+        if not isinstance(self.brake_cue, bool):
+            raise ValueError(f"confounders.brake_cue must be true or false; got {self.brake_cue!r}")
+        t, r = self.brake_cue_threshold, self.brake_cue_rate
+        if isinstance(t, bool) or not isinstance(t, numbers.Real) or not t > 0:
+            raise ValueError(f"confounders.brake_cue_threshold must be a deceleration > 0 (m/s²); got {t!r}")
+        if isinstance(r, bool) or not isinstance(r, numbers.Real) or not 0.0 <= r <= 1.0:
+            raise ValueError(f"confounders.brake_cue_rate must be a probability in [0, 1]; got {r!r}")
+
+    @property
+    def sensor_noise(self) -> bool:
+        """Whether any of :data:`SENSOR_NOISE` is on."""
+        return any(getattr(self, name) > 0 for name in SENSOR_NOISE)
 
     @property
     def active(self) -> bool:
-        return any(getattr(self, f.name) > 0 for f in dataclasses.fields(self))
+        return self.sensor_noise or self.brake_cue
 
 
 @dataclass(frozen=True)

@@ -18,13 +18,20 @@ import numpy as np
 from dell_rl.data import keys
 from dell_rl.envs.config import Confounders
 
+#: side (pixels) of the square the brake cue lights in the top-left corner of the BEV ``stop``
+#: channel (one patch of the cpu model's 4x4 patchify stem)
+BRAKE_CUE_PIXELS = 4
+_STOP = keys.BEV_CHANNELS.index("stop")
+
 
 class ConfounderSampler:
     """Per-episode random state of the confounders; perturbs only the ``obs`` keys.
 
     ``position_jitter`` moves the whole ego frame by one per-episode offset ``(dx, dy)`` (m):
     object positions gain it and the BEV content shifts the same way, by whole pixels of
-    ``bev_resolution`` metres (rows and columns that enter the raster are empty).
+    ``bev_resolution`` metres (rows and columns that enter the raster are empty). The brake cue
+    is drawn last, over any noise: lit when ``expert/action`` is in the observation and brakes
+    harder than ``brake_cue_threshold``, else on ``brake_cue_rate`` of the steps.
     """
 
     def __init__(self, config: Confounders, bev_resolution: float = 1.0):
@@ -67,7 +74,23 @@ class ConfounderSampler:
                 drop = present & (self.rng.random(len(objects)) < c.object_dropout)
                 objects[drop] = 0.0
             out[keys.OBS_OBJECTS] = objects.astype(np.float32)
+        if c.brake_cue and keys.OBS_BEV in out:
+            out[keys.OBS_BEV] = self._cue(out[keys.OBS_BEV], obs.get(keys.EXPERT_ACTION))
         return out
+
+    def brake_cue_lit(self, expert_action: np.ndarray | None) -> bool:
+        """Whether the brake cue is lit this step (draws from the episode's generator only
+        without an expert action)."""
+        c = self.config
+        if expert_action is not None:
+            return bool(float(expert_action[0]) < -c.brake_cue_threshold)
+        return bool(self.rng.random() < c.brake_cue_rate)
+
+    def _cue(self, bev: np.ndarray, expert_action: np.ndarray | None) -> np.ndarray:
+        lit = self.brake_cue_lit(expert_action)
+        bev = bev.copy()
+        bev[_STOP, :BRAKE_CUE_PIXELS, :BRAKE_CUE_PIXELS] = keys.BEV_SCALE if lit else 0
+        return bev
 
 
 def _shift(a: np.ndarray, rows: int, cols: int) -> np.ndarray:

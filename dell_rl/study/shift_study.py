@@ -16,6 +16,15 @@ the run's SR) and the drop from clean, each with a 95 % interval from
 from the second model on, its drop minus the first model's, with the interval of the difference
 of two independent bootstraps: the comparison the paper's claim is about.
 
+The spurious cue (``cue=True``, ``dell shift-study --cue``): runs trained with the env's brake
+cue (``data.env.confounders.brake_cue``: lit exactly when the expert brakes in every frame they
+learned from, :class:`~dell_rl.envs.config.Confounders`) drive the same routes with the cue
+following the expert (the env computes the expert's plan at every step, as when collecting:
+the training distribution, and the reference level), with the cue lit at random (the
+evaluation the run's own config gets) and without it (:data:`CUE_LEVELS`). A model that learned
+the cue instead of its cause loses success from the first level to the other two; runs trained
+without the cue may be given as the control.
+
 Directory ``OUT``::
 
     runs/<hash>.json           one run's evaluations at every level (every route's success), by
@@ -34,7 +43,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -47,7 +55,7 @@ import numpy as np
 from dell_rl.data.atomic import atomic_write, write_json_atomic
 from dell_rl.data.keys import ABILITIES
 from dell_rl.data.provenance import versions
-from dell_rl.envs.config import Confounders
+from dell_rl.envs.config import SENSOR_NOISE, Confounders
 from dell_rl.evaluation import evaluate
 from dell_rl.study.run_policy import load_run
 from dell_rl.study.statistics import (
@@ -58,7 +66,7 @@ from dell_rl.study.statistics import (
 )
 from dell_rl.trainers import CHECKPOINT_FILE
 
-__all__ = ["DEFAULT_STRENGTHS", "REPORT_FILE", "SHIFT_UNIT", "SUMMARY_FILE", "confounders_at",
+__all__ = ["CUE_LEVELS", "DEFAULT_STRENGTHS", "REPORT_FILE", "SHIFT_UNIT", "SUMMARY_FILE", "confounders_at",
            "markdown_table", "run_shift_study", "summarize_shifts", "trained_abilities"]
 
 logger = logging.getLogger(__name__)
@@ -69,6 +77,13 @@ logger = logging.getLogger(__name__)
 SHIFT_UNIT: dict[str, float] = {"bev_noise": 0.1, "object_noise": 0.5, "object_dropout": 0.1,
                                 "position_jitter": 0.5}
 DEFAULT_STRENGTHS = (1.0, 2.0)
+#: the levels of the spurious-cue study: name, the brake cue on or off, whether the env labels
+#: every step with the expert (and so lights the cue exactly when the expert brakes)
+CUE_LEVELS: tuple[tuple[str, bool, bool], ...] = (
+    ("with the expert's cue", True, True),
+    ("with a random cue", True, False),
+    ("without the cue", False, False),
+)
 SUMMARY_FILE = "shift_study.json"
 REPORT_FILE = "shift_study.md"
 
@@ -78,10 +93,10 @@ def confounders_at(strength: float, unit: Mapping[str, float] = SHIFT_UNIT) -> d
     if isinstance(strength, bool) or not isinstance(strength, (int, float)) or not math.isfinite(strength) \
             or strength < 0:
         raise ValueError(f"a shift strength must be a finite number >= 0, got {strength!r}")
-    known = [f.name for f in dataclasses.fields(Confounders)]
-    unknown = sorted(set(unit) - set(known))
+    unknown = sorted(set(unit) - set(SENSOR_NOISE))
     if unknown:
-        raise ValueError(f"unknown confounders {unknown} in the shift unit; known: {', '.join(known)}")
+        raise ValueError(f"unknown confounders {unknown} in the shift unit; known: {', '.join(SENSOR_NOISE)} "
+                         "(the brake cue is not a strength: `dell shift-study --cue`)")
     Confounders(**unit)  # negative values fail here, named
     out = {k: float(v) * float(strength) for k, v in unit.items()}
     if "object_dropout" in out:
@@ -123,29 +138,51 @@ def _cache_file(out: Path, run_dir: Path) -> Path:
     return out / "runs" / f"{hashlib.sha1(str(run_dir.resolve()).encode()).hexdigest()[:16]}.json"
 
 
+def _levels(settings: dict, trained: Confounders) -> list[dict]:
+    """The levels a run drives: ``name``, its env ``confounders``, ``expert_labels`` (and the
+    ``strength`` of a shift level)."""
+    if settings.get("cue"):
+        cue = {k: getattr(trained, k) for k in ("brake_cue_threshold", "brake_cue_rate")}
+        return [{"name": name, "confounders": {**cue, "brake_cue": on}, "expert_labels": labels}
+                for name, on, labels in CUE_LEVELS]
+    return [{"name": level_name({"strength": s}), "strength": s, "confounders": confounders_at(s, settings["unit"]),
+             "expert_labels": False} for s in [0.0, *settings["strengths"]]]
+
+
+def level_name(level: Mapping) -> str:
+    """A level's name: its own, else ``clean`` / ``at <strength>``."""
+    if level.get("name"):
+        return str(level["name"])
+    return "clean" if level["strength"] == 0 else f"at {level['strength']:g}"
+
+
 def _evaluate_run(label: str | None, run_dir: Path, settings: dict, workers: int, progress: bool) -> dict:
     run = load_run(run_dir)
     label = label or run["strategy"]
     env = dict(run["config"].data.env)
     trained = Confounders(**dict(env.get("confounders") or {}))
-    if trained.active:
+    if trained.sensor_noise or (trained.brake_cue and not settings.get("cue")):
         raise ValueError(f"{run_dir} was trained with confounders on ({trained}): the study measures "
-                         "shifts a policy never saw; give runs trained with data.env.confounders off")
+                         "shifts a policy never saw; give runs trained with data.env.confounders off"
+                         + ("" if trained.sensor_noise else " (or study its brake cue: --cue)"))
     abilities = settings["abilities"] or trained_abilities(run_dir)
     levels = []
-    for strength in [0.0, *settings["strengths"]]:
-        conf = confounders_at(strength, settings["unit"])
+    for level in _levels(settings, trained):
         result = evaluate(run["policy"], abilities, settings["routes_per_ability"], seed=settings["seed"],
-                          workers=workers, env_config={**env, "confounders": conf}, progress=progress)
+                          workers=workers, progress=progress,
+                          env_config={**env, "confounders": level["confounders"],
+                                      "expert_labels": level["expert_labels"]})
+        if not settings.get("cue"):  # the shift levels' records as the study always wrote them
+            level = {k: level[k] for k in ("strength", "confounders")}
         levels.append({
-            "strength": strength, "confounders": conf,
+            **level,
             "success_rate": result.summary["success_rate"],
             "driving_score": result.summary["driving_score"],
             "ability_success_rate": result.summary["ability_success_rate"],
             "routes": [{"ability": r.ability, "seed": r.seed, "success": bool(r.success)}
                        for r in result.records],
         })
-        logger.info("shift study: %s (%s) strength %g: SR %.1f", label, run_dir, strength,
+        logger.info("shift study: %s (%s) %s: SR %.1f", label, run_dir, level_name(level),
                     result.summary["success_rate"])
     return {"label": label, "run_dir": str(run_dir), "strategy": run["strategy"], "seed": run["seed"],
             "abilities": abilities, "settings": settings, "levels": levels}
@@ -161,22 +198,27 @@ def run_shift_study(
     abilities: Sequence[str] | None = None,
     unit: Mapping[str, float] = SHIFT_UNIT,
     progress: bool = True,
+    cue: bool = False,
 ) -> dict:
-    """Evaluate every run clean and at every strength; write and return the study (module
-    docstring). ``runs`` holds ``(label, run_dir)`` pairs; a ``None`` label is the run's strategy.
-    ``abilities`` (default: each run's own) are driven by every run."""
-    strengths = [float(s) for s in strengths]
-    if not strengths:
-        raise ValueError("give at least one shift strength (e.g. 1,2)")
-    for s in strengths:
-        confounders_at(s, unit)
-    if 0.0 in strengths:
-        raise ValueError("strength 0 is the clean evaluation every run gets anyway; give strengths > 0")
+    """Evaluate every run clean and at every strength (or, with ``cue``, at the
+    :data:`CUE_LEVELS`; ``strengths`` and ``unit`` then play no part); write and return the study
+    (module docstring). ``runs`` holds ``(label, run_dir)`` pairs; a ``None`` label is the run's
+    strategy. ``abilities`` (default: each run's own) are driven by every run."""
     if not runs:
         raise ValueError("give at least one run directory")
-    settings = {"strengths": strengths, "unit": {k: float(v) for k, v in unit.items()},
-                "routes_per_ability": int(routes_per_ability), "seed": int(seed),
-                "abilities": list(abilities) if abilities else None}
+    common = {"routes_per_ability": int(routes_per_ability), "seed": int(seed),
+              "abilities": list(abilities) if abilities else None}
+    if cue:
+        settings = {"cue": True, **common}
+    else:
+        strengths = [float(s) for s in strengths]
+        if not strengths:
+            raise ValueError("give at least one shift strength (e.g. 1,2)")
+        for s in strengths:
+            confounders_at(s, unit)
+        if 0.0 in strengths:
+            raise ValueError("strength 0 is the clean evaluation every run gets anyway; give strengths > 0")
+        settings = {"strengths": strengths, "unit": {k: float(v) for k, v in unit.items()}, **common}
     out = Path(out)
     rows = []
     for label, run_dir in runs:
@@ -221,7 +263,7 @@ def summarize_shifts(rows: Sequence[dict], confidence: float = 0.95, n_boot: int
         levels, drops = [], []
         for i, succ in enumerate(success):
             sr = dict(zip(("mean", "low", "high"), seed_route_bootstrap(succ, confidence, n_boot, index), strict=True))
-            level = {"strength": runs[0]["levels"][i]["strength"], "success_rate": sr,
+            level = {"name": level_name(runs[0]["levels"][i]), "success_rate": sr,
                      "per_run": [r["levels"][i]["success_rate"] for r in runs]}
             if i:  # the routes are paired: the mean drop is the difference of the means
                 diffs = [[c - x for c, x in zip(cr, xr, strict=True)] for cr, xr in zip(success[0], succ, strict=True)]
@@ -249,13 +291,13 @@ def _fmt(v: dict | None) -> str:
 
 
 def markdown_table(study: dict) -> str:
-    """The study's table: per model, SR clean and at every strength, and the drop, with intervals."""
+    """The study's table: per model, SR at every level and the drop from the first, with intervals."""
     models = study["models"]
-    strengths = study["settings"]["strengths"]
-    head = ["model", "runs (seeds)", "routes a run", "SR clean"]
+    names = [lv["name"] for lv in models[0]["levels"]] if models else []
+    head = ["model", "runs (seeds)", "routes a run", f"SR {names[0]}" if names else "SR"]
     ref = models[0]["label"] if models else ""
-    for s in strengths:
-        head += [f"SR at {s:g}", f"drop at {s:g}"] + ([f"drop − {ref}'s at {s:g}"] if len(models) > 1 else [])
+    for name in names[1:]:
+        head += [f"SR {name}", f"drop {name}"] + ([f"drop − {ref}'s {name}"] if len(models) > 1 else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in models:
         cells = [m["label"], f"{m['runs']} ({', '.join(str(s) for s in m['seeds'])})",
@@ -265,8 +307,14 @@ def markdown_table(study: dict) -> str:
             if len(models) > 1:
                 cells.append(_fmt(lv.get("drop_vs_reference")))
         lines.append("| " + " | ".join(cells) + " |")
-    unit = ", ".join(f"{k} {v:g}" for k, v in study["settings"]["unit"].items())
+    settings = study["settings"]
+    if settings.get("cue"):
+        levels = ("the brake cue lit exactly when the expert brakes (the env labels every step, as in "
+                  "collection), lit at random, and absent; drops are from the first")
+    else:
+        unit = ", ".join(f"{k} {v:g}" for k, v in settings["unit"].items())
+        levels = f"strength 1 = {unit} (`SHIFT_UNIT`)"
     lines += ["", f"Success rates and drops in percent, mean over runs with a 95 % interval from a "
-              f"bootstrap over seeds and routes (a difference of drops: two independent bootstraps); strength 1 = {unit} (`SHIFT_UNIT`), evaluation seed "
-              f"{study['settings']['seed']}, {study['settings']['routes_per_ability']} routes per ability.", ""]
+              f"bootstrap over seeds and routes (a difference of drops: two independent bootstraps); {levels}, "
+              f"evaluation seed {settings['seed']}, {settings['routes_per_ability']} routes per ability.", ""]
     return "\n".join(lines)

@@ -96,6 +96,10 @@ class TestConfig:
             ({"observation": {"bev_resolution": -1.0}}, "bev_resolution must be > 0"),
             ({"confounders": {"bev_noise": -0.1}}, "bev_noise must be >= 0"),
             ({"confounders": {"object_dropout": 1.5}}, "object_dropout"),
+            ({"confounders": {"bev_noise": "0.1"}}, "bev_noise must be a number"),
+            ({"confounders": {"brake_cue": "yes"}}, "brake_cue must be true or false"),
+            ({"confounders": {"brake_cue_threshold": 0.0}}, "brake_cue_threshold must be a deceleration > 0"),
+            ({"confounders": {"brake_cue_rate": 1.5}}, r"brake_cue_rate must be a probability in \[0, 1\]"),
         ],
     )
     def test_bad_values(self, config, match):

@@ -6,7 +6,7 @@ from env_helpers import LABEL_KEYS, assert_frames_equal, make, rollout
 
 from dell_rl.data import keys
 from dell_rl.envs.config import Confounders
-from dell_rl.envs.confounders import ConfounderSampler
+from dell_rl.envs.confounders import BRAKE_CUE_PIXELS, ConfounderSampler
 
 ALL = {"bev_noise": 0.1, "object_noise": 0.5, "object_dropout": 0.3, "position_jitter": 1.0}
 OBS_KEYS = [keys.OBS_BEV, keys.OBS_OBJECTS, keys.OBS_EGO]
@@ -114,6 +114,57 @@ class TestEach:
             assert (f[keys.OBS_BEV][vehicles, row[inside], col[inside]] == keys.BEV_SCALE).all()
             seen += int(inside.sum())
         assert seen > 0
+
+
+STOP = keys.BEV_CHANNELS.index("stop")
+CUE = (STOP, slice(0, BRAKE_CUE_PIXELS), slice(0, BRAKE_CUE_PIXELS))
+
+
+def cue_lit(frame) -> bool:
+    square = frame[keys.OBS_BEV][CUE]
+    assert square.min() == square.max(), "the cue square is lit whole or not at all"
+    return bool(square.max() == keys.BEV_SCALE)
+
+
+class TestBrakeCue:
+    """The spurious cue: the expert's braking where the env labels, a coin where it does not."""
+
+    def test_lit_exactly_when_the_expert_brakes(self):
+        clean = run("EmgBrake", 0, steps=200)
+        cued = run("EmgBrake", 0, {"brake_cue": True}, steps=200)
+        assert len(clean) == len(cued)
+        lit = []
+        for a, b in zip(clean, cued, strict=True):
+            assert_frames_equal(a, b, only=LABEL_KEYS + [keys.OBS_OBJECTS, keys.OBS_EGO])
+            outside = b[keys.OBS_BEV].copy()
+            outside[CUE] = a[keys.OBS_BEV][CUE]
+            np.testing.assert_array_equal(outside, a[keys.OBS_BEV])  # nothing but the square changes
+            assert cue_lit(b) == (float(b[keys.EXPERT_ACTION][0]) < -1.0)
+            lit.append(cue_lit(b))
+        assert 0 < sum(lit) < len(lit), "pick a route on which the expert brakes some of the time"
+
+    def test_threshold(self):
+        frames = run("EmgBrake", 0, {"brake_cue": True, "brake_cue_threshold": 3.0}, steps=200)
+        assert [cue_lit(f) for f in frames] == [float(f[keys.EXPERT_ACTION][0]) < -3.0 for f in frames]
+
+    def test_random_without_expert_labels_and_seeded_per_episode(self):
+        config = {"expert_labels": False, "confounders": {"brake_cue": True, "brake_cue_rate": 0.3}}
+        env = make("EmgBrake", config)
+        policy = lambda obs: np.array([0.5, 0.0], np.float32)  # noqa: E731
+        first, _ = rollout(env, seed=4, steps=150, policy=policy)
+        again, _ = rollout(env, seed=4, steps=150, policy=policy)
+        other, _ = rollout(env, seed=5, steps=150, policy=policy)
+        lit = [cue_lit(f) for f in first]
+        assert lit == [cue_lit(f) for f in again]
+        assert lit != [cue_lit(f) for f in other][: len(lit)]
+        assert 0.15 < np.mean(lit) < 0.45, np.mean(lit)
+        assert not any(cue_lit(f) for f in rollout(make("EmgBrake", {**config, "confounders": {
+            "brake_cue": True, "brake_cue_rate": 0.0}}), seed=4, steps=20, policy=policy)[0])
+
+    def test_active_and_not_sensor_noise(self):
+        cue = Confounders(brake_cue=True)
+        assert cue.active and not cue.sensor_noise
+        assert Confounders(bev_noise=0.1).sensor_noise
 
 
 class TestSampler:

@@ -169,3 +169,73 @@ def test_seed_route_bootstrap_covers_seeds_and_routes():
     for bad in ([], [[]], [[float("nan")]]):
         with pytest.raises(ValueError):
             seed_route_bootstrap(bad)
+
+
+def _spy_env_configs(monkeypatch):
+    calls = []
+    real = shift_study.evaluate
+
+    def spy(policy, abilities, routes, **kw):
+        calls.append(kw["env_config"])
+        return real(policy, abilities, routes, **kw)
+
+    monkeypatch.setattr(shift_study, "evaluate", spy)
+    return calls
+
+
+def _cue_trained(run_dir, tiny_config, monkeypatch, **cue):
+    """The tiny run as if trained with the brake cue (its weights are the cue-free ones)."""
+    config = load_config(tiny_config).override(
+        [f"data.env.confounders={json.dumps({'brake_cue': True, **cue})}"])
+    real = load_run(run_dir)
+    monkeypatch.setattr(shift_study, "load_run", lambda d: {**real, "config": config})
+    return config
+
+
+def test_the_cue_levels_light_the_cue_from_the_expert_at_random_and_not_at_all(finetune_run, tmp_path, monkeypatch):
+    run_dir, _ = finetune_run
+    calls = _spy_env_configs(monkeypatch)
+    study = run_shift_study([("control", run_dir)], tmp_path, cue=True, routes_per_ability=2,
+                            abilities=["EmgBrake"], progress=False)
+    assert [(c["confounders"]["brake_cue"], c["expert_labels"]) for c in calls] == [(True, True), (True, False),
+                                                                                    (False, False)]
+    assert all(c["confounders"]["brake_cue_rate"] == 0.15 for c in calls)
+    (row,) = study["runs"]
+    assert [lv["name"] for lv in row["levels"]] == [name for name, _, _ in shift_study.CUE_LEVELS]
+    assert len({tuple((r["ability"], r["seed"]) for r in lv["routes"]) for lv in row["levels"]}) == 1
+    assert study["settings"] == {"cue": True, "routes_per_ability": 2, "seed": 0, "abilities": ["EmgBrake"]}
+    table = (tmp_path / shift_study.REPORT_FILE).read_text()
+    assert "| model | runs (seeds) | routes a run | SR with the expert's cue | SR with a random cue |" in table
+    assert "brake cue lit exactly when the expert brakes" in table
+
+
+def test_a_cue_trained_run_is_studied_with_its_own_cue_and_refused_by_the_shift_study(
+        finetune_run, tiny_config, tmp_path, monkeypatch):
+    run_dir, _ = finetune_run
+    config = _cue_trained(run_dir, tiny_config, monkeypatch, brake_cue_threshold=2.0, brake_cue_rate=0.4)
+    with pytest.raises(ValueError, match=r"trained with confounders on .*\(or study its brake cue: --cue\)"):
+        run_shift_study([(None, run_dir)], tmp_path / "shift", routes_per_ability=1, abilities=["EmgBrake"],
+                        progress=False)
+    calls = _spy_env_configs(monkeypatch)
+    study = run_shift_study([(None, run_dir)], tmp_path / "cue", cue=True, routes_per_ability=2,
+                            abilities=["EmgBrake"], progress=False)
+    assert all(c["confounders"]["brake_cue_threshold"] == 2.0 and c["confounders"]["brake_cue_rate"] == 0.4
+               for c in calls)
+    # the random-cue level is the evaluation the run's own config gets (what `dell task` reports)
+    run = load_run(run_dir)
+    plain = evaluate(run["policy"], ["EmgBrake"], 2, seed=0, env_config=dict(config.data.env), progress=False)
+    random_level = study["runs"][0]["levels"][1]
+    assert [r["success"] for r in random_level["routes"]] == [r.success for r in plain.records]
+    noisy = load_config(tiny_config).override(["data.env.confounders={brake_cue: true, bev_noise: 0.05}"])
+    monkeypatch.setattr(shift_study, "load_run", lambda d: {**run, "config": noisy})
+    with pytest.raises(ValueError, match="trained with confounders on"):
+        run_shift_study([(None, run_dir)], tmp_path / "cue2", cue=True, routes_per_ability=1,
+                        abilities=["EmgBrake"], progress=False)
+
+
+def test_the_cue_command_takes_no_strengths(finetune_run, tmp_path, capsys):
+    for extra in (["--strengths", "1"], ["--unit", '{"bev_noise": 0.1}']):
+        assert main(["shift-study", str(finetune_run[0]), "--cue", *extra, "--out", str(tmp_path / "o")]) == 2
+        assert "takes no --strengths or --unit" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="brake cue is not a strength"):
+        confounders_at(1.0, {"brake_cue": 1.0})
