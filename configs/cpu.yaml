@@ -70,14 +70,16 @@ train:
 
 # four rounds of 10K learner-driven frames (expert-labelled) after epochs 2, 4, 6, 8; with 5K,
 # run seeds 1-3, eval seed 1, 50 routes: TSign 92/86/76 -> 80/98/100, Merge 88/88/76 ->
-# 86/94/82, GiveWay 78/72/68 -> 80/82/72; GiveWay (5K expert frames, the fewest) with 20K:
-# 94/96/92 (README, "Now: the cpu config as committed")
+# 86/94/82, GiveWay 78/72/68 -> 80/82/72. GiveWay (5K expert frames, the fewest) with 20K:
+# baseline 94/96/92, DeLL 82/86/72 (14 below); with 30K: baseline 82/90/84, DeLL 86/86/84 (both
+# 85.3), the one round size measured at which both models drive GiveWay (README, "Now: the cpu
+# config as committed")
 dagger:
   enabled: true
   rounds: 4
   frames: 10000
   ability_frames:
-    GiveWay: 20000
+    GiveWay: 30000
   beta: 0.0
   workers: 2
   # the rounds drop the episodes still running when they have their frames (19-32 % of their env

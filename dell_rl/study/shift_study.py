@@ -309,12 +309,12 @@ def markdown_table(study: dict) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     settings = study["settings"]
     if settings.get("cue"):
-        levels = ("the brake cue lit exactly when the expert brakes (the env labels every step, as in "
-                  "collection), lit at random, and absent; drops are from the first")
+        levels = ("levels: the brake cue lit exactly when the expert brakes (the env labels every step, as "
+                  "in collection), lit at random, absent; drops from the first")
     else:
         unit = ", ".join(f"{k} {v:g}" for k, v in settings["unit"].items())
         levels = f"strength 1 = {unit} (`SHIFT_UNIT`)"
     lines += ["", f"Success rates and drops in percent, mean over runs with a 95 % interval from a "
-              f"bootstrap over seeds and routes (a difference of drops: two independent bootstraps); {levels}, "
+              f"bootstrap over seeds and routes (a difference of drops: two independent bootstraps); {levels}; "
               f"evaluation seed {settings['seed']}, {settings['routes_per_ability']} routes per ability.", ""]
     return "\n".join(lines)
