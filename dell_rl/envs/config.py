@@ -38,14 +38,15 @@ class Confounders:
         object_noise: std (m, m/s) of Gaussian noise on object positions and velocities.
         object_dropout: probability that an object is missing from the list in a frame.
         position_jitter: std (m) of a per-episode offset of the whole BEV / object frame.
-        brake_cue: a spurious cue: a :data:`~dell_rl.envs.confounders.BRAKE_CUE_PIXELS`-pixel square lit in the top-left
-            corner of the BEV ``stop`` channel. Where the env labels its frames with the expert
-            (collection, DAgger rounds) the cue is lit exactly when the expert decelerates harder
-            than ``brake_cue_threshold``, so it predicts the label perfectly; where it does not
-            (closed-loop evaluation) it is lit at random, on ``brake_cue_rate`` of the steps (0.15: at
-            the default threshold the expert brakes on 15 % of the cpu config's EmgBrake frames). A
-            policy that learned the cue instead of the cause brakes at random there. The square
-            shows the cue alone (dark when it is not lit, whatever the raster held there).
+        brake_cue: a spurious cue: a square (:data:`~dell_rl.envs.confounders.BRAKE_CUE_PIXELS`
+            pixels a side) lit in the top-left corner of the BEV ``stop`` channel. Where the env
+            labels its frames with the expert (collection, DAgger rounds) the cue is lit exactly
+            when the expert decelerates harder than ``brake_cue_threshold``, so it predicts the
+            label perfectly; where it does not (closed-loop evaluation) it is lit at random, on
+            ``brake_cue_rate`` of the steps (0.15: at the default threshold the expert brakes on
+            15 % of the cpu config's EmgBrake frames). A policy that learned the cue instead of
+            the cause brakes at random there. The square shows the cue alone (dark when it is
+            not lit, whatever the raster held there).
         brake_cue_threshold: deceleration (m/s², > 0) of the expert's action that lights the cue.
         brake_cue_rate: chance per step that the cue is lit without expert labels (in [0, 1]).
     """

@@ -139,14 +139,13 @@ def _cache_file(out: Path, run_dir: Path) -> Path:
 
 
 def _levels(settings: dict, trained: Confounders) -> list[dict]:
-    """The levels a run drives: ``name``, its env ``confounders``, ``expert_labels`` (and the
-    ``strength`` of a shift level)."""
+    """The levels a run drives, as its records keep them: a cue level's ``name``, env
+    ``confounders`` and ``expert_labels``; a shift level's ``strength`` and ``confounders``."""
     if settings.get("cue"):
         cue = {k: getattr(trained, k) for k in ("brake_cue_threshold", "brake_cue_rate")}
         return [{"name": name, "confounders": {**cue, "brake_cue": on}, "expert_labels": labels}
                 for name, on, labels in CUE_LEVELS]
-    return [{"name": level_name({"strength": s}), "strength": s, "confounders": confounders_at(s, settings["unit"]),
-             "expert_labels": False} for s in [0.0, *settings["strengths"]]]
+    return [{"strength": s, "confounders": confounders_at(s, settings["unit"])} for s in [0.0, *settings["strengths"]]]
 
 
 def level_name(level: Mapping) -> str:
@@ -171,9 +170,7 @@ def _evaluate_run(label: str | None, run_dir: Path, settings: dict, workers: int
         result = evaluate(run["policy"], abilities, settings["routes_per_ability"], seed=settings["seed"],
                           workers=workers, progress=progress,
                           env_config={**env, "confounders": level["confounders"],
-                                      "expert_labels": level["expert_labels"]})
-        if not settings.get("cue"):  # the shift levels' records as the study always wrote them
-            level = {k: level[k] for k in ("strength", "confounders")}
+                                      "expert_labels": level.get("expert_labels", False)})
         levels.append({
             **level,
             "success_rate": result.summary["success_rate"],
