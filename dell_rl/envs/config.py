@@ -62,16 +62,16 @@ class Confounders:
     def __post_init__(self) -> None:
         for name in SENSOR_NOISE:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            if not _is_number(v):
                 raise ValueError(f"confounders.{name} must be a number; got {v!r}")
             if not 0.0 <= v or (name == "object_dropout" and v > 1.0):
                 raise ValueError(f"confounders.{name} must be >= 0 (dropout <= 1); got {v}")
         if not isinstance(self.brake_cue, bool):
             raise ValueError(f"confounders.brake_cue must be true or false; got {self.brake_cue!r}")
         t, r = self.brake_cue_threshold, self.brake_cue_rate
-        if isinstance(t, bool) or not isinstance(t, numbers.Real) or not t > 0:
+        if not _is_number(t) or not t > 0:
             raise ValueError(f"confounders.brake_cue_threshold must be a deceleration > 0 (m/s²); got {t!r}")
-        if isinstance(r, bool) or not isinstance(r, numbers.Real) or not 0.0 <= r <= 1.0:
+        if not _is_number(r) or not 0.0 <= r <= 1.0:
             raise ValueError(f"confounders.brake_cue_rate must be a probability in [0, 1]; got {r!r}")
 
     @property
@@ -174,9 +174,14 @@ def _expert_settings(value: Any) -> dict:
     if unknown:
         raise ValueError(f"unknown env config expert setting(s) {unknown}; valid: {', '.join(sorted(scalar))}")
     for k, v in value.items():
-        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        if not _is_number(v):
             raise ValueError(f"env config expert.{k} must be a number; got {v!r}")
     return {k: float(v) for k, v in value.items()}
+
+
+def _is_number(v: Any) -> bool:
+    """A real number that is not a bool (YAML's ``true`` is not a strength)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
 def _check_keys(what: str, data: Any, cls) -> None:

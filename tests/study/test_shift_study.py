@@ -39,12 +39,13 @@ def test_levels_drive_the_same_routes_and_the_clean_level_is_the_plain_evaluatio
     assert "| finetune | 1 (0) | 4 |" in (tmp_path / shift_study.REPORT_FILE).read_text()
 
 
-def _counting_evaluate(monkeypatch):
+def _spy_evaluate(monkeypatch, key=None):
+    """The env config of every evaluation the study runs (or its ``key`` entry)."""
     calls = []
     real = shift_study.evaluate
 
     def spy(policy, abilities, routes, **kw):
-        calls.append(kw["env_config"]["confounders"])
+        calls.append(kw["env_config"] if key is None else kw["env_config"][key])
         return real(policy, abilities, routes, **kw)
 
     monkeypatch.setattr(shift_study, "evaluate", spy)
@@ -53,7 +54,7 @@ def _counting_evaluate(monkeypatch):
 
 def test_each_level_hands_its_confounders_to_the_env_and_a_rerun_reads_back(finetune_run, tmp_path, monkeypatch):
     run_dir, _ = finetune_run
-    calls = _counting_evaluate(monkeypatch)
+    calls = _spy_evaluate(monkeypatch, "confounders")
     kw = {"strengths": [0.5, 3.0], "routes_per_ability": 1, "abilities": ["EmgBrake"], "progress": False}
     first = run_shift_study([("base", run_dir)], tmp_path, **kw)
     assert calls == [confounders_at(0.0), confounders_at(0.5), confounders_at(3.0)]
@@ -72,7 +73,7 @@ def test_a_run_that_trained_on_is_evaluated_again(finetune_run, tmp_path, monkey
 
     run_dir = tmp_path / "run"
     shutil.copytree(finetune_run[0], run_dir)
-    calls = _counting_evaluate(monkeypatch)
+    calls = _spy_evaluate(monkeypatch, "confounders")
     kw = {"strengths": [1.0], "routes_per_ability": 1, "abilities": ["EmgBrake"], "progress": False}
     run_shift_study([(None, run_dir)], tmp_path / "out", **kw)
     run_shift_study([(None, run_dir)], tmp_path / "out", **kw)
@@ -171,18 +172,6 @@ def test_seed_route_bootstrap_covers_seeds_and_routes():
             seed_route_bootstrap(bad)
 
 
-def _spy_env_configs(monkeypatch):
-    calls = []
-    real = shift_study.evaluate
-
-    def spy(policy, abilities, routes, **kw):
-        calls.append(kw["env_config"])
-        return real(policy, abilities, routes, **kw)
-
-    monkeypatch.setattr(shift_study, "evaluate", spy)
-    return calls
-
-
 def _cue_trained(run_dir, tiny_config, monkeypatch, **cue):
     """The tiny run as if trained with the brake cue (its weights are the cue-free ones)."""
     config = load_config(tiny_config).override(
@@ -194,7 +183,7 @@ def _cue_trained(run_dir, tiny_config, monkeypatch, **cue):
 
 def test_the_cue_levels_light_the_cue_from_the_expert_at_random_and_not_at_all(finetune_run, tmp_path, monkeypatch):
     run_dir, _ = finetune_run
-    calls = _spy_env_configs(monkeypatch)
+    calls = _spy_evaluate(monkeypatch)
     study = run_shift_study([("control", run_dir)], tmp_path, cue=True, routes_per_ability=2,
                             abilities=["EmgBrake"], progress=False)
     assert [(c["confounders"]["brake_cue"], c["expert_labels"]) for c in calls] == [(True, True), (True, False),
@@ -216,7 +205,7 @@ def test_a_cue_trained_run_is_studied_with_its_own_cue_and_refused_by_the_shift_
     with pytest.raises(ValueError, match=r"trained with confounders on .*\(or study its brake cue: --cue\)"):
         run_shift_study([(None, run_dir)], tmp_path / "shift", routes_per_ability=1, abilities=["EmgBrake"],
                         progress=False)
-    calls = _spy_env_configs(monkeypatch)
+    calls = _spy_evaluate(monkeypatch)
     study = run_shift_study([(None, run_dir)], tmp_path / "cue", cue=True, routes_per_ability=2,
                             abilities=["EmgBrake"], progress=False)
     assert all(c["confounders"]["brake_cue_threshold"] == 2.0 and c["confounders"]["brake_cue_rate"] == 0.4
