@@ -332,8 +332,9 @@ def merges(st: FitState, rules: MoveRules) -> list[Accepted]:
         ja, jb = st.ids.index(a_id), st.ids.index(b_id)
         if not rules.merge_frozen and _holds_frozen(st.frozen, ja, jb):
             continue
-        tot = st.total()
-        keep, gone = (ja, jb) if float(tot.N[ja]) >= float(tot.N[jb]) else (jb, ja)
+        # the older id lives on (ids only grow): an old task's anchor that absorbs a newer
+        # component keeps its identity, and its drift is measured against its birth
+        keep, gone = (ja, jb) if a_id < b_id else (jb, ja)
         kept_id, gone_id = st.ids[keep], st.ids[gone]
         batches = [_merged_batch(b, keep, gone) for b in st.batches]
         new = _removal(st, rules, cur, gone, partial(Stats.merged, j=keep, k=gone), batches)

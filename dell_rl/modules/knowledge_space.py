@@ -120,6 +120,14 @@ class KnowledgeSpace(nn.Module):
             "weights": self.weights[a],
         }
 
+    @torch.no_grad()
+    def assign(self, x: torch.Tensor) -> torch.Tensor:
+        """DPMM id ``int64 [N]`` of the component each point of ``x`` (the :meth:`refit` shapes)
+        belongs to (the most responsible one; it may lie beyond the table's ``K_max`` rows)."""
+        if self.dpmm is None:
+            raise RuntimeError(f"{type(self).__name__} has no DPMM yet: call refit(x) first")
+        return self.dpmm.predict(self._flatten(x, "assign input").detach()).cpu()
+
     def _flatten(self, x: torch.Tensor, what: str) -> torch.Tensor:
         x = torch.as_tensor(x)
         if x.ndim >= 1 and x.shape[-1] == self.dim:

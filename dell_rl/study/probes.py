@@ -7,7 +7,11 @@ ability, how far the executed plan moved (mean waypoint displacement, m), how mu
 speed changed (mean absolute change, m/s) and which fraction of the frames now select another
 anchor or mode. For a DeLL model they also report the drift of every trajectory anchor since it
 was born (anchors are identified by their DPMM id, which survives refits until a merge or a
-delete removes it).
+delete removes it), and, per knowledge space, which task's components the probe frames of each
+ability belong to: the share assigned to components born in that ability's own task (a
+component is born in the task at whose end its id is first seen), and the share assigned to
+the same component as at the end of the ability's own task (issue 14: old abilities' frames
+should stay on their own anchors while later tasks add theirs).
 
 These are the open-loop measurements that say *where* a strategy forgets (the backbone, the
 plan head, the anchors), next to the closed-loop SR matrix that says *that* it does.
@@ -41,9 +45,64 @@ from tensordict import TensorDictBase
 
 from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel, outputs
-from dell_rl.trainers.refit import sample_rows
+from dell_rl.trainers.refit import fused_features, sample_rows, trajectory_space_points
 
-__all__ = ["PlanProbes"]
+__all__ = ["ComponentTasks", "PlanProbes"]
+
+_SPACES = ("trajectory", "feature")
+
+
+class ComponentTasks:
+    """Which task's DPMM components the frames of each ability belong to, in one knowledge space.
+
+    Call :meth:`after_task` at the end of every task (after ``end_task``): a component whose id
+    is first seen then is born in that task; each ability's frames are assigned to components
+    (:meth:`~dell_rl.modules.knowledge_space.KnowledgeSpace.assign`), and the assignment at the
+    end of the ability's own task is its reference.
+
+    Example:
+        >>> import torch
+        >>> from dell_rl.modules import TrajectoryKnowledgeSpace
+        >>> from dell_rl.study.probes import ComponentTasks
+        >>> space, tasks = TrajectoryKnowledgeSpace(max_anchors=8), ComponentTasks()
+        >>> straight = torch.zeros(200, 10, 2) + torch.randn(200, 10, 2) * 0.05
+        >>> _ = space.refit(straight); space.end_task()
+        >>> tasks.after_task(space, "A", {"A": straight})["A"]
+        {'own_task': 1.0, 'same_component': 1.0}
+        >>> left = straight + torch.linspace(0, 9, 10)[:, None] * torch.tensor([0.0, 1.0])
+        >>> _ = space.refit(left); space.end_task()
+        >>> shares = tasks.after_task(space, "B", {"A": straight, "B": left})
+        >>> shares["A"]["own_task"], shares["B"]["own_task"]
+        (1.0, 1.0)
+    """
+
+    def __init__(self) -> None:
+        #: DPMM id → the ability in whose task it was first seen
+        self.born_in: dict[int, str] = {}
+        #: ability → its frames' component ids at the end of its own task
+        self.reference: dict[str, torch.Tensor] = {}
+
+    def after_task(self, space: Any, ability: str,
+                   points: Mapping[str, torch.Tensor]) -> dict[str, dict[str, float]]:
+        """Record ``ability``'s task; ``points``: every ability seen so far → its frames in
+        ``space``'s input shape. Returns ``{seen: {own_task, same_component}}``: the shares of
+        its frames assigned to components born in its own task, and to the component they were
+        assigned at the end of its own task."""
+        for cid in space.dpmm.ids.tolist():
+            self.born_in.setdefault(int(cid), ability)
+        now = {seen: space.assign(x) for seen, x in points.items()}
+        self.reference.setdefault(ability, now[ability])
+        return {seen: {
+            "own_task": sum(self.born_in.get(int(c)) == seen for c in ids.tolist()) / len(ids),
+            "same_component": float((ids == self.reference[seen]).float().mean()),
+        } for seen, ids in now.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"born_in": self.born_in, "reference": self.reference}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.born_in = {int(k): v for k, v in state.get("born_in", {}).items()}
+        self.reference = dict(state.get("reference", {}))
 
 
 class PlanProbes:
@@ -67,6 +126,8 @@ class PlanProbes:
         self.reference: dict[str, dict[str, torch.Tensor]] = {}
         #: DPMM id → trajectory anchor mean ``[20]`` when it was first seen
         self.anchor_birth: dict[int, torch.Tensor] = {}
+        #: knowledge space (``"trajectory"``, ``"feature"``) → its components' tasks
+        self.components = {space: ComponentTasks() for space in _SPACES}
 
     @torch.no_grad()
     def outputs(self, model: BaselineModel, ability: str) -> dict[str, torch.Tensor]:
@@ -89,7 +150,9 @@ class PlanProbes:
         """Record the end of ``ability``'s task: its reference outputs, and for every ability
         learned before it the change since its own task. Returns ``{ability: {plan_change_m,
         speed_change_ms, choice_changed}}`` (the task's own ability at 0) plus, for a DeLL
-        model, ``"trajectory_anchors"``: ``{alive, born, mean_drift_m, max_drift_m}``."""
+        model, ``"trajectory_anchors"``: ``{alive, born, mean_drift_m, max_drift_m}``, and
+        ``"knowledge_spaces"``: ``{space: {ability: {own_task, same_component}}}`` for each
+        space the model refits (shares of the ability's probe frames, see the module doc)."""
         if ability not in self.frames:
             raise KeyError(f"no probe frames for {ability!r}; the probes hold {', '.join(self.frames)}")
         self.reference[ability] = self.outputs(model, ability)
@@ -103,6 +166,7 @@ class PlanProbes:
             }
         if isinstance(model, DeLLModel):
             record["trajectory_anchors"] = self._anchor_drift(model)
+            record["knowledge_spaces"] = self._components(model, ability)
         return record
 
     def _anchor_drift(self, model: DeLLModel) -> dict[str, float | int]:
@@ -115,10 +179,24 @@ class PlanProbes:
                 "mean_drift_m": sum(drift) / len(drift) if drift else 0.0,
                 "max_drift_m": max(drift, default=0.0)}
 
+    def _components(self, model: DeLLModel, ability: str) -> dict[str, dict[str, dict[str, float]]]:
+        spaces = {"trajectory": model.trajectory_space, "feature": model.feature_space}
+        out = {}
+        for name, space in spaces.items():
+            if space.dpmm is None or not space.dpmm.is_fitted:
+                continue  # an ablation that does not refit this space
+            points = {seen: (trajectory_space_points if name == "trajectory" else fused_features)(
+                model, self.frames[seen], torch.arange(len(self.frames[seen]))) for seen in self.reference}
+            out[name] = self.components[name].after_task(space, ability, points)
+        return out
+
     # --- checkpoints: the references and births; the frames are drawn again from the seed ----
     def state_dict(self) -> dict[str, Any]:
-        return {"reference": self.reference, "anchor_birth": self.anchor_birth}
+        return {"reference": self.reference, "anchor_birth": self.anchor_birth,
+                "components": {space: c.state_dict() for space, c in self.components.items()}}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.reference = {a: dict(v) for a, v in state["reference"].items()}
         self.anchor_birth = {int(k): v for k, v in state["anchor_birth"].items()}
+        for space, c in self.components.items():  # checkpoints from before the shares have none
+            c.load_state_dict(state.get("components", {}).get(space, {}))

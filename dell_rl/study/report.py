@@ -293,6 +293,33 @@ def _probe_table(group: RunGroup) -> str | None:
     return md_table(["After task", *abilities, "TKS anchor drift mean / max", "Trainable params"], rows)
 
 
+def _component_table(group: RunGroup) -> tuple[str, str] | None:
+    """``(spaces, table)``: per stage and ability (mean over seeds), per knowledge space (TKS, then FKS): the share
+    of its probe frames on components born in its own task and the share still on the component
+    of its own task's end (:class:`~dell_rl.study.probes.ComponentTasks`). None when the runs
+    recorded no shares (not DeLL, or from before them)."""
+    spaces = [r["stages"][i]["probes"].get("knowledge_spaces") if r["stages"][i].get("probes") else None
+              for r in group.runs for i in range(len(r["stages"]))]
+    if group.is_joint or not spaces or not all(spaces):
+        return None
+    names = [n for n in ("trajectory", "feature") if all(n in s for s in spaces)]
+    rows = []
+    for i in range(len(group.runs[0]["stages"])):
+        cells = []
+        for j, ability in enumerate(group.abilities):
+            if j > i:
+                cells.append("")
+                continue
+            shares = [[r["stages"][i]["probes"]["knowledge_spaces"][n][ability] for r in group.runs]
+                      for n in names]
+            cells.append(" · ".join(f"{100 * np.mean([g['own_task'] for g in got]):.0f} / "
+                                    f"{100 * np.mean([g['same_component'] for g in got]):.0f} %"
+                                    for got in shares))
+        rows.append([group.stage_label(i), *cells])
+    title = " · ".join({"trajectory": "TKS", "feature": "FKS"}[n] for n in names)
+    return title, md_table(["After task", *group.abilities], rows)
+
+
 def _time_ratios(group: RunGroup, finetune: RunGroup | None) -> list[float | None]:
     """Train wall time / finetune's (same seed when it ran, else finetune's mean), per seed."""
     if finetune is None:
@@ -502,6 +529,11 @@ def write_report(run_dirs_or_results, out_dir: str | os.PathLike, title: str = "
             md += ["Forgetting probes (open loop, fixed expert frames per ability; per earlier ability: "
                    "plan displacement, target-speed change, frames selecting another anchor or mode, "
                    "since its own task; mean over seeds):", "", probes, ""]
+        components = _component_table(g)
+        if components:
+            md += [f"Knowledge-space components ({components[0]}; per ability: % of its probe frames "
+                   "on components born in its own task / % still on the component they took at the "
+                   "end of its own task; mean over seeds):", "", components[1], ""]
 
     md += ["## Figures", "", "### DS, SR and multi-ability SR per stage", ""]
     per_stage = plot_per_stage(groups, plots)

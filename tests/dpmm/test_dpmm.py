@@ -409,6 +409,19 @@ def test_merge_frozen_off_keeps_a_finished_tasks_component_out_of_merges():
     assert DPMM(dim=2).load_state_dict(kept.state_dict()).merge_frozen is False
 
 
+def test_a_merge_keeps_the_older_id_even_when_the_newer_component_is_larger():
+    """A finished task's 100 points, then 1,500 beside them: the new task's component absorbs the
+    old one in a merge, and the survivor carries the old id (0), so the anchor a finished task
+    was trained on keeps its identity (probes measure its drift and its frames' shares by id)."""
+    torch.manual_seed(0)
+    d = DPMM(dim=2, seed=0)
+    d.fit(torch.randn(100, 2) * 0.5, n_laps=10)
+    d.end_task()
+    d.fit(torch.randn(1500, 2) * 0.5 + torch.tensor([0.5, 0.0]), n_laps=10)
+    assert [m.kind for m in d._history].count("merge") >= 1
+    assert d.components().ids.tolist() == [0]
+
+
 def test_restart_sets_the_map_up_again_from_the_next_fit_within_the_first_task():
     """Issue 21's deviation 1: data whose distribution moves during the first task (fused
     features of a network in training). A restarted DPMM standardises with the next fit's data

@@ -129,3 +129,21 @@ def test_axis_ties_reach_both_spaces_dpmms():
     assert DeLLModel(ModelConfig.from_size("tiny")).trajectory_space.dpmm_kwargs["axis_ties"] == 1.0
     with pytest.raises(ValueError, match="model.dpmm_axis_ties must be a finite number >= 0"):
         ModelConfig.from_size("tiny", dpmm_axis_ties=-1.0)
+
+
+def test_assign_names_each_point_by_its_dpmm_id():
+    space = TrajectoryKnowledgeSpace(max_anchors=16, n_laps=20)
+    with pytest.raises(RuntimeError, match="no DPMM yet: call refit"):
+        space.assign(_families())
+    straight = torch.randn(200, 10, 2, generator=torch.Generator().manual_seed(0)) * 0.05
+    space.refit(straight)
+    space.end_task()
+    left = straight + torch.linspace(0, 9, 10)[:, None] * torch.tensor([0.0, 1.0])
+    space.refit(left)
+    x = torch.cat([straight, left])
+    ids = space.assign(x)
+    assert ids.dtype == torch.int64 and ids.shape == (len(x),)
+    assert set(ids.tolist()) <= set(space.active_ids().tolist())
+    assert torch.equal(ids, space.dpmm.predict(x.reshape(len(x), -1).double()))
+    # standing still keeps the first task's component (id 0); the new family takes another
+    assert set(ids[:200].tolist()) == {0} and 0 not in set(ids[200:].tolist())

@@ -79,6 +79,21 @@ def test_dell_grows_knowledge_spaces(dell_run):
     drift = [s["probes"]["trajectory_anchors"] for s in res["stages"]]
     assert drift[0]["mean_drift_m"] == 0.0 and all(d["alive"] == k["K_t"] for d, k in zip(drift, sizes, strict=True))
     assert all(d["born"] >= d["alive"] for d in drift)
+    # per space, the shares of every ability seen so far; at its own task's end an ability's
+    # frames are all on the components they were assigned then
+    abilities = res["abilities"]
+    for i, stage in enumerate(res["stages"]):
+        shares = stage["probes"]["knowledge_spaces"]
+        assert set(shares) == {"trajectory", "feature"}
+        for space in shares.values():
+            assert list(space) == abilities[:i + 1]
+            assert space[abilities[i]]["same_component"] == 1.0
+            assert all(0.0 <= v <= 1.0 for got in space.values() for v in got.values())
+    # the run's report shows them: after task 1 its frames are all on components born in it
+    report = (out / "report.md").read_text()
+    components = report[report.index("Knowledge-space components (TKS · FKS;"):].split("\n\n")[1]
+    first_row = next(line for line in components.splitlines() if line.startswith("| After task 1"))
+    assert "| 100 / 100 % · 100 / 100 % |" in first_row
     assert {"ffem", "tfem"} <= set(res["stages"][1]["train"]["trainable_params"]["main"])
     assert {p.name for p in (out / "plots").iterdir()} == {
         "sr_matrix_dell.png", "per_stage.png", "knowledge_spaces.png", "fks_tsne_dell.png", "anchors_dell.png"}
