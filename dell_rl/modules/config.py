@@ -127,6 +127,13 @@ class ModelConfig:
         target_temperature: ``"fixed"`` (τ in metres on the candidates' L2 distances, the
             paper's reading) or ``"spread"`` (τ times each frame's spread of those distances;
             :func:`~dell_rl.objectives.trajectory.anchor_trajectory_loss`).
+        later_tasks_heads_only: in the stages that freeze the backbone (tasks 2..N of the
+            lifelong protocol) DeLL trains only its output heads, the anchor logit and offset
+            heads of the evolutionary decoder and the speed head, as the baseline trains its two
+            heads; FFEM, TFEM and the planner's anchor embedding, layers and norm stay as task 1
+            left them (issue 21's deviation 4: the paper is silent on what trains in later
+            tasks; by default DeLL trains all of its planning part there, 278,817 weights of the
+            ``cpu`` config against the baseline's 13,845). No effect on a baseline model.
         planner_anchor_attention: its anchor tokens attend to each other (our default; issue
             21's deviation 2). False: paper eq. 5, each anchor token scored on its own, so a
             new anchor leaves the old ones' logits and offsets unchanged.
@@ -185,6 +192,7 @@ class ModelConfig:
     planner_layers: int = 2
     planner_heads: int = 4
     planner_anchor_attention: bool = True
+    later_tasks_heads_only: bool = False
     temperature: float = 1.0
     smooth_l1_beta: float = 1.0
     executed_plan_loss: bool = False

@@ -144,6 +144,10 @@ class BaselineModel(TensorDictModuleBase):
         for m in self.backbone_modules():
             yield from m.parameters()
 
+    def frozen_in_later_tasks(self) -> list[nn.Module]:
+        """What a stage that freezes the backbone keeps fixed: :meth:`backbone_modules`."""
+        return self.backbone_modules()
+
     def head_parameters(self) -> Iterator[nn.Parameter]:
         """Every parameter outside :meth:`backbone_modules` (the planning part)."""
         ids = {id(p) for p in self.backbone_parameters()}
@@ -339,6 +343,17 @@ class DeLLModel(BaselineModel):
         collector workers ("bad value(s) in fds_to_keep" on Python 3.11)."""
         return {id(space.dpmm): None for space in (self.feature_space, self.trajectory_space)
                 if space.dpmm is not None}
+
+    def frozen_in_later_tasks(self) -> list[nn.Module]:
+        """:meth:`backbone_modules`, and with ``cfg.later_tasks_heads_only`` also the FFEM, the
+        TFEM and the evolutionary decoder but for its logit and offset heads."""
+        frozen = super().frozen_in_later_tasks()
+        if self.cfg.later_tasks_heads_only:
+            frozen += [m for m in (self.ffem, self.tfem) if m is not None]
+            if self.trajectory_decoder is not None:
+                dec = self.trajectory_decoder
+                frozen += [dec.embed, dec.layers, dec.norm]
+        return frozen
 
     def _plans_with_waypoint_head(self) -> bool:
         return not self._switches[2]

@@ -496,11 +496,12 @@ class LifelongTrainer:
     def _configure(self, stage: Stage) -> None:
         """Trainable parts, train/eval modes and loss terms of ``stage``."""
         self.model.train()
-        backbone = {id(p) for p in self.model.backbone_parameters()}
+        frozen = self.model.frozen_in_later_tasks()
+        fixed = {id(p) for m in frozen for p in m.parameters()}
         for p in self.model.parameters():
-            p.requires_grad_(stage.train_backbone or id(p) not in backbone)
+            p.requires_grad_(stage.train_backbone or id(p) not in fixed)
         if not stage.train_backbone:
-            for m in self.model.backbone_modules():
+            for m in frozen:
                 m.eval()
         self._restore_coefs()
         if stage.aux_only:

@@ -94,6 +94,27 @@ def test_task_one_two_stages_then_frozen_backbone_and_hook_order(arch):
     assert not all(torch.equal(a, b) for a, b in zip(head, m.head_parameters(), strict=True))
 
 
+def test_later_tasks_heads_only_keeps_dells_planning_modules_from_task_one():
+    """Issue 21's deviation 4: with the switch, task 2 trains DeLL's logit, offset and speed
+    heads alone; FFEM, TFEM and the planner's embedding, layers and norm keep task 1's weights."""
+    torch.manual_seed(0)
+    m = make_model(ModelConfig.from_size("tiny", architecture="dell", later_tasks_heads_only=True), SPEC)
+    trainer = LifelongTrainer(m, Strategy(), CFG, progress=False)
+    trainer.train_task(0, "EmgBrake", frames(20, 0), [])
+    dec = m.trajectory_decoder
+    kept = [m.ffem, m.tfem, dec.embed, dec.layers, dec.norm]
+    moved = [dec.offset_head, m.speed_head]  # (the logit head trains too; on these frames its
+    before = [snapshot(mod.parameters()) for mod in kept + moved]  # softmax may see one anchor)
+    stats = trainer.train_task(1, "TSign", frames(20, 1), ["EmgBrake"])
+    after = [list(mod.parameters()) for mod in kept + moved]
+    same = [all(torch.equal(a, b) for a, b in zip(x, y, strict=True)) for x, y in zip(before, after, strict=True)]
+    assert same == [True] * len(kept) + [False] * len(moved)
+    heads = sum(p.numel() for mod in [dec.logit_head, *moved] for p in mod.parameters())
+    assert stats["trainable_params"]["main"]["total"] == heads
+    base = make_model(ModelConfig.from_size("tiny", architecture="baseline", later_tasks_heads_only=True), SPEC)
+    assert base.frozen_in_later_tasks() == base.backbone_modules()  # no effect on the baseline
+
+
 def test_aux_stage_trains_only_the_perception():
     class AuxOnly(Strategy):
         def plan_task(self, ctx, stages):
