@@ -6,7 +6,7 @@ the ``results.json`` below it, one per seed), as markdown::
 Per row, over every ability learned before the last task (mean over seeds, the seeds' range in
 brackets): how far its executed plan moved (m),
 how much its target speed changed (m/s), the share of its probe frames that select another
-anchor / mode, since its own task (``stages[-1].probes``); EmgBrake's plan change alone (the
+anchor / mode, since its own task (``stages[-1].probes``); the first ability's plan change alone (the
 ability exposed longest); for DeLL runs the per-space shares of its frames on components born
 in its task / still on its own task's component (``probes.knowledge_spaces``), the TKS anchor
 drift, and K_f, K_t after the last task. One directory per variant: the report
@@ -61,6 +61,6 @@ if __name__ == "__main__":
     parser.add_argument("roots", nargs="+", metavar="RUNS_DIR", type=Path)
     args = parser.parse_args()
     print(md_table(["runs", "seeds", "plan change (m)", "speed change (m/s)", "another anchor / mode (%)",
-                    "EmgBrake plan change (m)", "TKS own task / same component (%)",
+                    "first ability's plan change (m)", "TKS own task / same component (%)",
                     "FKS own task / same component (%)", "TKS drift mean / max (m)", "K_f, K_t per seed"],
                    [row(root) for root in args.roots]))
