@@ -29,7 +29,7 @@ from dell_rl.study.config import load_config
 from dell_rl.study.probes import ComponentTasks
 from dell_rl.study.protocol import open_tasks
 from dell_rl.study.run_policy import load_run
-from dell_rl.trainers.refit import fused_features, sample_rows, trajectory_space_points
+from dell_rl.trainers.refit import SPACE_POINTS, sample_rows
 
 
 def growth(cfg, space_name: str, net, refits: int, seed: int):
@@ -38,7 +38,7 @@ def growth(cfg, space_name: str, net, refits: int, seed: int):
     of a trained model, or the route frame of the waypoints)."""
     torch.manual_seed(seed)
     space = getattr(make_model(cfg.model), f"{space_name}_space")
-    points = fused_features if space_name == "feature" else trajectory_space_points
+    points = SPACE_POINTS[space_name]
     generator = torch.Generator().manual_seed(seed)
     probes, tasks_of = {}, ComponentTasks()
     for ability, data in open_tasks(cfg).items():

@@ -45,11 +45,9 @@ from tensordict import TensorDictBase
 
 from dell_rl.data import keys
 from dell_rl.modules import BaselineModel, DeLLModel, outputs
-from dell_rl.trainers.refit import fused_features, sample_rows, trajectory_space_points
+from dell_rl.trainers.refit import SPACE_POINTS, sample_rows
 
 __all__ = ["ComponentTasks", "PlanProbes"]
-
-_SPACES = ("trajectory", "feature")
 
 
 class ComponentTasks:
@@ -127,7 +125,7 @@ class PlanProbes:
         #: DPMM id → trajectory anchor mean ``[20]`` when it was first seen
         self.anchor_birth: dict[int, torch.Tensor] = {}
         #: knowledge space (``"trajectory"``, ``"feature"``) → its components' tasks
-        self.components = {space: ComponentTasks() for space in _SPACES}
+        self.components = {space: ComponentTasks() for space in SPACE_POINTS}
 
     @torch.no_grad()
     def outputs(self, model: BaselineModel, ability: str) -> dict[str, torch.Tensor]:
@@ -180,13 +178,13 @@ class PlanProbes:
                 "max_drift_m": max(drift, default=0.0)}
 
     def _components(self, model: DeLLModel, ability: str) -> dict[str, dict[str, dict[str, float]]]:
-        spaces = {"trajectory": model.trajectory_space, "feature": model.feature_space}
         out = {}
-        for name, space in spaces.items():
+        for name, points_of in SPACE_POINTS.items():
+            space = getattr(model, f"{name}_space")
             if space.dpmm is None or not space.dpmm.is_fitted:
                 continue  # an ablation that does not refit this space
-            points = {seen: (trajectory_space_points if name == "trajectory" else fused_features)(
-                model, self.frames[seen], torch.arange(len(self.frames[seen]))) for seen in self.reference}
+            points = {seen: points_of(model, self.frames[seen], torch.arange(len(self.frames[seen])))
+                      for seen in self.reference}
             out[name] = self.components[name].after_task(space, ability, points)
         return out
 

@@ -47,7 +47,7 @@ from dell_rl.modules import BaselineModel, DeLLModel
 from dell_rl.modules.model import route_frame_base
 from dell_rl.trainers.distributed import ONE_PROCESS, World
 
-__all__ = ["KnowledgeSpaceRefit", "fused_features", "refit_feature_space", "refit_trajectory_space",
+__all__ = ["SPACE_POINTS", "KnowledgeSpaceRefit", "fused_features", "refit_feature_space", "refit_trajectory_space",
            "read_key", "sample_rows", "trajectory_space_points"]
 
 logger = logging.getLogger(__name__)
@@ -85,6 +85,10 @@ def trajectory_space_points(model: DeLLModel, data, rows: torch.Tensor) -> torch
     if model.cfg.route_frame:
         waypoints = waypoints - route_frame_base(read_key(data, rows, keys.OBS_EGO).float())
     return waypoints
+
+
+#: knowledge space name → the points it clusters, ``fn(model, data, rows)``
+SPACE_POINTS = {"trajectory": trajectory_space_points, "feature": fused_features}
 
 
 def refit_trajectory_space(model: DeLLModel, data, generator: torch.Generator,
