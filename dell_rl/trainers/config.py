@@ -56,6 +56,10 @@ class TrainConfig:
         batch_size: frames per optimizer step (strategies may add replayed frames).
         epochs_aux: epochs of task 1's first stage (auxiliary losses only).
         epochs: epochs of every other stage (task 1's second stage, tasks 2..N).
+        epoch_frames: at most this many frames an epoch (0: every frame): the epoch trains on
+            the first ``epoch_frames // batch_size`` batches of its seeded permutation, so the
+            cost of an epoch stays fixed while DAgger rounds grow the data. An epoch over fewer
+            frames than this is the same as without the cap.
         lr / lr_min: the cosine schedule of every stage (paper: 3e-4 → 3e-5).
         weight_decay: AdamW weight decay.
         grad_clip: gradient-norm clip (0: off).
@@ -90,6 +94,7 @@ class TrainConfig:
     batch_size: int = 32
     epochs_aux: int = 1
     epochs: int = 2
+    epoch_frames: int = 0
     lr: float = 3e-4
     lr_min: float = 3e-5
     weight_decay: float = 0.0
@@ -111,6 +116,9 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "log_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.epoch_frames and self.epoch_frames < self.batch_size:
+            raise ValueError(f"train.epoch_frames must be 0 (every frame) or >= train.batch_size "
+                             f"({self.batch_size}), got {self.epoch_frames}")
         if min(self.epochs_aux, self.threads, self.fks_samples_per_task, self.probe_frames) < 0:
             raise ValueError("train.epochs_aux, train.threads, train.fks_samples_per_task, train.probe_frames "
                              "must be >= 0")

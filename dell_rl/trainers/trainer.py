@@ -420,6 +420,8 @@ class LifelongTrainer:
         shard = {"world": self.world} if self.world.distributed else {}
         batches = self.batches(source, self.cfg.batch_size, ctx.generator(s_idx, epoch), wanted, **shard)
         n_batches = len(batches)
+        if self.cfg.epoch_frames:
+            n_batches = min(n_batches, self.cfg.epoch_frames // self.cfg.batch_size)
         # stages that train the backbone leave parts of it without gradient (the aux stage: the
         # planning part; the last fusion layer's object branch feeds nothing); frozen ones do not
         step = self.world.wrap(LossStep(self.loss, self.strategy, ctx), find_unused_parameters=stage.train_backbone)
@@ -430,7 +432,7 @@ class LifelongTrainer:
         bar = tqdm(total=n_batches, desc=f"{ctx.ability} {stage.name} {epoch + 1}/{stage.epochs}",
                    unit="batch", disable=not self.progress, dynamic_ncols=True, leave=False)
         try:
-            for b, batch in enumerate(batches):
+            for b, batch in zip(range(n_batches), batches):
                 batch = batch.to(self.device)
                 if cached:
                     batch, fused = self.features.take(batch)

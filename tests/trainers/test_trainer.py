@@ -185,6 +185,41 @@ def test_dell_refits_knowledge_spaces_between_epochs():
     assert events == ["trajectory", "feature"]  # frozen backbone: features refit once
 
 
+class BatchRecorder(Strategy):
+    def __init__(self):
+        super().__init__()
+        self.batches = []
+
+    def process_batch(self, ctx, batch, step):
+        self.batches.append(batch[keys.OBS_EGO][:, 0].clone())
+        return batch
+
+
+def test_epoch_frames_trains_the_first_batches_of_each_epochs_permutation():
+    data = frames(40, 0)  # 5 batches of 8 an epoch
+    full, capped = BatchRecorder(), BatchRecorder()
+    LifelongTrainer(model(), full, CFG, progress=False).train_task(0, "EmgBrake", data, [])
+    cfg = dataclasses.replace(CFG, epoch_frames=20)  # 20 // 8: two batches an epoch
+    stats = LifelongTrainer(model(), capped, cfg, progress=False).train_task(0, "EmgBrake", data, [])
+    assert stats["frames_seen"] == 3 * 16 and len(capped.batches) == 6
+    # the aux epoch's two batches are the uncapped aux epoch's first two
+    assert all(torch.equal(a, b) for a, b in zip(capped.batches[:2], full.batches[:2], strict=True))
+
+
+def test_epoch_frames_above_the_data_changes_nothing():
+    weights = []
+    for cap in (0, 40):
+        m = model("dell")
+        LifelongTrainer(m, Strategy(), dataclasses.replace(CFG, epoch_frames=cap),
+                        progress=False).train_task(0, "EmgBrake", frames(40, 0), [])
+        weights.append(m.state_dict())
+    for name, a in weights[0].items():
+        if isinstance(a, torch.Tensor):
+            assert torch.equal(a, weights[1][name]), name
+    with pytest.raises(ValueError, match="train.epoch_frames must be 0"):
+        TrainConfig(batch_size=8, epoch_frames=4)
+
+
 def test_a_task_needs_frames():
     with pytest.raises(ValueError, match="at least 2"):
         LifelongTrainer(model(), Strategy(), CFG, progress=False).train_task(0, "EmgBrake", frames(1, 0), [])
