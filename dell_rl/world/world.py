@@ -41,6 +41,47 @@ class EgoVehicle(Vehicle):
     MIN_SPEED = 0.0
     MAX_SPEED = 40.0
 
+    # highway-env's ``on_state_update`` searches every lane of the network for the closest one
+    # after each frame (a tenth of an env step here); nothing of ours reads the ego's lane, so
+    # the search runs when ``lane_index`` or ``lane`` is read, on the pose of the last update.
+    _lane_pose: tuple[np.ndarray, float] | None = None
+
+    def on_state_update(self) -> None:
+        if self.road:
+            self._lane_pose = (self.position.copy(), self.heading)
+            if self.road.record_history:
+                self.history.appendleft(self.create_from(self))
+
+    def _update_lane(self) -> None:
+        position, heading = self._lane_pose
+        self._lane_pose = None
+        self.__dict__["lane_index"] = self.road.network.get_closest_lane_index(position, heading)
+        self.__dict__["lane"] = self.road.network.get_lane(self.__dict__["lane_index"])
+
+    @property
+    def lane_index(self):
+        if self._lane_pose is not None:
+            self._update_lane()
+        return self.__dict__["lane_index"]
+
+    @lane_index.setter
+    def lane_index(self, value) -> None:
+        if self._lane_pose is not None:
+            self._update_lane()
+        self.__dict__["lane_index"] = value
+
+    @property
+    def lane(self):
+        if self._lane_pose is not None:
+            self._update_lane()
+        return self.__dict__["lane"]
+
+    @lane.setter
+    def lane(self, value) -> None:
+        if self._lane_pose is not None:
+            self._update_lane()
+        self.__dict__["lane"] = value
+
     def step(self, dt: float) -> None:
         self.action["acceleration"] = float(min(max(self.action["acceleration"], ACCELERATION_RANGE[0]), ACCELERATION_RANGE[1]))
         self.action["steering"] = float(min(max(self.action["steering"], STEERING_RANGE[0]), STEERING_RANGE[1]))
