@@ -64,6 +64,7 @@ class InfractionMonitor:
         self._speeding_counted = False
         self._yield_counted: set[int] = set()
         self.ended_by: str | None = None
+        self._last_road = 0  # the lane the ego was last found on: asked first
 
     def update(self, events: WorldEvents) -> list[str]:
         """Infractions of one simulation frame."""
@@ -104,10 +105,15 @@ class InfractionMonitor:
         return []
 
     def _on_road(self) -> bool:
-        w = self.world
-        for lane in w.lanes:
-            s, lat = lane.project(w.ego.position)
-            if -3.0 <= s[0] <= lane.length + 3.0 and abs(lat[0]) <= lane.width / 2.0 + OFF_ROAD_MARGIN:
+        lanes = self.world.lanes
+        position = self.world.ego.position
+        if not lanes:
+            return False
+        order = [self._last_road] + [i for i in range(len(lanes)) if i != self._last_road]
+        for i in order:
+            s, lat = lanes[i].project(position)
+            if -3.0 <= s[0] <= lanes[i].length + 3.0 and abs(lat[0]) <= lanes[i].width / 2.0 + OFF_ROAD_MARGIN:
+                self._last_road = i
                 return True
         return False
 
