@@ -42,8 +42,8 @@ class EgoVehicle(Vehicle):
     MAX_SPEED = 40.0
 
     # highway-env's ``on_state_update`` searches every lane of the network for the closest one
-    # after each frame (a tenth of an env step here); nothing of ours reads the ego's lane, so
-    # the search runs when ``lane_index`` or ``lane`` is read, on the pose of the last update.
+    # after each frame; nothing of ours reads the ego's lane, so the search runs when
+    # ``lane_index`` or ``lane`` is read, on the pose of the last update (README, "Benchmarks").
     _lane_pose: tuple[np.ndarray, float] | None = None
 
     def on_state_update(self) -> None:
