@@ -44,6 +44,8 @@ from dell_rl.data.provenance import dist_version, versions
 __all__ = ["main", "build_parser", "command", "versions"]
 
 Runner = Callable[[argparse.Namespace], int]
+#: the policies dell_rl.evaluation registers itself (the `dell eval --policy` help lists them)
+BUILTIN_POLICIES = ("expert", "expert_plan")
 _COMMANDS: list[tuple[str, str, Callable[[argparse.ArgumentParser], Runner]]] = []
 
 
@@ -202,12 +204,13 @@ def _positive_int(text: str) -> int:
 # --- dell eval -------------------------------------------------------------------------------
 @command("eval", "Closed-loop evaluation of a policy on the seeded evaluation routes.")
 def _eval_command(p: argparse.ArgumentParser) -> Runner:
-    from dell_rl.evaluation.policies import available_policies
-
+    # named here, not read from the registry: importing it (tensordict, torch) would cost every
+    # `dell ... --help` ~4 s; tests/test_cli.py checks the names against the registry
     p.add_argument(
         "--policy",
         default="expert",
-        help=f"registered policy name (one of: {', '.join(available_policies())}; default expert)",
+        help=f"registered policy name (built in: {', '.join(BUILTIN_POLICIES)}; more with "
+             "dell_rl.evaluation.register_policy; default expert)",
     )
     p.add_argument("--run", dest="run_dir", type=Path, default=None, metavar="RUN_DIR",
                    help="drive the model a `dell lifelong` / `dell task` run trained (its checkpoint.pt) "

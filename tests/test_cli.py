@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dell_rl.cli import build_parser, main
+from dell_rl.cli import BUILTIN_POLICIES, build_parser, main
 from dell_rl.data.atomic import write_json_atomic
 from dell_rl.data.keys import ABILITIES
 
@@ -156,6 +156,17 @@ def test_entry_points_register_every_command(kind, monkeypatch):
     for name, (code, out, err) in zip(COMMANDS, subs, strict=True):
         assert code == 0, f"{name}: {err}"
         assert out.startswith(f"usage: dell {name} "), out[:200]
+
+
+def test_eval_help_names_the_registered_policies(capsys):
+    """`dell eval --help` names the built-in policies without importing the registry (which
+    costs every `--help` seconds): the names it gives are the ones the registry holds."""
+    from dell_rl.evaluation import available_policies
+
+    assert available_policies() == sorted(BUILTIN_POLICIES)
+    with pytest.raises(SystemExit):
+        main(["eval", "--help"])
+    assert f"built in: {', '.join(BUILTIN_POLICIES)};" in " ".join(capsys.readouterr().out.split())
 
 
 def test_atomic_write_keeps_old_file_on_error(tmp_path):
