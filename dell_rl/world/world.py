@@ -58,29 +58,25 @@ class EgoVehicle(Vehicle):
         self.__dict__["lane_index"] = self.road.network.get_closest_lane_index(position, heading)
         self.__dict__["lane"] = self.road.network.get_lane(self.__dict__["lane_index"])
 
-    @property
-    def lane_index(self):
-        if self._lane_pose is not None:
-            self._update_lane()
-        return self.__dict__["lane_index"]
+    def _lane_attribute(name: str) -> property:  # a class-body helper, deleted below
+        """``lane_index`` / ``lane``: a pending search is run first, on read and on write (so a
+        value set by hand holds until the next update, as with the eager search)."""
 
-    @lane_index.setter
-    def lane_index(self, value) -> None:
-        if self._lane_pose is not None:
-            self._update_lane()
-        self.__dict__["lane_index"] = value
+        def get(self):
+            if self._lane_pose is not None:
+                self._update_lane()
+            return self.__dict__[name]
 
-    @property
-    def lane(self):
-        if self._lane_pose is not None:
-            self._update_lane()
-        return self.__dict__["lane"]
+        def set_(self, value) -> None:
+            if self._lane_pose is not None:
+                self._update_lane()
+            self.__dict__[name] = value
 
-    @lane.setter
-    def lane(self, value) -> None:
-        if self._lane_pose is not None:
-            self._update_lane()
-        self.__dict__["lane"] = value
+        return property(get, set_)
+
+    lane_index = _lane_attribute("lane_index")
+    lane = _lane_attribute("lane")
+    del _lane_attribute
 
     def step(self, dt: float) -> None:
         self.action["acceleration"] = float(min(max(self.action["acceleration"], ACCELERATION_RANGE[0]), ACCELERATION_RANGE[1]))
