@@ -184,7 +184,7 @@ def _run_locked(cfg: StudyConfig, strategy: str, ability: str, seed: int, out: P
     return row
 
 
-def _task_rows(roots: str | Path | Sequence[str | Path]) -> list[dict]:
+def _task_rows(roots: str | Path | Sequence[str | Path], evaluation: str | None = None) -> list[dict]:
     roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
     rows = []
     for root in roots:
@@ -192,7 +192,7 @@ def _task_rows(roots: str | Path | Sequence[str | Path]) -> list[dict]:
             row = json.loads(path.read_text())
             if not {"ability", "strategy", "success_rate", "routes"} <= set(row):
                 continue
-            rows.append(row)
+            rows.append(row if evaluation is None else _evaluated_again(row, path, evaluation))
     if not rows:
         where = ", ".join(str(r) for r in roots)
         raise ValueError(f"no dell task results.json under {where}; run `dell task --out {roots[0]}/...` first")
@@ -211,12 +211,30 @@ def ceiling_by_ability(eval_json: str | Path) -> dict[str, float]:
                          "write one with `dell eval --policy expert_plan --out FILE.json`") from err
 
 
-def task_summary(roots: str | Path | Sequence[str | Path], ceiling: str | Path | None = None) -> str:
+def _evaluated_again(row: dict, path: Path, name: str) -> dict:
+    """``row`` with SR and routes of the ``dell eval --run RUN_DIR --out RUN_DIR/<name>`` file
+    beside its ``results.json`` (another evaluation seed of the same checkpoint)."""
+    again = path.parent / name
+    if not again.is_file():
+        raise ValueError(f"{path.parent} has no {name}; write it with `dell eval --run {path.parent} "
+                         f"--abilities {row['ability']} --routes-per-ability 50 --seed S --out {again}`")
+    summary = ceiling_by_ability(again)
+    if row["ability"] not in summary:
+        raise ValueError(f"{again} evaluates {', '.join(summary)}, not {row['ability']}; "
+                         f"rerun it with --abilities {row['ability']}")
+    routes = json.loads(again.read_text())["summary"]["ability_num_routes"][row["ability"]]
+    return {**row, "success_rate": summary[row["ability"]], "routes": routes}
+
+
+def task_summary(roots: str | Path | Sequence[str | Path], ceiling: str | Path | None = None,
+                 evaluation: str | None = None) -> str:
     """Markdown table of the single-task runs under ``roots`` (one directory or several) by
     ability and strategy: the run seeds, their SRs, the mean SR and the total of routes behind
     it, so that a row says at a glance whether it stands on the three seeds × 50 routes a
     finding needs. ``ceiling``: a ``dell eval --policy expert_plan --out`` file whose
-    per-ability SR is put beside each row.
+    per-ability SR is put beside each row. ``evaluation``: the name of a ``dell eval --run``
+    output in every run directory (e.g. ``eval_seed2.json``, another evaluation seed of the same
+    checkpoints), whose SR and routes replace the run's own; a run without it raises ValueError.
 
     Example:
         >>> import json, tempfile
@@ -230,7 +248,7 @@ def task_summary(roots: str | Path | Sequence[str | Path], ceiling: str | Path |
         | Merge | finetune | 1, 2 | 90, 80 | 85.0 | 100 |
     """
     groups: dict[tuple[str, str], list[dict]] = {}
-    for r in _task_rows(roots):
+    for r in _task_rows(roots, evaluation):
         groups.setdefault((r["ability"], r["strategy"]), []).append(r)
     ceilings = ceiling_by_ability(ceiling) if ceiling is not None else None
     head = ["ability", "strategy", "run seeds", "SR % by seed", "mean SR %", "routes"]
@@ -248,12 +266,12 @@ def task_summary(roots: str | Path | Sequence[str | Path], ceiling: str | Path |
 def task_table(roots: str | Path | Sequence[str | Path]) -> str:
     """Markdown table of every single-task run under ``roots`` (each ``results.json`` that
     ``dell task`` wrote): ability, strategy, seed, evaluation seed and routes, SR, DS,
-    infractions, expert and DAgger frames, epochs, training and evaluation wall time; sorted by
+    infractions, expert and DAgger frames, samples trained, epochs, training and evaluation wall time; sorted by
     ability, strategy and seed. Raises ValueError when ``roots`` hold none.
     """
     rows = _task_rows(roots)
     head = ["ability", "strategy", "seed", "eval seed", "routes", "SR %", "DS %", "infractions",
-            "expert frames", "DAgger frames", "epochs", "train s", "eval s"]
+            "expert frames", "DAgger frames", "samples", "epochs", "train s", "eval s"]
     cells = []
     for r in rows:
         cfg = r.get("config") or {}
@@ -262,6 +280,7 @@ def task_table(roots: str | Path | Sequence[str | Path]) -> str:
         epochs = int(train.get("epochs_aux", 0)) + int(train.get("epochs", 0))
         cells.append([r["ability"], r["strategy"], r["seed"], cfg.get("eval", {}).get("seed", "?"), r["routes"],
                       f"{r['success_rate']:.1f}", f"{r['driving_score']:.1f}", infr, r.get("expert_frames", "?"),
-                      r.get("dagger_frames", 0), epochs, f"{r.get('train_wall_time_s', float('nan')):.0f}",
+                      r.get("dagger_frames", 0), r.get("frames_seen", "?"), epochs,
+                      f"{r.get('train_wall_time_s', float('nan')):.0f}",
                       f"{r.get('eval_wall_time_s', float('nan')):.0f}"])
     return md_table(head, cells)

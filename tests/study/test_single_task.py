@@ -87,12 +87,12 @@ def test_task_table_lists_every_run_under_a_directory(tmp_path):
         (run / "results.json").write_text(json.dumps({
             "ability": "EmgBrake", "strategy": strategy, "seed": seed, "routes": 50, "success_rate": sr,
             "driving_score": 70.0, "infraction_counts": {"timeout": 2}, "expert_frames": 100,
-            "dagger_frames": 40, "train_wall_time_s": 12.0, "eval_wall_time_s": 3.0,
+            "dagger_frames": 40, "frames_seen": 1400, "train_wall_time_s": 12.0, "eval_wall_time_s": 3.0,
             "config": {"train": {"epochs_aux": 0, "epochs": 10}, "eval": {"seed": 1}}}))
     lines = task_table(tmp_path).splitlines()
     assert len(lines) == 5 and lines[0].startswith("| ability | strategy | seed | eval seed")
     assert [line.split(" | ")[1:3] for line in lines[2:]] == [["dell", "0"], ["finetune", "0"], ["finetune", "1"]]
-    assert "| 84.0 | 70.0 | timeout 2 | 100 | 40 | 10 | 12 | 3 |" in lines[2]
+    assert "| 84.0 | 70.0 | timeout 2 | 100 | 40 | 1400 | 10 | 12 | 3 |" in lines[2]
     summary = task_summary(tmp_path).splitlines()
     assert summary[2:] == ["| EmgBrake | dell | 0 | 84 | 84.0 | 50 |", "| EmgBrake | finetune | 0, 1 | 56, 50 | 53.0 | 100 |"]
 
@@ -113,3 +113,23 @@ def test_task_summary_joins_directories_and_puts_the_ceiling_beside(tmp_path):
     ceiling.write_text("{}")
     with pytest.raises(ValueError, match="expert_plan.json is not a `dell eval --out` summary"):
         task_summary(tmp_path / "a", ceiling)
+
+
+def test_task_summary_reads_another_evaluation_of_each_run(tmp_path):
+    from dell_rl.study.single_task import task_summary
+
+    for seed, sr, again in ((1, 90.0, 84.0), (2, 80.0, 78.0)):
+        run = tmp_path / "Merge" / f"seed_{seed}"
+        run.mkdir(parents=True)
+        (run / "results.json").write_text(json.dumps(
+            {"ability": "Merge", "strategy": "finetune", "seed": seed, "routes": 50, "success_rate": sr}))
+        (run / "eval_seed2.json").write_text(json.dumps({"summary": {
+            "ability_success_rate": {"Merge": again}, "ability_num_routes": {"Merge": 40}}}))
+    lines = task_summary(tmp_path, evaluation="eval_seed2.json").splitlines()
+    assert lines[2] == "| Merge | finetune | 1, 2 | 84, 78 | 81.0 | 80 |"
+    with pytest.raises(ValueError, match=r"seed_1 has no eval_seed3.json; write it with `dell eval --run"):
+        task_summary(tmp_path, evaluation="eval_seed3.json")
+    (tmp_path / "Merge" / "seed_1" / "eval_seed2.json").write_text(json.dumps({"summary": {
+        "ability_success_rate": {"TSign": 90.0}, "ability_num_routes": {"TSign": 50}}}))
+    with pytest.raises(ValueError, match="evaluates TSign, not Merge; rerun it with --abilities Merge"):
+        task_summary(tmp_path, evaluation="eval_seed2.json")
