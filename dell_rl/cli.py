@@ -297,6 +297,9 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
     which.add_argument("--config", metavar="NAME|YAML",
                        help="collect every task of a study config (its data: section: dir, sizes, "
                             "workers, seed, env) — what `dell lifelong --config` trains on")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="(with --config) override a config value as `dell task` / `dell lifelong` do, "
+                        "repeatable: --set data.dir=data/cpu-bev32 --set data.env.observation.bev_size=32")
     p.add_argument("--frames", type=_positive_int, default=None, metavar="N",
                    help="frames of --ability (default: its paper size x --scale)")
     p.add_argument("--scale", type=float, default=0.05, metavar="F",
@@ -328,10 +331,12 @@ def _collect_command(p: argparse.ArgumentParser) -> Runner:
             raise _CommandError("--frames applies to --ability; use --scale with --all")
         if not args.scale > 0:
             raise _CommandError(f"--scale must be > 0, got {args.scale}")
+        if args.set and not args.config:
+            raise _CommandError("--set overrides a study config: give --config NAME|YAML with it")
         if args.config:
             from dell_rl.study.config import load_config
 
-            cfg = load_config(args.config)
+            cfg = load_config(args.config).override(args.set)
             abilities = list(cfg.abilities)
             sizes = {a: cfg.data.frames(a) for a in abilities}
             out = args.out or cfg.data_dir

@@ -88,7 +88,7 @@ def open_tasks(cfg: StudyConfig, abilities: Sequence[str] | None = None) -> dict
     """The task storages of the study (or of some of its ``abilities``), checked against its
     env config and perturbation setting."""
     root = cfg.data_dir
-    how = f"collect them with `dell collect --config {cfg.name}`"
+    how = f"collect them with `dell collect --config {cfg.name}` (and the same --set data.… overrides)"
     out = {}
     for ability in abilities or cfg.abilities:
         path = root / ability

@@ -226,3 +226,29 @@ class TestCli:
 
         a = build_parser().parse_args(["collect", "--all", "--scale", "0.1", "--out", "d"])
         assert a.all and a.scale == 0.1 and a.workers == 1 and not a.resume
+
+
+def test_collect_a_study_config_with_overrides(tmp_path, capsys):
+    """``dell collect --config C --set ...`` collects what ``dell task --config C --set ...`` reads."""
+    from dell_rl.collectors.env_factory import config_hash
+    from dell_rl.study.config import load_config
+
+    import yaml
+
+    config = tmp_path / "two.yaml"  # the tiny config on two abilities
+    config.write_text(yaml.safe_dump({**load_config("tiny").to_dict(), "abilities": ["Merge", "GiveWay"]}))
+    out = tmp_path / "gw16"
+    sets = [f"data.dir={out}", "data.min_frames=20", "data.scale=0.0001",
+            "data.env.observation.bev_size=16", "data.env.observation.semantic_stride=2"]
+    args = ["collect", "--config", str(config), "--no-progress"] + [a for s in sets for a in ("--set", s)]
+    assert main(args) == 0
+    assert "GiveWay:" in capsys.readouterr().out
+    cfg = load_config(config).override(sets)
+    st = TaskStorage.open(out / "GiveWay")
+    assert len(st) >= 20 and st.meta["complete"]
+    assert st.meta["config_hash"] == config_hash(cfg.data.env)  # what the study checks
+    assert tuple(st[0]["obs", "bev"].shape[-2:]) == (16, 16)
+    assert main(["collect", "--ability", "GiveWay", "--out", str(tmp_path / "x"), "--set", "data.seed=1"]) == 2
+    assert "--set overrides a study config: give --config" in capsys.readouterr().err
+    assert main(["collect", "--config", "tiny", "--set", "data.sclae=1"]) == 2
+    assert "sclae" in capsys.readouterr().err
