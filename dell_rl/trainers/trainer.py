@@ -432,7 +432,7 @@ class LifelongTrainer:
         bar = tqdm(total=n_batches, desc=f"{ctx.ability} {stage.name} {epoch + 1}/{stage.epochs}",
                    unit="batch", disable=not self.progress, dynamic_ncols=True, leave=False)
         try:
-            for b, batch in zip(range(n_batches), batches):
+            for b, batch in zip(range(n_batches), batches, strict=False):
                 batch = batch.to(self.device)
                 if cached:
                     batch, fused = self.features.take(batch)

@@ -230,10 +230,10 @@ class TestCli:
 
 def test_collect_a_study_config_with_overrides(tmp_path, capsys):
     """``dell collect --config C --set ...`` collects what ``dell task --config C --set ...`` reads."""
+    import yaml
+
     from dell_rl.collectors.env_factory import config_hash
     from dell_rl.study.config import load_config
-
-    import yaml
 
     config = tmp_path / "two.yaml"  # the tiny config on two abilities
     config.write_text(yaml.safe_dump({**load_config("tiny").to_dict(), "abilities": ["Merge", "GiveWay"]}))
