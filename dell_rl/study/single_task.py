@@ -218,12 +218,15 @@ def _evaluated_again(row: dict, path: Path, name: str) -> dict:
     if not again.is_file():
         raise ValueError(f"{path.parent} has no {name}; write it with `dell eval --run {path.parent} "
                          f"--abilities {row['ability']} --routes-per-ability 50 --seed S --out {again}`")
-    summary = ceiling_by_ability(again)
-    if row["ability"] not in summary:
-        raise ValueError(f"{again} evaluates {', '.join(summary)}, not {row['ability']}; "
+    success = ceiling_by_ability(again)
+    if row["ability"] not in success:
+        raise ValueError(f"{again} evaluates {', '.join(success)}, not {row['ability']}; "
                          f"rerun it with --abilities {row['ability']}")
-    routes = json.loads(again.read_text())["summary"]["ability_num_routes"][row["ability"]]
-    return {**row, "success_rate": summary[row["ability"]], "routes": routes}
+    routes = json.loads(again.read_text())["summary"].get("ability_num_routes", {}).get(row["ability"])
+    if not isinstance(routes, int):
+        raise ValueError(f"{again} does not say how many {row['ability']} routes it drove "
+                         "(summary.ability_num_routes); write it again with `dell eval --out`")
+    return {**row, "success_rate": success[row["ability"]], "routes": routes}
 
 
 def task_summary(roots: str | Path | Sequence[str | Path], ceiling: str | Path | None = None,
