@@ -199,33 +199,43 @@ def _task_rows(roots: str | Path | Sequence[str | Path], evaluation: str | None 
     return sorted(rows, key=lambda r: (r["ability"], r["strategy"], r["seed"]))
 
 
+def _eval_summary(eval_json: Path, fix: str) -> dict:
+    """The ``summary`` of a ``dell eval --out`` file, read once, with its per-ability SRs as
+    floats; raises ValueError naming the file and ``fix`` when it is not such a summary."""
+    try:
+        summary = json.loads(Path(eval_json).read_text())["summary"]
+        success = {str(k): float(v) for k, v in summary["ability_success_rate"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        raise ValueError(f"{eval_json} is not a `dell eval --out` summary with per-ability SRs ({err}); "
+                         f"{fix}") from err
+    return {**summary, "ability_success_rate": success}
+
+
 def ceiling_by_ability(eval_json: str | Path) -> dict[str, float]:
     """Per-ability SR of a ``dell eval`` summary (``--out FILE.json``), e.g. the ``expert_plan``
     ceiling that every learned-policy table reports beside it. Raises ValueError naming the file
     when it is not such a summary."""
-    try:
-        summary = json.loads(Path(eval_json).read_text())["summary"]
-        return {str(k): float(v) for k, v in summary["ability_success_rate"].items()}
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{eval_json} is not a `dell eval --out` summary with per-ability SRs ({err}); "
-                         "write one with `dell eval --policy expert_plan --out FILE.json`") from err
+    return _eval_summary(eval_json, "write one with `dell eval --policy expert_plan --out FILE.json`")[
+        "ability_success_rate"]
 
 
 def _evaluated_again(row: dict, path: Path, name: str) -> dict:
     """``row`` with SR and routes of the ``dell eval --run RUN_DIR --out RUN_DIR/<name>`` file
     beside its ``results.json`` (another evaluation seed of the same checkpoint)."""
     again = path.parent / name
+    how = (f"write it with `dell eval --run {path.parent} --abilities {row['ability']} "
+           f"--routes-per-ability 50 --seed S --out {again}`")
     if not again.is_file():
-        raise ValueError(f"{path.parent} has no {name}; write it with `dell eval --run {path.parent} "
-                         f"--abilities {row['ability']} --routes-per-ability 50 --seed S --out {again}`")
-    success = ceiling_by_ability(again)
+        raise ValueError(f"{path.parent} has no {name}; {how}")
+    summary = _eval_summary(again, how)
+    success = summary["ability_success_rate"]
     if row["ability"] not in success:
         raise ValueError(f"{again} evaluates {', '.join(success)}, not {row['ability']}; "
                          f"rerun it with --abilities {row['ability']}")
-    routes = json.loads(again.read_text())["summary"].get("ability_num_routes", {}).get(row["ability"])
+    routes = (summary.get("ability_num_routes") or {}).get(row["ability"])
     if not isinstance(routes, int):
         raise ValueError(f"{again} does not say how many {row['ability']} routes it drove "
-                         "(summary.ability_num_routes); write it again with `dell eval --out`")
+                         f"(summary.ability_num_routes); {how}")
     return {**row, "success_rate": success[row["ability"]], "routes": routes}
 
 
